@@ -1,0 +1,32 @@
+# The two commands of the README. Each creates .venv on first use and installs what it needs.
+PYTHON ?= python3
+VENV := .venv
+BIN := $(VENV)/bin
+STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
+
+.PHONY: demo test bench check-config docs clean
+
+$(STAMP): pyproject.toml
+	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
+	$(BIN)/python -m pip install --quiet --upgrade pip
+	$(BIN)/python -m pip install --quiet -e '.[test,bench,fast]'
+	rm -f $(VENV)/.installed-*
+	touch $@
+
+demo: $(STAMP)
+	$(BIN)/python -m companiond.demo --config config.toml --duration-s 10
+
+test: $(STAMP)
+	$(BIN)/python -m pytest -q
+
+bench: $(STAMP)
+	$(BIN)/companiond bench
+
+check-config: $(STAMP)
+	$(BIN)/companiond check-config config.toml
+
+docs: $(STAMP)
+	$(BIN)/python -m companiond.config_docs > docs/config.md
+
+clean:
+	rm -rf $(VENV) .pytest_cache .hypothesis
