@@ -203,6 +203,10 @@ class FcLink:
             self._transport.close()
 
     @property
+    def is_open(self) -> bool:
+        return self._transport is not None and not self._transport.is_closing()
+
+    @property
     def connected(self) -> bool:
         return self._protocol.state is ConnectionState.CONNECTED
 
@@ -273,7 +277,7 @@ class FcLink:
     # ------------------------------------------------------------------ sending
 
     def _write(self, message: CompanionMessage) -> int:
-        if self._transport is None or self._transport.is_closing():
+        if not self.is_open:
             raise FcLinkLost("flight-controller port is not open")
         seq, frame = self._protocol.send(message)
         self._transport.write(frame)

@@ -1,0 +1,83 @@
+"""`companiond`: run the daemon, check a configuration, measure.
+
+    companiond run --config /etc/companiond/config.toml
+    companiond check-config [PATH]
+    companiond bench [--json] [--only GROUP]
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import sys
+from collections.abc import Sequence
+
+from companiond.config import EX_CONFIG, ConfigError, load_config, to_toml
+
+
+def _new_event_loop() -> asyncio.AbstractEventLoop:
+    """uvloop when installed (about 3x the callback throughput), asyncio's own loop otherwise."""
+    try:
+        import uvloop
+    except ImportError:
+        return asyncio.new_event_loop()
+    return uvloop.new_event_loop()
+
+
+def _load_or_report(path: str):
+    try:
+        return load_config(path)
+    except ConfigError as exc:
+        for problem in exc.problems:
+            print(f"companiond: config error: {problem}", file=sys.stderr)
+        return None
+
+
+def _cmd_check_config(args: argparse.Namespace) -> int:
+    config = _load_or_report(args.path)
+    if config is None:
+        return EX_CONFIG
+    sys.stdout.write(f"# {args.path}: valid; effective configuration:\n")
+    sys.stdout.write(to_toml(config))
+    return 0
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    from companiond.daemon import Daemon
+    from companiond.logs import setup_logging
+
+    config = _load_or_report(args.config)
+    if config is None:
+        return EX_CONFIG
+    setup_logging(config.daemon.log_level)
+    with asyncio.Runner(loop_factory=_new_event_loop) as runner:
+        report = runner.run(Daemon(config).run(duration_s=args.duration_s))
+    return report.exit_code
+
+
+def _cmd_bench(args: argparse.Namespace) -> int:
+    from companiond.bench import main as bench_main
+
+    return bench_main(only=args.only, as_json=args.json)
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="companiond", description="On-board daemon of a teleoperated quadrotor.")
+    sub = parser.add_subparsers(dest="command", required=True)
+
+    run = sub.add_parser("run", help="run the daemon")
+    run.add_argument("--config", required=True, help="TOML configuration file")
+    run.add_argument("--duration-s", type=float, help="stop (as on SIGTERM) after this many seconds")
+    run.set_defaults(func=_cmd_run)
+
+    check = sub.add_parser("check-config", help="validate a configuration file and print it")
+    check.add_argument("path", nargs="?", default="config.toml")
+    check.set_defaults(func=_cmd_check_config)
+
+    bench = sub.add_parser("bench", help="measure speed against baselines in the same run")
+    bench.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    bench.add_argument("--only", action="append", help="run only this group (repeatable)")
+    bench.set_defaults(func=_cmd_bench)
+
+    args = parser.parse_args(argv)
+    return args.func(args)

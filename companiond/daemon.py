@@ -1,0 +1,215 @@
+"""The daemon: one event loop, one root TaskGroup, a staged shutdown.
+
+Start-up: open the FC link (starting the emulator first for the emulated backend), handshake, wait
+for the first IMU sample, write the configured FC parameters and read them back, compile kernels,
+then READY=1. Critical tasks (fc-link, fc-emulator, watchdog) fail the process; restartable ones
+(status) run under the supervisor. SIGTERM/SIGINT: stop taking commands, STOPPING=1, command the FC
+to its safe state (LAND: on the ground it disarms at once, in the air it descends on its own), log
+the final statistics, close.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import logging
+import signal
+from dataclasses import dataclass, field
+from typing import Any
+
+from companiond.clock import Clock, SystemClock
+from companiond.config import Config
+from companiond.emulated import EmulatedFc, EmulatorError
+from companiond.kernels import warm_up_kernels
+from companiond.sdnotify import Notifier
+from companiond.supervisor import RestartPolicy, Supervisor
+from drivers.fc.link import FcLink, FcLinkError, FcLinkSettings
+from drivers.fc.messages import ArmAction
+
+log = logging.getLogger(__name__)
+
+EXIT_OK = 0
+EXIT_FAILURE = 1
+
+
+@dataclass
+class RunReport:
+    """How a run ended, for the CLI and the demo."""
+
+    exit_code: int
+    reason: str
+    fc_stats: dict[str, Any] = field(default_factory=dict)
+    fc_armed_at_exit: bool | None = None
+
+
+def link_settings(config: Config, port: str) -> FcLinkSettings:
+    fc = config.fc
+    return FcLinkSettings(
+        port=port, baud=fc.baud, imu_rate_hz=fc.imu_rate_hz, handshake_timeout_s=fc.handshake_timeout_s,
+        request_timeout_s=fc.request_timeout_s, request_retries=fc.request_retries,
+        imu_timeout_s=fc.imu_timeout_s, max_write_buffer_bytes=fc.max_write_buffer_bytes,
+        max_buffered_rx_bytes=fc.max_buffered_rx_bytes,
+    )
+
+
+class Daemon:
+    def __init__(self, config: Config, clock: Clock | None = None, notifier: Notifier | None = None):
+        self.config = config
+        self.clock = clock or SystemClock()
+        self.notifier = notifier or Notifier()
+        sup = config.supervisor
+        self.supervisor = Supervisor(self.clock, RestartPolicy(
+            sup.backoff_initial_s, sup.backoff_max_s, sup.backoff_multiplier, sup.healthy_uptime_s))
+        self.accepting_commands = False
+        self.watchdog_withheld = 0
+        self.link: FcLink | None = None
+        self._stop = asyncio.Event()
+        self._stop_reason = ""
+
+    def request_stop(self, reason: str) -> None:
+        if not self._stop.is_set():
+            self._stop_reason = reason
+            self._stop.set()
+
+    # ------------------------------------------------------------------ health
+
+    def health_line(self) -> str:
+        link = self.link
+        if link is None:
+            return "fc=down"
+        imu, rx, status = link.imu, link.stats()["rx"], link.latest_status
+        fc = "connected" if link.connected else "handshaking"
+        armed = "?" if status is None else ("yes" if status.armed else "no")
+        battery = "?" if status is None else f"{status.battery_v:.2f}V"
+        failsafe = "" if status is None or not status.failsafe_flags else f" failsafe={status.failsafe_flags!r}"
+        return (f"fc={fc} imu={imu.rate_hz:.1f}Hz gaps={imu.gaps} lost={rx['frames_lost']} "
+                f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} "
+                f"tasks: {self.supervisor.summary() or '-'}")
+
+    def _imu_fresh(self) -> bool:
+        latest = self.link.latest_imu if self.link else None
+        return latest is not None and self.clock.monotonic_s() - latest.t_rx_s <= self.config.fc.imu_timeout_s
+
+    # ------------------------------------------------------------------ tasks
+
+    async def _report_status(self) -> None:
+        while True:
+            await self.clock.sleep(self.config.daemon.status_period_s)
+            line = self.health_line()
+            log.info("%s", line)
+            self.notifier.status(line)
+
+    async def _watchdog(self, interval_s: float, critical: list[asyncio.Task[None]]) -> None:
+        """WATCHDOG=1 only while every critical task is alive and the IMU is flowing."""
+        while True:
+            if all(not task.done() for task in critical) and self._imu_fresh():
+                self.notifier.watchdog()
+            else:
+                self.watchdog_withheld += 1
+            await self.clock.sleep(interval_s)
+
+    # ------------------------------------------------------------------ start-up and shutdown
+
+    async def _connect(self, link: FcLink) -> None:
+        ack = await link.handshake()
+        if ack.imu_rate_hz != self.config.fc.imu_rate_hz:
+            log.warning("FC streams IMU at %d Hz, configured %d Hz", ack.imu_rate_hz, self.config.fc.imu_rate_hz)
+        subscription = link.subscribe_imu(1)
+        try:
+            await asyncio.wait_for(anext(subscription), self.config.fc.handshake_timeout_s)
+        except TimeoutError:
+            raise FcLinkError(f"no IMU sample within {self.config.fc.handshake_timeout_s:g} s of the handshake") from None
+        finally:
+            subscription.close()
+        for param, value in self.config.fc.params.as_params().items():
+            in_force = await link.set_param(param, value)
+            if abs(in_force - value) > 1e-6 * max(1.0, abs(value)):
+                raise FcLinkError(f"FC parameter {param.name}: wrote {value:g}, reads back {in_force:g}")
+            log.info("FC parameter %s = %g", param.name, in_force)
+
+    async def _command_safe_state(self, link: FcLink, budget_s: float) -> None:
+        """LAND and wait (within the budget) for the FC to report itself disarmed."""
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + budget_s
+        sent_s = self.clock.monotonic_s()
+        await asyncio.wait_for(link.arm(ArmAction.LAND), budget_s)
+        while loop.time() < deadline:
+            status = link.latest_status
+            if status is not None and not status.armed and status.t_rx_s >= sent_s:
+                log.info("flight controller disarmed")
+                return
+            await asyncio.sleep(0.02)
+        log.warning("flight controller still armed after %.2f s: it continues its own descent", budget_s)
+
+    async def _shutdown(self, link: FcLink) -> None:
+        self.accepting_commands = False
+        self.notifier.stopping(f"stopping: {self._stop_reason}")
+        log.info("stopping (%s)", self._stop_reason)
+        try:
+            await self._command_safe_state(link, self.config.daemon.shutdown_timeout_s)
+        except (FcLinkError, TimeoutError) as exc:
+            log.error("could not command the safe state: %s", exc or "timed out")
+
+    # ------------------------------------------------------------------ the run
+
+    async def run(self, duration_s: float | None = None) -> RunReport:
+        loop = asyncio.get_running_loop()
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
+        if duration_s is not None:
+            loop.call_later(duration_s, self.request_stop, f"duration of {duration_s:g} s elapsed")
+        try:
+            async with contextlib.AsyncExitStack() as stack:
+                report = await self._run_with(stack)
+        except (FcLinkError, EmulatorError) as exc:
+            report = RunReport(EXIT_FAILURE, str(exc))
+        finally:
+            for sig in (signal.SIGTERM, signal.SIGINT):
+                loop.remove_signal_handler(sig)
+        if self.link is not None:
+            report.fc_stats = self.link.stats()
+            status = self.link.latest_status
+            report.fc_armed_at_exit = None if status is None else status.armed
+        log.log(logging.INFO if report.exit_code == EXIT_OK else logging.ERROR,
+                "exit %d: %s", report.exit_code, report.reason)
+        self.notifier.close()
+        return report
+
+    async def _run_with(self, stack: contextlib.AsyncExitStack) -> RunReport:
+        fc = self.config.fc
+        emulator: EmulatedFc | None = None
+        port = fc.port
+        if fc.backend == "emulated":
+            emulator = await stack.enter_async_context(EmulatedFc(fc, self.config.daemon.runtime_dir))
+            port = emulator.port
+        self.link = link = await stack.enter_async_context(FcLink(link_settings(self.config, port), self.clock.monotonic_s))
+        await self._connect(link)
+        await asyncio.to_thread(warm_up_kernels)
+        self.accepting_commands = True
+        self.notifier.ready(self.health_line())
+        log.info("ready: %s", self.health_line())
+        failure: BaseException | None = None
+        try:
+            async with asyncio.TaskGroup() as group:
+                critical = [group.create_task(link.run(), name="fc-link")]
+                if emulator is not None:
+                    critical.append(group.create_task(emulator.run(), name="fc-emulator"))
+                others = [group.create_task(self.supervisor.supervise("status", self._report_status), name="status")]
+                if self.notifier.watchdog_interval_s is not None:
+                    critical.append(group.create_task(
+                        self._watchdog(self.notifier.watchdog_interval_s, list(critical)), name="watchdog"))
+                await self._stop.wait()
+                await self._shutdown(link)
+                for task in critical + others:
+                    task.cancel()
+        except* Exception as group_error:
+            failure = group_error.exceptions[0]
+        if failure is None:
+            return RunReport(EXIT_OK, f"stopped: {self._stop_reason}")
+        if not isinstance(failure, (FcLinkError, EmulatorError)):
+            log.error("critical task crashed", exc_info=failure)
+        self.notifier.stopping(f"failed: {failure}")
+        if not isinstance(failure, FcLinkError) and link.is_open:
+            with contextlib.suppress(FcLinkError, TimeoutError):
+                await self._command_safe_state(link, 0.5)
+        return RunReport(EXIT_FAILURE, f"critical task failed: {type(failure).__name__}: {failure}")
