@@ -321,9 +321,11 @@ class FrameDecoder:
         stats = self.stats
         while True:
             pos = self._pos
-            if n - pos < HEADER_SIZE + CRC_SIZE:
+            available = n - pos
+            if available == 0:
                 return NEED_DATA
-            if buf[pos] != 0xA5 or buf[pos + 1] != 0x5A:
+            if buf[pos] != 0xA5 or (available > 1 and buf[pos + 1] != 0x5A):
+                # Out of alignment: drop everything up to the next sync at once, even when short.
                 j = buf.find(SYNC, pos + 1)
                 if j < 0:
                     # Keep a trailing A5: it may be the first half of the next sync.
@@ -331,6 +333,8 @@ class FrameDecoder:
                 self._discard(j - pos)
                 self._pos = j
                 continue
+            if available < HEADER_SIZE + CRC_SIZE:
+                return NEED_DATA
             length = buf[pos + 2]
             if length > MAX_PAYLOAD:
                 stats.oversize_frames += 1
@@ -514,6 +518,13 @@ class CompanionProtocol:
             self.peer = event
             self.state = _ON_HELLO_ACK[event.protocol_version == PROTOCOL_VERSION]
         return event  # type: ignore[return-value]
+
+    def events(self) -> list[FcEvent]:
+        """Every complete event now buffered."""
+        out = []
+        while (event := self.next_event()) is not NEED_DATA:
+            out.append(event)
+        return out
 
     def send(self, message: CompanionMessage) -> tuple[int, bytes]:
         """(sequence number, bytes to write) for `message`; LocalProtocolError if not allowed now."""
