@@ -11,7 +11,7 @@ import tomllib
 from pathlib import Path
 from typing import Any, Literal
 
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from drivers.fc.messages import PARAM_BOUNDS, Param
 
@@ -49,6 +49,13 @@ class SupervisorConfig(Section):
     healthy_uptime_s: float = setting(
         10.0, "A task that ran this long before failing restarts with the initial delay again.", "s",
         ge=0.1, le=3600.0)
+
+    @model_validator(mode="after")
+    def _max_not_below_initial(self) -> SupervisorConfig:
+        if self.backoff_max_s < self.backoff_initial_s:
+            raise ValueError(f"backoff_max_s ({self.backoff_max_s:g}) is below backoff_initial_s "
+                             f"({self.backoff_initial_s:g})")
+        return self
 
 
 def _param_setting(param: Param, description: str, unit: str) -> Any:
@@ -132,6 +139,8 @@ def _describe(error: dict[str, Any]) -> str:
         return f"{path}: unknown key"
     if error["type"] == "missing":
         return f"{path}: required"
+    if error["type"] == "value_error":
+        return f"{path}: {error['msg'].removeprefix('Value error, ')}"
     return f"{path}: {error['msg']} (got {error['input']!r})"
 
 

@@ -100,9 +100,9 @@ class Daemon:
             self.notifier.status(line)
 
     async def _watchdog(self, interval_s: float, critical: list[asyncio.Task[None]]) -> None:
-        """WATCHDOG=1 only while every critical task is alive and the IMU is flowing."""
+        """WATCHDOG=1 only while running (not stopping), every critical task alive and the IMU flowing."""
         while True:
-            if all(not task.done() for task in critical) and self._imu_fresh():
+            if not self._stop.is_set() and all(not task.done() for task in critical) and self._imu_fresh():
                 self.notifier.watchdog()
             else:
                 self.watchdog_withheld += 1

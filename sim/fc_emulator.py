@@ -74,7 +74,8 @@ class FcEmulator:
         self.rx_frames = 0
         self._imu_index = 0
         self._status_index = 0
-        self._last_command_t_s: float | None = None
+        # Booting armed (a companion restart mid-session) starts the command timeout at boot.
+        self._last_command_t_s: float | None = 0.0 if start_armed else None
         self._t_s = 0.0
         self._thrust_n = 0.0
         self._attitude = (0.0, 0.0, 0.0)

@@ -1,0 +1,24 @@
+"""`companiond bench` prints one JSON object with the documented keys; unknown groups are refused."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+
+
+def test_fc_group_prints_its_figures_as_json():
+    result = subprocess.run([sys.executable, "-m", "companiond", "bench", "--json", "--only", "fc"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    assert set(figures) == {"fc_decode_frames_per_s", "pymavlink_decode_msgs_per_s", "fc_decode_vs_pymavlink"}
+    assert figures["fc_decode_frames_per_s"] > 0 and figures["pymavlink_decode_msgs_per_s"] > 0
+    ratio = figures["fc_decode_frames_per_s"] / figures["pymavlink_decode_msgs_per_s"]
+    assert abs(figures["fc_decode_vs_pymavlink"] - ratio) < 1e-9 * ratio
+
+
+def test_unknown_group_is_refused():
+    result = subprocess.run([sys.executable, "-m", "companiond", "bench", "--only", "gpu"],
+                            capture_output=True, text=True, timeout=60)
+    assert result.returncode == 2 and "unknown group" in result.stderr
