@@ -11,8 +11,12 @@ import argparse
 import asyncio
 import sys
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-from companiond.config import EX_CONFIG, ConfigError, load_config, to_toml
+from companiond.config import EX_CONFIG, Config, ConfigError, load_config, to_toml
+
+if TYPE_CHECKING:
+    from companiond.daemon import RunReport
 
 
 def _new_event_loop() -> asyncio.AbstractEventLoop:
@@ -24,7 +28,8 @@ def _new_event_loop() -> asyncio.AbstractEventLoop:
     return uvloop.new_event_loop()
 
 
-def _load_or_report(path: str):
+def load_or_report(path: str) -> Config | None:
+    """The validated configuration, or None after printing one line per problem to stderr."""
     try:
         return load_config(path)
     except ConfigError as exc:
@@ -34,7 +39,7 @@ def _load_or_report(path: str):
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
-    config = _load_or_report(args.path)
+    config = load_or_report(args.path)
     if config is None:
         return EX_CONFIG
     sys.stdout.write(f"# {args.path}: valid; effective configuration:\n")
@@ -42,17 +47,21 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
     return 0
 
 
-def _cmd_run(args: argparse.Namespace) -> int:
+def run_daemon(config: Config, duration_s: float | None) -> RunReport:
+    """Set up logging and run the daemon on a fresh event loop until it stops."""
     from companiond.daemon import Daemon
     from companiond.logs import setup_logging
 
-    config = _load_or_report(args.config)
-    if config is None:
-        return EX_CONFIG
     setup_logging(config.daemon.log_level)
     with asyncio.Runner(loop_factory=_new_event_loop) as runner:
-        report = runner.run(Daemon(config).run(duration_s=args.duration_s))
-    return report.exit_code
+        return runner.run(Daemon(config).run(duration_s=duration_s))
+
+
+def _cmd_run(args: argparse.Namespace) -> int:
+    config = load_or_report(args.config)
+    if config is None:
+        return EX_CONFIG
+    return run_daemon(config, args.duration_s).exit_code
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:

@@ -9,13 +9,11 @@ when the duration is up it stops as on SIGTERM, commanding the FC to its safe st
 from __future__ import annotations
 
 import argparse
-import asyncio
 import sys
 
-from companiond.cli import _load_or_report, _new_event_loop
+from companiond.cli import load_or_report, run_daemon
 from companiond.config import EX_CONFIG
-from companiond.daemon import Daemon, RunReport
-from companiond.logs import setup_logging
+from companiond.daemon import RunReport
 
 
 def format_report(report: RunReport) -> str:
@@ -34,12 +32,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--config", default="config.toml")
     parser.add_argument("--duration-s", type=float, default=10.0)
     args = parser.parse_args(argv)
-    config = _load_or_report(args.config)
+    config = load_or_report(args.config)
     if config is None:
         return EX_CONFIG
-    setup_logging(config.daemon.log_level)
-    with asyncio.Runner(loop_factory=_new_event_loop) as runner:
-        report = runner.run(Daemon(config).run(duration_s=args.duration_s))
+    report = run_daemon(config, args.duration_s)
     sys.stdout.write(format_report(report) + "\n")
     return report.exit_code
 

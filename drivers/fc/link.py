@@ -13,7 +13,7 @@ import asyncio
 import collections
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, fields
+from dataclasses import asdict, dataclass
 
 import serial
 import serial_asyncio
@@ -114,7 +114,7 @@ class ImuSubscription:
         self._queue: collections.deque[ImuSample] = collections.deque(maxlen=maxlen)
         self._stats = stats
         self._ready = asyncio.Event()
-        self._unsubscribe = unsubscribe
+        self._unsubscribe: Callable[[ImuSubscription], None] | None = unsubscribe
         self._closed_error: BaseException | None = None
         self.dropped = 0
 
@@ -130,7 +130,10 @@ class ImuSubscription:
         self._ready.set()
 
     def close(self) -> None:
-        self._unsubscribe(self)
+        """Stop receiving samples (idempotent)."""
+        if self._unsubscribe is not None:
+            self._unsubscribe(self)
+            self._unsubscribe = None
 
     def __aiter__(self) -> ImuSubscription:
         return self
@@ -401,6 +404,6 @@ class FcLink:
         """A snapshot of every counter, grouped."""
         return {
             "rx": self._protocol.stats.as_dict(),
-            "imu": {f.name: getattr(self.imu, f.name) for f in fields(self.imu)},
-            "tx": {f.name: getattr(self.tx, f.name) for f in fields(self.tx)},
+            "imu": asdict(self.imu),
+            "tx": asdict(self.tx),
         }

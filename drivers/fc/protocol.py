@@ -15,7 +15,7 @@ import math
 import struct
 from binascii import crc_hqx
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass, field, fields
+from dataclasses import asdict, dataclass, field
 
 from drivers.fc.messages import (
     PROTOCOL_VERSION,
@@ -93,10 +93,6 @@ class LocalProtocolError(Exception):
     """This side tried something the protocol does not allow (our fault, not the peer's)."""
 
 
-class RemoteProtocolError(Exception):
-    """The peer said something the protocol does not allow (its fault, not ours)."""
-
-
 @dataclass
 class DecoderStats:
     """Counters of one decoder; exact, never reset."""
@@ -124,7 +120,7 @@ class DecoderStats:
     """Times unread bytes exceeded the cap and the oldest were dropped."""
 
     def as_dict(self) -> dict[str, int]:
-        return {f.name: getattr(self, f.name) for f in fields(self)}
+        return asdict(self)
 
 
 class _Unwrap32:
