@@ -33,7 +33,10 @@ class ImuErrors:
     accel_noise_ug_per_rthz: float = 400.0
     gyro_noise_dps_per_rthz: float = 0.005
     vibration_amplitude_mps2: float = 0.0
+    """Rotor vibration (motors on only): sinusoids near the blade-pass frequency ..."""
     vibration_frequency_hz: float = 87.0
+    vibration_noise_mps2: float = 0.0
+    """... and broadband, 1 sigma per sample (motors on only)."""
 
 
 class ImuErrorModel:
@@ -64,14 +67,16 @@ class ImuErrorModel:
         self._next += 1
         return row
 
-    def measure(self, truth: ImuTruth, t_s: float) -> tuple[Vector3, Vector3]:
+    def measure(self, truth: ImuTruth, t_s: float, motors_on: bool = False) -> tuple[Vector3, Vector3]:
         """(accelerometer, gyroscope) readings in Q for the true motion at time `t_s`."""
         noise = self._draw()
         accel = np.asarray(truth.specific_force_q_mps2) + noise[:3]
-        if self.errors.vibration_amplitude_mps2:
-            phase = 2.0 * math.pi * self.errors.vibration_frequency_hz * t_s
-            accel = accel + self.errors.vibration_amplitude_mps2 * np.array(
+        errors = self.errors
+        if motors_on and (errors.vibration_amplitude_mps2 or errors.vibration_noise_mps2):
+            phase = 2.0 * math.pi * errors.vibration_frequency_hz * t_s
+            accel = accel + errors.vibration_amplitude_mps2 * np.array(
                 [math.sin(phase), math.cos(1.3 * phase), math.sin(0.7 * phase)])
+            accel = accel + self._rng.normal(0.0, errors.vibration_noise_mps2, 3)
         accel = self._accel_scale * accel + self._accel_offset
         gyro = self._gyro_scale * (np.asarray(truth.angular_rate_q_radps) + noise[3:]) + self._gyro_offset
         return (float(accel[0]), float(accel[1]), float(accel[2])), (float(gyro[0]), float(gyro[1]), float(gyro[2]))

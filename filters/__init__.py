@@ -1,0 +1,1 @@
+"""State estimation (paper section IV). Pure: samples and dt in, estimates out; no I/O, no clock."""

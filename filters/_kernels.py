@@ -1,0 +1,449 @@
+"""numba kernels of the estimator; only @kernel code lives here (wrappers: attitude.py, velocity.py,
+estimator.py). State is packed in a few float64 arrays, because every array argument costs
+unboxing time on each call: `est` (layout E_*), the covariance `P` (7 x 7, the top-left n x n in
+use) and the constant `params` (layout P_*).
+
+Equations are the paper's (section IV), with H taken z-down (see filters/frames.py): the ground
+distance obeys d_dot = -v_z, so the paper's +dt in A (15) and the +1 of C_dist (18) appear here
+as -dt and -1.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from filters.jit import kernel
+
+# ---- est: the estimator's state
+E_ROLL = 0
+E_PITCH = 1
+E_YAW_RATE = 2
+E_ATT_INIT = 3
+E_X = 4  # 7 entries: vx, vy, vz (H, m/s), d (m), bx, by, bz (accel offset in Q, m/s^2)
+E_N = 11  # active states: 7 on the ground (19), 4 in flight (13)
+E_GYRO_OFF = 12  # 3 entries, rad/s
+E_GYRO_CAL = 15
+E_ACC_OFF = 16  # 3 entries: offsets learned on the ground, applied in the 4-state form
+E_WIN_SUM = 19  # 3
+E_WIN_MIN = 22  # 3
+E_WIN_MAX = 25  # 3
+E_WIN_COUNT = 28
+E_WIN_ACC_MIN = 29
+E_WIN_ACC_MAX = 30
+E_F = 31  # 3: bias-corrected specific force (5a), Q
+E_W = 34  # 3: bias-corrected angular rate (5b), Q
+E_V_PREV = 37  # 3: KF velocity after the previous predict
+E_ACC_H = 40  # 3: low-passed derivative of the KF velocity, H (the vehicle's estimated acceleration)
+EST_SIZE = 43
+
+# ---- params: constants
+P_ACC_SCALE = 0  # 3
+P_ACC_OFF = 3  # 3, m/s^2
+P_ALPHA = 6
+P_G = 7
+P_SIGMA_ACC_XY = 8  # m/s^2, horizontal acceleration input noise
+P_SIGMA_ACC_Z = 9  # m/s^2
+P_SIGMA_D_RATE = 10  # m/s, ground-distance process noise (floor steps)
+P_SIGMA_BIAS = 11  # m/s^2/sqrt(s), accelerometer-offset random walk
+P_WIN_N = 12  # samples in the gyro-offset average
+P_WIN_GYRO_SPREAD = 13  # rad/s, peak-to-peak limit per axis while averaging
+P_WIN_ACC_SPREAD = 14  # m/s^2, peak-to-peak limit of |a| while averaging
+P_ALPHA_GROUND = 15  # complementary gain while on the ground (static: trust the accelerometer more)
+P_ACC_COMP_TAU = 16  # s, low-pass of the acceleration estimate removed from (10); 0 disables
+PARAMS_SIZE = 17
+
+WINDOW_ACCUMULATING = 0
+WINDOW_RESTARTED = 1
+WINDOW_COMPLETED = 2
+
+
+@kernel
+def correct_imu(est, params, ax, ay, az, gx, gy, gz):
+    """(5a), (5b): a_bar = (a~ - b_ao) / b_as, w_bar = w~ - b_wo (gyro scale 1)."""
+    est[E_F + 0] = (ax - params[P_ACC_OFF + 0]) / params[P_ACC_SCALE + 0]
+    est[E_F + 1] = (ay - params[P_ACC_OFF + 1]) / params[P_ACC_SCALE + 1]
+    est[E_F + 2] = (az - params[P_ACC_OFF + 2]) / params[P_ACC_SCALE + 2]
+    est[E_W + 0] = gx - est[E_GYRO_OFF + 0]
+    est[E_W + 1] = gy - est[E_GYRO_OFF + 1]
+    est[E_W + 2] = gz - est[E_GYRO_OFF + 2]
+
+
+@kernel
+def reset_gyro_window(est):
+    est[E_WIN_COUNT] = 0.0
+    for i in range(3):
+        est[E_WIN_SUM + i] = 0.0
+        est[E_WIN_MIN + i] = np.inf
+        est[E_WIN_MAX + i] = -np.inf
+    est[E_WIN_ACC_MIN] = np.inf
+    est[E_WIN_ACC_MAX] = -np.inf
+
+
+@kernel
+def gyro_window_step(est, params, ax, ay, az, gx, gy, gz):
+    """Average raw gyro over tau_s while still; restart on movement; never learn while moving."""
+    g = (gx, gy, gz)
+    for i in range(3):
+        est[E_WIN_SUM + i] += g[i]
+        est[E_WIN_MIN + i] = min(est[E_WIN_MIN + i], g[i])
+        est[E_WIN_MAX + i] = max(est[E_WIN_MAX + i], g[i])
+    norm = math.sqrt(ax * ax + ay * ay + az * az)
+    est[E_WIN_ACC_MIN] = min(est[E_WIN_ACC_MIN], norm)
+    est[E_WIN_ACC_MAX] = max(est[E_WIN_ACC_MAX], norm)
+    est[E_WIN_COUNT] += 1.0
+    moved = est[E_WIN_ACC_MAX] - est[E_WIN_ACC_MIN] > params[P_WIN_ACC_SPREAD]
+    for i in range(3):
+        if est[E_WIN_MAX + i] - est[E_WIN_MIN + i] > params[P_WIN_GYRO_SPREAD]:
+            moved = True
+    if moved:
+        reset_gyro_window(est)
+        return WINDOW_RESTARTED
+    if est[E_WIN_COUNT] >= params[P_WIN_N]:
+        for i in range(3):
+            est[E_GYRO_OFF + i] = est[E_WIN_SUM + i] / est[E_WIN_COUNT]
+        est[E_GYRO_CAL] = 1.0
+        reset_gyro_window(est)
+        return WINDOW_COMPLETED
+    return WINDOW_ACCUMULATING
+
+
+@kernel
+def complementary_step(est, params, dt):
+    """(7)-(11): integrate D(eta) w_bar, blend with the accelerometer tilt (10) by alpha.
+
+    On the ground (7-state form) the vehicle is static, so a larger gain converges the tilt within
+    a fraction of a second; otherwise the tilt error left by the uncalibrated gyro of the first
+    seconds would be learned as accelerometer offsets and carried into flight.
+
+    In flight, (10) assumes a_q = 0; when P_ACC_COMP_TAU > 0 the estimated acceleration (the
+    low-passed derivative of the KF velocity, E_ACC_H) is first removed from the specific force,
+    f_gravity = a_bar - R^T a_h, so that the tilt reference stays gravity while the vehicle
+    accelerates. Its long-run mean is zero (the velocity is bounded), so the absolute reference
+    is still the accelerometer's.
+    """
+    fx, fy, fz = est[E_F + 0], est[E_F + 1], est[E_F + 2]
+    roll, pitch = est[E_ROLL], est[E_PITCH]
+    on_ground = est[E_N] == 7.0
+    if not on_ground and params[P_ACC_COMP_TAU] > 0.0 and est[E_ATT_INIT] != 0.0:
+        R = np.empty((3, 3))
+        rotation_h_from_q(roll, pitch, R)
+        a0, a1, a2 = est[E_ACC_H + 0], est[E_ACC_H + 1], est[E_ACC_H + 2]
+        fx -= R[0, 0] * a0 + R[1, 0] * a1 + R[2, 0] * a2
+        fy -= R[0, 1] * a0 + R[1, 1] * a1 + R[2, 1] * a2
+        fz -= R[0, 2] * a0 + R[1, 2] * a1 + R[2, 2] * a2
+    roll_acc = math.atan2(-fy, -fz)
+    pitch_acc = math.atan2(fx, math.sqrt(fy * fy + fz * fz))
+    if est[E_ATT_INIT] == 0.0:
+        est[E_ROLL] = roll = roll_acc
+        est[E_PITCH] = pitch = pitch_acc
+        est[E_ATT_INIT] = 1.0
+    wx, wy, wz = est[E_W + 0], est[E_W + 1], est[E_W + 2]
+    sr, cr = math.sin(roll), math.cos(roll)
+    cp = math.cos(pitch)
+    tp = math.sin(pitch) / cp
+    roll_rate = wx + sr * tp * wy + cr * tp * wz
+    pitch_rate = cr * wy - sr * wz
+    est[E_YAW_RATE] = (sr * wy + cr * wz) / cp
+    alpha = params[P_ALPHA_GROUND] if on_ground else params[P_ALPHA]
+    est[E_ROLL] = (1.0 - alpha) * (roll + roll_rate * dt) + alpha * roll_acc
+    est[E_PITCH] = (1.0 - alpha) * (pitch + pitch_rate * dt) + alpha * pitch_acc
+
+
+@kernel
+def track_acceleration(est, params, dt):
+    """Low-pass the KF velocity's change since the previous sample (flow corrections included)."""
+    tau = params[P_ACC_COMP_TAU]
+    if est[E_N] == 7.0 or tau <= 0.0 or dt <= 0.0:
+        for i in range(3):
+            est[E_ACC_H + i] = 0.0
+            est[E_V_PREV + i] = est[E_X + i]
+        return
+    w = dt / (tau + dt)
+    for i in range(3):
+        derivative = (est[E_X + i] - est[E_V_PREV + i]) / dt
+        est[E_ACC_H + i] += w * (derivative - est[E_ACC_H + i])
+
+
+@kernel
+def rotation_h_from_q(roll, pitch, R):
+    """R_y(pitch) R_x(roll) into the 3 x 3 array R."""
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    R[0, 0] = cp
+    R[0, 1] = sp * sr
+    R[0, 2] = sp * cr
+    R[1, 0] = 0.0
+    R[1, 1] = cr
+    R[1, 2] = -sr
+    R[2, 0] = -sp
+    R[2, 1] = cp * sr
+    R[2, 2] = cp * cr
+
+
+@kernel
+def transition(est, params, dt, A, Bu, Qd):
+    """A_k, B_k u_k and the process noise of (14)-(15), or of (19b)-(19c) when 7 states are active."""
+    n = int(est[E_N])
+    R = np.empty((3, 3))
+    rotation_h_from_q(est[E_ROLL], est[E_PITCH], R)
+    f = np.empty(3)
+    for i in range(3):
+        # In the 4-state form the offsets learned on the ground are applied as a fixed correction.
+        f[i] = est[E_F + i] - (est[E_ACC_OFF + i] if n == 4 else 0.0)
+    for i in range(n):
+        for j in range(n):
+            A[i, j] = 1.0 if i == j else 0.0
+            Qd[i, j] = 0.0
+    A[3, 2] = -dt  # d_dot = -v_z (H is z-down)
+    g = params[P_G]
+    for i in range(3):
+        # B u = dt R (a_bar + R^T g_H) = dt (R a_bar + g_H), g_H = (0, 0, g)
+        Bu[i] = dt * (R[i, 0] * f[0] + R[i, 1] * f[1] + R[i, 2] * f[2] + (g if i == 2 else 0.0))
+    Bu[3] = 0.0
+    if n == 7:
+        for i in range(3):
+            for j in range(3):
+                A[i, 4 + j] = -dt * R[i, j]
+            Bu[4 + i] = 0.0
+    sxy = params[P_SIGMA_ACC_XY] * dt
+    sz = params[P_SIGMA_ACC_Z] * dt
+    Qd[0, 0] = sxy * sxy
+    Qd[1, 1] = sxy * sxy
+    Qd[2, 2] = sz * sz
+    sd = params[P_SIGMA_D_RATE] * dt
+    Qd[3, 3] = sd * sd
+    if n == 7:
+        for i in range(4, 7):
+            Qd[i, i] = params[P_SIGMA_BIAS] * params[P_SIGMA_BIAS] * dt
+
+
+@kernel
+def kf_predict(x, P, n, A, Bu, Qd):
+    """(14): x = A x + B u; P = A P A^T + Q, over the first n states."""
+    x_new = np.empty(n)
+    for i in range(n):
+        acc = Bu[i]
+        for j in range(n):
+            acc += A[i, j] * x[j]
+        x_new[i] = acc
+    AP = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += A[i, k] * P[k, j]
+            AP[i, j] = acc
+    for i in range(n):
+        x[i] = x_new[i]
+        for j in range(n):
+            acc = Qd[i, j]
+            for k in range(n):
+                acc += AP[i, k] * A[j, k]
+            P[i, j] = acc
+
+
+@kernel
+def invert_small(S, m, S_inv):
+    """Gauss-Jordan inverse of an m x m SPD matrix (m <= 4); False if singular."""
+    M = np.empty((m, 2 * m))
+    for i in range(m):
+        for j in range(m):
+            M[i, j] = S[i, j]
+            M[i, m + j] = 1.0 if i == j else 0.0
+    for col in range(m):
+        pivot = col
+        for r in range(col + 1, m):
+            if abs(M[r, col]) > abs(M[pivot, col]):
+                pivot = r
+        if abs(M[pivot, col]) < 1e-300:
+            return False
+        if pivot != col:
+            for j in range(2 * m):
+                tmp = M[col, j]
+                M[col, j] = M[pivot, j]
+                M[pivot, j] = tmp
+        inv_p = 1.0 / M[col, col]
+        for j in range(2 * m):
+            M[col, j] *= inv_p
+        for r in range(m):
+            if r != col:
+                factor = M[r, col]
+                if factor != 0.0:
+                    for j in range(2 * m):
+                        M[r, j] -= factor * M[col, j]
+    for i in range(m):
+        for j in range(m):
+            S_inv[i, j] = M[i, m + j]
+    return True
+
+
+@kernel
+def kf_update(x, P, n, z, H, Rm, m, gate):
+    """Joseph-form update with chi-square gating; returns the NIS, negated when rejected.
+
+    y = z - H x, S = H P H^T + R, K = P H^T S^-1; x += K y;
+    P = (I - K H) P (I - K H)^T + K R K^T. gate <= 0 disables gating.
+    """
+    y = np.empty(m)
+    for i in range(m):
+        acc = z[i]
+        for j in range(n):
+            acc -= H[i, j] * x[j]
+        y[i] = acc
+    PHt = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for k in range(n):
+                acc += P[i, k] * H[j, k]
+            PHt[i, j] = acc
+    S = np.empty((m, m))
+    for i in range(m):
+        for j in range(m):
+            acc = Rm[i, j]
+            for k in range(n):
+                acc += H[i, k] * PHt[k, j]
+            S[i, j] = acc
+    S_inv = np.empty((m, m))
+    if not invert_small(S, m, S_inv):
+        return -np.inf
+    nis = 0.0
+    for i in range(m):
+        for j in range(m):
+            nis += y[i] * S_inv[i, j] * y[j]
+    if gate > 0.0 and nis > gate:
+        return -nis
+    K = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for k in range(m):
+                acc += PHt[i, k] * S_inv[k, j]
+            K[i, j] = acc
+    for i in range(n):
+        acc = 0.0
+        for j in range(m):
+            acc += K[i, j] * y[j]
+        x[i] += acc
+    IKH = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 1.0 if i == j else 0.0
+            for k in range(m):
+                acc -= K[i, k] * H[k, j]
+            IKH[i, j] = acc
+    T = np.empty((n, n))
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += IKH[i, k] * P[k, j]
+            T[i, j] = acc
+    KR = np.empty((n, m))
+    for i in range(n):
+        for j in range(m):
+            acc = 0.0
+            for k in range(m):
+                acc += K[i, k] * Rm[k, j]
+            KR[i, j] = acc
+    for i in range(n):
+        for j in range(n):
+            acc = 0.0
+            for k in range(n):
+                acc += T[i, k] * IKH[j, k]
+            for k in range(m):
+                acc += KR[i, k] * K[j, k]
+            P[i, j] = acc
+    # Symmetrise: rounding must not let P drift asymmetric over millions of updates.
+    for i in range(n):
+        for j in range(i + 1, n):
+            s = 0.5 * (P[i, j] + P[j, i])
+            P[i, j] = s
+            P[j, i] = s
+    return nis
+
+
+@kernel
+def imu_step(est, P, params, ax, ay, az, gx, gy, gz, dt, learn_gyro):
+    """One IMU sample: (5) bias correction, gyro-offset window, (7)-(11) attitude, (14) KF predict."""
+    window = WINDOW_ACCUMULATING
+    if learn_gyro:
+        window = gyro_window_step(est, params, ax, ay, az, gx, gy, gz)
+    correct_imu(est, params, ax, ay, az, gx, gy, gz)
+    track_acceleration(est, params, dt)
+    complementary_step(est, params, dt)
+    n = int(est[E_N])
+    A = np.empty((n, n))
+    Qd = np.empty((n, n))
+    Bu = np.empty(n)
+    transition(est, params, dt, A, Bu, Qd)
+    kf_predict(est[E_X:E_X + 7], P, n, A, Bu, Qd)
+    for i in range(3):
+        est[E_V_PREV + i] = est[E_X + i]
+    return window
+
+
+@kernel
+def flow_update(est, P, rate_x, rate_y, sigma_v, gate):
+    """(16)-(17): body velocity from the flow rate and the *estimated* distance, against R^T v_H.
+
+    rate_x, rate_y: rotation-compensated translational flow converted to v_q / range (1/s).
+    The range along the sensor axis is d_hat / (cos roll cos pitch). The model uses the first two
+    rows of R_h_from_q^T (v_q = R^T v_h), which is the paper's C_flow = [I 0] in level flight.
+    """
+    n = int(est[E_N])
+    roll, pitch = est[E_ROLL], est[E_PITCH]
+    d_hat = est[E_X + 3]
+    if d_hat <= 0.0:
+        return -np.inf
+    range_hat = d_hat / (math.cos(roll) * math.cos(pitch))
+    R = np.empty((3, 3))
+    rotation_h_from_q(roll, pitch, R)
+    z = np.empty(2)
+    z[0] = rate_x * range_hat
+    z[1] = rate_y * range_hat
+    H = np.zeros((2, n))
+    for i in range(2):
+        for j in range(3):
+            H[i, j] = R[j, i]
+    Rm = np.zeros((2, 2))
+    Rm[0, 0] = sigma_v * sigma_v
+    Rm[1, 1] = sigma_v * sigma_v
+    return kf_update(est[E_X:E_X + 7], P, n, z, H, Rm, 2, gate)
+
+
+@kernel
+def range_update(est, P, range_m, d_rate, use_rate, sigma_d, sigma_rate, gate):
+    """(18): sonar distance (tilt-corrected to the vertical) and its rate between readings."""
+    n = int(est[E_N])
+    d_meas = range_m * math.cos(est[E_ROLL]) * math.cos(est[E_PITCH])
+    m = 2 if use_rate else 1
+    z = np.empty(m)
+    H = np.zeros((m, n))
+    Rm = np.zeros((m, m))
+    z[0] = d_meas
+    H[0, 3] = 1.0
+    Rm[0, 0] = sigma_d * sigma_d
+    if use_rate:
+        z[1] = d_rate
+        H[1, 2] = -1.0  # d_dot = -v_z
+        Rm[1, 1] = sigma_rate * sigma_rate
+    return kf_update(est[E_X:E_X + 7], P, n, z, H, Rm, m, gate)
+
+
+@kernel
+def zero_velocity_update(est, P, sigma_v, d_ground, sigma_d):
+    """On the ground (19): zero flow velocity, zero distance rate, known distance."""
+    n = int(est[E_N])
+    z = np.zeros(4)
+    z[3] = d_ground
+    H = np.zeros((4, n))
+    for i in range(4):
+        H[i, i] = 1.0
+    Rm = np.zeros((4, 4))
+    for i in range(3):
+        Rm[i, i] = sigma_v * sigma_v
+    Rm[3, 3] = sigma_d * sigma_d
+    return kf_update(est[E_X:E_X + 7], P, n, z, H, Rm, 4, 0.0)

@@ -1,0 +1,332 @@
+"""The estimator: complementary filter + velocity Kalman filter + on-ground bias estimation.
+
+A thin Python shell over the kernels of `_kernels.py`: it owns the packed state arrays, turns
+sample times into dt, applies the sensor validity rules (flow quality, integration time, sonar
+range), keeps counters, and answers `state()` and `health(now_s)`. It never reads a clock: every
+call carries the times it needs.
+
+Modes: the filter starts in the 7-state on-ground form (19) with zero-velocity pseudo-measurements
+and gyro-offset averaging while the motors are off; `lift_off()` switches to the 4-state form
+(13)-(15), keeping the learned accelerometer offsets as a fixed correction; `touch_down()`
+switches back, seeding the offset states with what was learned.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from filters import _kernels as k
+
+Vector3 = tuple[float, float, float]
+STANDARD_GRAVITY_MPS2 = 9.80665
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorSettings:
+    """Every constant of the estimator (built from the `[estimator]` config section)."""
+
+    accel_scale: Vector3 = (0.9963, 1.0053, 1.0098)
+    """b_as of (3), dimensionless (paper Table I)."""
+    accel_offset_g: Vector3 = (0.0028, 0.0096, 0.0517)
+    """b_ao of (3), in g (paper Table I)."""
+    gyro_offset_radps: Vector3 = (0.0, 0.0, 0.0)
+    """Initial b_wo until the first on-ground average completes."""
+    g_mps2: float = STANDARD_GRAVITY_MPS2
+    imu_rate_hz: float = 500.0
+    complementary_gain: float = 0.0015
+    """alpha of (11), per sample, in flight (about 1.3 s time constant at 500 Hz)."""
+    complementary_gain_ground: float = 0.02
+    """alpha on the ground, where the vehicle is static (0.1 s)."""
+    acceleration_compensation_tau_s: float = 0.1
+    """Low-pass of the estimated acceleration removed from the tilt reference (10); 0 = the paper's
+    a_q = 0 assumption."""
+    sigma_accel_xy_mps2: float = 2.0
+    sigma_accel_z_mps2: float = 1.0
+    sigma_d_rate_mps: float = 0.02
+    sigma_accel_offset_mps2_rtsec: float = 0.001
+    flow_sigma_mps: float = 0.05
+    flow_min_quality: int = 1
+    flow_gate_chi2: float = 11.83
+    """2 degrees of freedom, 99.73 % (3 sigma)."""
+    sonar_min_m: float = 0.25
+    sonar_max_m: float = 2.5
+    sonar_sigma_m: float = 0.01
+    sonar_rate_max_gap_s: float = 0.25
+    """Two readings further apart than this give no rate measurement."""
+    sonar_gate_chi2: float = 11.83
+    zero_velocity_sigma_mps: float = 0.01
+    zero_velocity_every: int = 10
+    """IMU samples between zero-velocity pseudo-measurements on the ground."""
+    ground_clearance_m: float = 0.08
+    """Distance from the sonar to the floor when landed."""
+    gyro_average_s: float = 2.0
+    """tau_s of section IV-A."""
+    gyro_spread_radps: float = 0.05
+    accel_spread_mps2: float = 1.5
+    max_dt_s: float = 0.02
+    initial_sigma_v_mps: float = 0.1
+    initial_sigma_d_m: float = 0.05
+    initial_sigma_offset_mps2: float = 0.2
+    imu_stale_s: float = 0.05
+    flow_stale_s: float = 0.5
+    range_stale_s: float = 1.0
+    divergence_sigma_v_mps: float = 1.0
+    divergence_nis: float = 25.0
+    """Exponential average of the NIS above this means the model no longer fits the data."""
+    nis_average_samples: float = 50.0
+
+
+@dataclass(frozen=True, slots=True)
+class VehicleState:
+    """The estimate (2) plus the ground distance, in H (z down)."""
+
+    t_s: float
+    """Sample time of the last IMU sample used (FC clock), seconds."""
+    velocity_h_mps: Vector3
+    """Velocity in H; positive z is a descent."""
+    velocity_sigma_h_mps: Vector3
+    ground_distance_m: float
+    roll_rad: float
+    pitch_rad: float
+    yaw_rate_radps: float
+    """Rate of the yaw angle, from (7)."""
+    on_ground: bool
+    accel_offset_q_mps2: Vector3
+    """Residual accelerometer offsets learned on the ground, Q."""
+    gyro_offset_q_radps: Vector3
+
+
+@dataclass(frozen=True, slots=True)
+class EstimatorHealth:
+    """What the daemon needs to decide whether the estimate can be flown on."""
+
+    mode: str
+    """"ground" (7 states) or "flight" (4 states)."""
+    gyro_calibrated: bool
+    accel_offsets_learned: bool
+    imu_age_s: float
+    flow_age_s: float
+    range_age_s: float
+    imu_stale: bool
+    flow_stale: bool
+    range_stale: bool
+    flow_accepted: int
+    flow_rejected: int
+    """Failed the chi-square gate."""
+    flow_invalid: int
+    """Quality below the threshold, no integration time, or non-finite."""
+    range_accepted: int
+    range_rejected: int
+    range_invalid: int
+    """Sonar reported 0.0 or a range outside the accepted window."""
+    flow_nis: float
+    range_nis: float
+    imu_gaps: int
+    gyro_window_restarts: int
+    diverged: bool
+    divergence_reason: str
+
+    @property
+    def ok(self) -> bool:
+        return self.gyro_calibrated and not (self.imu_stale or self.flow_stale or self.diverged)
+
+
+class Estimator:
+    def __init__(self, settings: EstimatorSettings = EstimatorSettings()):
+        self.settings = s = settings
+        self._params = np.zeros(k.PARAMS_SIZE)
+        p = self._params
+        p[k.P_ACC_SCALE: k.P_ACC_SCALE + 3] = s.accel_scale
+        p[k.P_ACC_OFF: k.P_ACC_OFF + 3] = np.asarray(s.accel_offset_g) * s.g_mps2
+        p[k.P_ALPHA] = s.complementary_gain
+        p[k.P_ALPHA_GROUND] = s.complementary_gain_ground
+        p[k.P_ACC_COMP_TAU] = s.acceleration_compensation_tau_s
+        p[k.P_G] = s.g_mps2
+        p[k.P_SIGMA_ACC_XY] = s.sigma_accel_xy_mps2
+        p[k.P_SIGMA_ACC_Z] = s.sigma_accel_z_mps2
+        p[k.P_SIGMA_D_RATE] = s.sigma_d_rate_mps
+        p[k.P_SIGMA_BIAS] = s.sigma_accel_offset_mps2_rtsec
+        p[k.P_WIN_N] = round(s.gyro_average_s * s.imu_rate_hz)
+        p[k.P_WIN_GYRO_SPREAD] = s.gyro_spread_radps
+        p[k.P_WIN_ACC_SPREAD] = s.accel_spread_mps2
+        self._est = np.zeros(k.EST_SIZE)
+        self._est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3] = s.gyro_offset_radps
+        self._P = np.zeros((7, 7))
+        k.reset_gyro_window(self._est)
+        self._est[k.E_X: k.E_X + 4] = (0.0, 0.0, 0.0, s.ground_clearance_m)
+        for i, sigma in enumerate((s.initial_sigma_v_mps,) * 3 + (s.initial_sigma_d_m,)):
+            self._P[i, i] = sigma ** 2
+        self._enter_ground_form(offsets=np.zeros(3))
+        self._last_imu_t_s: float | None = None
+        self._imu_count = 0
+        self._last_range: tuple[float, float] | None = None  # (t_s, vertical distance)
+        self._t_s = 0.0
+        self._rx = {"imu": -math.inf, "flow": -math.inf, "range": -math.inf}
+        self._counts = dict.fromkeys(("flow_accepted", "flow_rejected", "flow_invalid", "range_accepted",
+                                      "range_rejected", "range_invalid", "imu_gaps", "gyro_window_restarts"), 0)
+        self._nis = {"flow": 0.0, "range": 0.0}
+        self._ground_time_s = 0.0
+
+    # ------------------------------------------------------------------ modes
+
+    def _enter_ground_form(self, offsets: np.ndarray) -> None:
+        s, est, P = self.settings, self._est, self._P
+        est[k.E_N] = 7
+        P[4:, :] = 0.0
+        P[:, 4:] = 0.0
+        est[k.E_X + 4: k.E_X + 7] = offsets
+        for i in range(4, 7):
+            P[i, i] = s.initial_sigma_offset_mps2 ** 2
+        est[k.E_ACC_OFF: k.E_ACC_OFF + 3] = 0.0
+        self._ground_time_s = 0.0
+
+    @property
+    def on_ground(self) -> bool:
+        return self._est[k.E_N] == 7
+
+    def lift_off(self) -> None:
+        """Switch to the 4-state form (15), keeping the learned offsets as a fixed correction."""
+        if not self.on_ground:
+            return
+        est, P = self._est, self._P
+        est[k.E_ACC_OFF: k.E_ACC_OFF + 3] = est[k.E_X + 4: k.E_X + 7]
+        est[k.E_N] = 4
+        P[4:, :] = 0.0
+        P[:, 4:] = 0.0
+
+    def touch_down(self) -> None:
+        """Back to the on-ground form (19), starting from the offsets in use."""
+        if self.on_ground:
+            return
+        self._enter_ground_form(offsets=self._est[k.E_ACC_OFF: k.E_ACC_OFF + 3].copy())
+
+    # ------------------------------------------------------------------ samples
+
+    def imu(self, t_s: float, t_rx_s: float, accel_q_mps2: Vector3, gyro_q_radps: Vector3,
+            motors_off: bool) -> None:
+        """One IMU sample at FC time `t_s`; gyro offsets are learned only on the ground, motors off."""
+        last = self._last_imu_t_s
+        dt = 1.0 / self.settings.imu_rate_hz if last is None else t_s - last
+        if not 0.0 < dt <= self.settings.max_dt_s:
+            self._counts["imu_gaps"] += last is not None
+            dt = min(max(dt, 0.0), self.settings.max_dt_s)
+        self._last_imu_t_s = t_s
+        ax, ay, az = accel_q_mps2
+        gx, gy, gz = gyro_q_radps
+        if not (math.isfinite(ax + ay + az + gx + gy + gz)):
+            self._counts["imu_gaps"] += 1
+            return
+        est = self._est
+        learn = self.on_ground and motors_off
+        window = k.imu_step(est, self._P, self._params, ax, ay, az, gx, gy, gz, dt, learn)
+        if window == k.WINDOW_RESTARTED:
+            self._counts["gyro_window_restarts"] += 1
+        self._imu_count += 1
+        self._t_s = t_s
+        self._rx["imu"] = t_rx_s
+        if self.on_ground:
+            self._ground_time_s += dt
+            if self._imu_count % self.settings.zero_velocity_every == 0:
+                k.zero_velocity_update(est, self._P, self.settings.zero_velocity_sigma_mps,
+                                       self.settings.ground_clearance_m, self.settings.initial_sigma_d_m)
+
+    def flow(self, t_rx_s: float, rate_x_per_s: float, rate_y_per_s: float, quality: int) -> bool:
+        """Rotation-compensated flow converted to v_q / range (1/s); True if it was used."""
+        if quality < self.settings.flow_min_quality or not math.isfinite(rate_x_per_s + rate_y_per_s):
+            self._counts["flow_invalid"] += 1
+            return False
+        if self.on_ground:
+            return False  # on the ground the zero-velocity pseudo-measurement replaces the flow
+        nis = k.flow_update(self._est, self._P, rate_x_per_s, rate_y_per_s, self.settings.flow_sigma_mps,
+                            self.settings.flow_gate_chi2)
+        return self._record("flow", t_rx_s, nis)
+
+    def sonar(self, t_s: float, t_rx_s: float, range_m: float) -> bool:
+        """A sonar reading along the sensor axis (0.0 = invalid, as PX4Flow sends it)."""
+        s = self.settings
+        if not (math.isfinite(range_m) and s.sonar_min_m <= range_m <= s.sonar_max_m):
+            self._counts["range_invalid"] += 1
+            self._last_range = None
+            return False
+        d_vertical = range_m * math.cos(self._est[k.E_ROLL]) * math.cos(self._est[k.E_PITCH])
+        previous = self._last_range
+        self._last_range = (t_s, d_vertical)
+        if self.on_ground:
+            return False
+        use_rate = previous is not None and 0.0 < t_s - previous[0] <= s.sonar_rate_max_gap_s
+        rate = (d_vertical - previous[1]) / (t_s - previous[0]) if use_rate else 0.0
+        gap = (t_s - previous[0]) if use_rate else 1.0
+        sigma_rate = math.sqrt(2.0) * s.sonar_sigma_m / gap
+        nis = k.range_update(self._est, self._P, range_m, rate, use_rate, s.sonar_sigma_m, sigma_rate,
+                             s.sonar_gate_chi2)
+        return self._record("range", t_rx_s, nis)
+
+    def _record(self, kind: str, t_rx_s: float, nis: float) -> bool:
+        accepted = nis >= 0.0
+        self._counts[f"{kind}_{'accepted' if accepted else 'rejected'}"] += 1
+        if accepted:
+            self._rx[kind] = t_rx_s
+        # Clipped so that one outlier (rejected anyway) cannot flag divergence by itself.
+        gate = self.settings.flow_gate_chi2 if kind == "flow" else self.settings.sonar_gate_chi2
+        value = min(abs(nis), 2.0 * gate) if math.isfinite(nis) else 2.0 * gate
+        self._nis[kind] += (value - self._nis[kind]) / self.settings.nis_average_samples
+        return accepted
+
+    # ------------------------------------------------------------------ outputs
+
+    def state(self) -> VehicleState:
+        est, P = self._est, self._P
+        x = est[k.E_X: k.E_X + 7]
+        offsets = x[4:7] if self.on_ground else est[k.E_ACC_OFF: k.E_ACC_OFF + 3]
+        return VehicleState(
+            t_s=self._t_s,
+            velocity_h_mps=(float(x[0]), float(x[1]), float(x[2])),
+            velocity_sigma_h_mps=tuple(float(math.sqrt(max(P[i, i], 0.0))) for i in range(3)),  # type: ignore[arg-type]
+            ground_distance_m=float(x[3]),
+            roll_rad=float(est[k.E_ROLL]),
+            pitch_rad=float(est[k.E_PITCH]),
+            yaw_rate_radps=float(est[k.E_YAW_RATE]),
+            on_ground=self.on_ground,
+            accel_offset_q_mps2=(float(offsets[0]), float(offsets[1]), float(offsets[2])),
+            gyro_offset_q_radps=tuple(float(v) for v in est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3]),  # type: ignore[arg-type]
+        )
+
+    def health(self, now_s: float) -> EstimatorHealth:
+        s, est, P = self.settings, self._est, self._P
+        ages = {kind: now_s - t for kind, t in self._rx.items()}
+        n = int(est[k.E_N])
+        diverged, reason = False, ""
+        if not np.all(np.isfinite(est[k.E_X: k.E_X + n])) or not np.all(np.isfinite(P[:n, :n])):
+            diverged, reason = True, "non-finite state"
+        elif max(P[0, 0], P[1, 1], P[2, 2]) > s.divergence_sigma_v_mps ** 2:
+            diverged, reason = True, "velocity covariance above bound"
+        elif max(self._nis.values()) > s.divergence_nis:
+            diverged, reason = True, "innovations inconsistent with the model"
+        offsets_learned = bool(self._ground_time_s >= s.gyro_average_s or not self.on_ground)
+        return EstimatorHealth(
+            mode="ground" if self.on_ground else "flight",
+            gyro_calibrated=bool(est[k.E_GYRO_CAL]),
+            accel_offsets_learned=offsets_learned,
+            imu_age_s=ages["imu"], flow_age_s=ages["flow"], range_age_s=ages["range"],
+            imu_stale=ages["imu"] > s.imu_stale_s,
+            flow_stale=not self.on_ground and ages["flow"] > s.flow_stale_s,
+            range_stale=not self.on_ground and ages["range"] > s.range_stale_s,
+            flow_nis=self._nis["flow"], range_nis=self._nis["range"],
+            diverged=diverged, divergence_reason=reason,
+            **self._counts,
+        )
+
+
+def warm_up() -> None:
+    """Compile (or load from cache) every estimator kernel."""
+    estimator = Estimator()
+    for i in range(12):
+        estimator.imu(i * 0.002, 0.0, (0.0, 0.0, -9.81), (0.0, 0.0, 0.0), motors_off=True)
+    estimator.lift_off()
+    estimator.imu(0.026, 0.0, (0.0, 0.0, -9.81), (0.0, 0.0, 0.0), motors_off=False)
+    estimator.flow(0.0, 0.0, 0.0, 255)
+    estimator.sonar(0.0, 0.0, 1.0)
+    estimator.sonar(0.1, 0.0, 1.0)
