@@ -1,0 +1,139 @@
+"""Estimator behaviour: bias learning, hand-over at lift-off, gating, staleness, simulated accuracy."""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import numpy as np
+import pytest
+
+from filters.estimator import Estimator, EstimatorSettings
+from filters.frames import gravity_specific_force_q
+from sim import estimation_run, trajectory
+
+G = 9.80665
+IDEAL = EstimatorSettings(accel_scale=(1.0, 1.0, 1.0), accel_offset_g=(0.0, 0.0, 0.0))
+
+
+def feed(estimator: Estimator, start: int, count: int, accel, gyro, motors_off: bool, rng=None,
+         flow_every: int = 0, sonar_m: float | None = None):
+    for i in range(start, start + count):
+        a = np.asarray(accel) + (rng.normal(0, 0.05, 3) if rng is not None else 0.0)
+        g = np.asarray(gyro) + (rng.normal(0, 0.001, 3) if rng is not None else 0.0)
+        estimator.imu(i * 0.002, i * 0.002, tuple(a), tuple(g), motors_off)
+        if flow_every and i % flow_every == 0:
+            estimator.flow(i * 0.002, 0.0, 0.0, 200)
+        if sonar_m is not None and i % 50 == 0:
+            estimator.sonar(i * 0.002, i * 0.002, sonar_m)
+    return start + count
+
+
+def test_on_ground_learns_the_vertical_offset_and_keeps_it_after_lift_off():
+    rng = np.random.default_rng(1)
+    estimator = Estimator(IDEAL)
+    still = (0.0, 0.0, -G + 0.08)  # 8 mg of offset the calibration missed
+    i = feed(estimator, 0, 2500, still, (0.0, 0.0, 0.0), motors_off=True, rng=rng)
+    learned = estimator.state().accel_offset_q_mps2
+    assert learned[2] == pytest.approx(0.08, abs=0.01)
+    assert estimator.health(i * 0.002).accel_offsets_learned
+    estimator.lift_off()
+    assert not estimator.on_ground and estimator.state().accel_offset_q_mps2 == learned
+    # Hover on the same biased reading: the kept offset means no vertical drift.
+    i = feed(estimator, i, 1000, still, (0.0, 0.0, 0.0), motors_off=False, rng=rng, flow_every=10, sonar_m=0.08 + 1e-9)
+    assert abs(estimator.state().velocity_h_mps[2]) < 0.02
+    estimator.touch_down()
+    assert estimator.on_ground and estimator.state().accel_offset_q_mps2 == pytest.approx(learned)
+
+
+def test_without_offset_learning_the_same_reading_drifts():
+    """The counterfactual of the test above: frozen at zero, the 8 mg offset integrates."""
+    estimator = Estimator(IDEAL)
+    estimator.lift_off()
+    feed(estimator, 0, 1000, (0.0, 0.0, -G + 0.08), (0.0, 0.0, 0.0), motors_off=False)
+    assert estimator.state().velocity_h_mps[2] > 0.1  # less lift than gravity: reads as sinking
+
+
+def test_gyro_offset_is_averaged_on_the_ground_with_motors_off_only():
+    rng = np.random.default_rng(2)
+    settings = dataclasses.replace(IDEAL, gyro_average_s=0.5)
+    offset = (0.01, -0.02, 0.004)
+    estimator = Estimator(settings)
+    feed(estimator, 0, 600, (0.0, 0.0, -G), offset, motors_off=False, rng=rng)
+    assert not estimator.health(1.2).gyro_calibrated  # motors on: never learns
+    feed(estimator, 600, 300, (0.0, 0.0, -G), offset, motors_off=True, rng=rng)
+    assert estimator.health(1.8).gyro_calibrated
+    np.testing.assert_allclose(estimator.state().gyro_offset_q_radps, offset, atol=3e-4)
+
+
+def test_gyro_average_restarts_when_the_vehicle_is_moved():
+    settings = dataclasses.replace(IDEAL, gyro_average_s=0.5)
+    estimator = Estimator(settings)
+    i = feed(estimator, 0, 200, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=True)
+    i = feed(estimator, i, 20, (0.0, 0.0, -G), (0.0, 0.3, 0.0), motors_off=True)  # tilted by hand
+    i = feed(estimator, i, 200, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=True)
+    health = estimator.health(i * 0.002)
+    assert not health.gyro_calibrated and health.gyro_window_restarts >= 1
+    assert estimator.state().gyro_offset_q_radps == (0.0, 0.0, 0.0)  # nothing learned while moving
+
+
+def test_gating_rejects_a_flow_outlier():
+    estimator = Estimator(IDEAL)
+    i = feed(estimator, 0, 1500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=True)
+    estimator.lift_off()
+    i = feed(estimator, i, 500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
+    assert not estimator.flow(i * 0.002, 5.0, 0.0, 200)  # 5 m/s per metre: a reflection, not motion
+    health = estimator.health(i * 0.002)
+    assert health.flow_rejected == 1 and health.flow_accepted >= 49
+    assert abs(estimator.state().velocity_h_mps[0]) < 0.01
+
+
+def test_invalid_flow_and_sonar_are_counted_not_used():
+    estimator = Estimator(IDEAL)
+    estimator.lift_off()
+    assert not estimator.flow(0.0, 0.1, 0.1, 0)  # quality 0
+    assert not estimator.flow(0.0, math.nan, 0.1, 200)
+    assert not estimator.sonar(0.0, 0.0, 0.0)  # PX4Flow's "no reading"
+    assert not estimator.sonar(0.1, 0.1, 7.0)  # beyond the accepted window
+    health = estimator.health(0.1)
+    assert health.flow_invalid == 2 and health.range_invalid == 2 and health.flow_accepted == 0
+
+
+def test_stale_inputs_flip_health():
+    estimator = Estimator(IDEAL)
+    i = feed(estimator, 0, 1500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=True)
+    now = i * 0.002
+    assert estimator.health(now).ok  # on the ground flow is not expected
+    estimator.lift_off()
+    i = feed(estimator, i, 100, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10)
+    now = i * 0.002
+    assert not estimator.health(now).flow_stale
+    assert estimator.health(now + 1.0).flow_stale and estimator.health(now + 1.0).imu_stale
+    assert not estimator.health(now + 1.0).ok
+
+
+def test_non_finite_imu_is_rejected_and_counted():
+    estimator = Estimator(IDEAL)
+    estimator.imu(0.0, 0.0, (math.nan, 0.0, -G), (0.0, 0.0, 0.0), True)
+    assert estimator.health(0.0).imu_gaps == 1
+    assert all(math.isfinite(v) for v in estimator.state().velocity_h_mps)
+
+
+def test_tilted_static_vehicle_reports_its_tilt_and_no_velocity():
+    estimator = Estimator(IDEAL)
+    f = tuple(gravity_specific_force_q(math.radians(4), math.radians(-2), G))
+    feed(estimator, 0, 1500, f, (0.0, 0.0, 0.0), motors_off=True)
+    state = estimator.state()
+    assert math.degrees(state.roll_rad) == pytest.approx(4.0, abs=0.01)
+    assert np.allclose(state.velocity_h_mps, 0.0, atol=1e-3)
+
+
+@pytest.mark.parametrize("profile", ["hover", "teleoperated"])
+def test_simulated_flight_accuracy(profile):
+    truth = getattr(trajectory, profile)()
+    accuracy = estimation_run.accuracy(estimation_run.fly(truth, seed=4))
+    for axis in "xy":
+        assert accuracy[f"velocity_error_std_{axis}"] < 0.02
+        assert abs(accuracy[f"velocity_error_mean_{axis}"]) < 0.005
+    assert abs(accuracy["velocity_error_mean_z"]) < 0.01 and accuracy["velocity_error_std_z"] < 0.02
+    assert accuracy["attitude_error_rms_deg"] < 1.0
