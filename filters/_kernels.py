@@ -52,7 +52,8 @@ P_WIN_GYRO_SPREAD = 13  # rad/s, peak-to-peak limit per axis while averaging
 P_WIN_ACC_SPREAD = 14  # m/s^2, peak-to-peak limit of |a| while averaging
 P_ALPHA_GROUND = 15  # complementary gain while on the ground (static: trust the accelerometer more)
 P_ACC_COMP_TAU = 16  # s, low-pass of the acceleration estimate removed from (10); 0 disables
-PARAMS_SIZE = 17
+P_ACC_COMP_MAX = 17  # m/s^2, bound on each axis of that estimate (a velocity reset is not an acceleration)
+PARAMS_SIZE = 18
 
 WINDOW_ACCUMULATING = 0
 WINDOW_RESTARTED = 1
@@ -161,8 +162,9 @@ def track_acceleration(est, params, dt):
             est[E_V_PREV + i] = est[E_X + i]
         return
     w = dt / (tau + dt)
+    bound = params[P_ACC_COMP_MAX]
     for i in range(3):
-        derivative = (est[E_X + i] - est[E_V_PREV + i]) / dt
+        derivative = min(max((est[E_X + i] - est[E_V_PREV + i]) / dt, -bound), bound)
         est[E_ACC_H + i] += w * (derivative - est[E_ACC_H + i])
 
 

@@ -43,6 +43,7 @@ class EstimatorSettings:
     acceleration_compensation_tau_s: float = 0.1
     """Low-pass of the estimated acceleration removed from the tilt reference (10); 0 = the paper's
     a_q = 0 assumption."""
+    acceleration_compensation_max_mps2: float = 3.0
     sigma_accel_xy_mps2: float = 2.0
     sigma_accel_z_mps2: float = 1.0
     sigma_d_rate_mps: float = 0.02
@@ -51,6 +52,9 @@ class EstimatorSettings:
     flow_min_quality: int = 1
     flow_gate_chi2: float = 11.83
     """2 degrees of freedom, 99.73 % (3 sigma)."""
+    flow_reacquire_after: int = 25
+    """Consecutive gated-out flow measurements after which the velocity covariance is re-inflated,
+    so that a filter that drifted away is pulled back instead of rejecting every measurement."""
     sonar_min_m: float = 0.25
     sonar_max_m: float = 2.5
     sonar_sigma_m: float = 0.01
@@ -126,6 +130,8 @@ class EstimatorHealth:
     range_nis: float
     imu_gaps: int
     gyro_window_restarts: int
+    flow_reacquisitions: int
+    """Times the velocity covariance was re-inflated after a run of gated-out flow."""
     diverged: bool
     divergence_reason: str
 
@@ -144,6 +150,7 @@ class Estimator:
         p[k.P_ALPHA] = s.complementary_gain
         p[k.P_ALPHA_GROUND] = s.complementary_gain_ground
         p[k.P_ACC_COMP_TAU] = s.acceleration_compensation_tau_s
+        p[k.P_ACC_COMP_MAX] = s.acceleration_compensation_max_mps2
         p[k.P_G] = s.g_mps2
         p[k.P_SIGMA_ACC_XY] = s.sigma_accel_xy_mps2
         p[k.P_SIGMA_ACC_Z] = s.sigma_accel_z_mps2
@@ -166,7 +173,9 @@ class Estimator:
         self._t_s = 0.0
         self._rx = {"imu": -math.inf, "flow": -math.inf, "range": -math.inf}
         self._counts = dict.fromkeys(("flow_accepted", "flow_rejected", "flow_invalid", "range_accepted",
-                                      "range_rejected", "range_invalid", "imu_gaps", "gyro_window_restarts"), 0)
+                                      "range_rejected", "range_invalid", "imu_gaps", "gyro_window_restarts",
+                                      "flow_reacquisitions"), 0)
+        self._flow_rejected_in_row = 0
         self._nis = {"flow": 0.0, "range": 0.0}
         self._ground_time_s = 0.0
 
@@ -242,7 +251,20 @@ class Estimator:
             return False  # on the ground the zero-velocity pseudo-measurement replaces the flow
         nis = k.flow_update(self._est, self._P, rate_x_per_s, rate_y_per_s, self.settings.flow_sigma_mps,
                             self.settings.flow_gate_chi2)
-        return self._record("flow", t_rx_s, nis)
+        accepted = self._record("flow", t_rx_s, nis)
+        self._flow_rejected_in_row = 0 if accepted else self._flow_rejected_in_row + 1
+        if self._flow_rejected_in_row >= self.settings.flow_reacquire_after:
+            self._reacquire_velocity()
+        return accepted
+
+    def _reacquire_velocity(self) -> None:
+        P, sigma2 = self._P, (10.0 * self.settings.flow_sigma_mps) ** 2
+        for i in range(2):
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+            P[i, i] = sigma2
+        self._flow_rejected_in_row = 0
+        self._counts["flow_reacquisitions"] += 1
 
     def sonar(self, t_s: float, t_rx_s: float, range_m: float) -> bool:
         """A sonar reading along the sensor axis (0.0 = invalid, as PX4Flow sends it)."""

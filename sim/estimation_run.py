@@ -16,7 +16,7 @@ from drivers.fc.protocol import ACCEL_MPS2_PER_LSB, GYRO_RADPS_PER_LSB
 from drivers.px4flow.flow import body_flow_rates
 from filters.estimator import Estimator, EstimatorSettings
 from sim.imu_model import ImuErrorModel, ImuErrors
-from sim.motion import ImuTruth
+from sim.motion import ImuTruth, Playback
 from sim.px4flow_model import Px4FlowErrors, Px4FlowModel
 from sim.trajectory import Truth
 
@@ -47,7 +47,7 @@ def fly(truth: Truth, settings: EstimatorSettings = EstimatorSettings(), imu_err
         seed: int = 1) -> EstimationRun:
     rate_hz = 1.0 / (truth.t_s[1] - truth.t_s[0])
     imu = ImuErrorModel(imu_errors, rate_hz, seed)
-    flow = Px4FlowModel(truth, flow_errors, seed + 1000)
+    flow = Px4FlowModel(Playback(truth), flow_errors, seed + 1000)
     estimator = Estimator(settings)
     n = len(truth.t_s)
     velocity = np.empty((n, 3))

@@ -27,7 +27,7 @@ from drivers.fc.messages import (
 )
 from drivers.fc.protocol import COMPANION_TO_FC, NEED_DATA, FcEncoder, FrameDecoder, MsgId, Request
 from sim.imu_model import ImuErrorModel
-from sim.motion import MotionSource
+from sim.motion import MotionSource, imu_truth
 
 DEFAULT_PARAMS: dict[Param, float] = {
     Param.ROLL_KP: 6.0,
@@ -179,7 +179,7 @@ class FcEmulator:
         period_s = 1.0 / self.settings.imu_rate_hz
         while self._imu_index * period_s <= t_s:
             sample_t_s = self._imu_index * period_s
-            accel, gyro = self.imu.measure(self.motion.imu_truth(sample_t_s), sample_t_s)
+            accel, gyro = self.imu.measure(imu_truth(self.motion, sample_t_s), sample_t_s, motors_on=self.armed)
             out += self._encoder.imu(round(sample_t_s * 1e6), accel, gyro)
             self._imu_index += 1
         status_period_s = 1.0 / self.settings.status_rate_hz
@@ -198,6 +198,16 @@ class FcEmulator:
     def _run_failsafes(self, t_s: float) -> None:
         dt_s = max(0.0, t_s - self._last_tick_t_s)
         self._last_tick_t_s = t_s
+        scripted = self.motion.scripted_armed(t_s)
+        if scripted is not None:
+            # A scripted flight owns the motors: arming follows the script, no command timeout.
+            if scripted and not self.armed:
+                self.armed = True
+                self._emit("armed", reason="script")
+            elif not scripted and self.armed:
+                self.armed = False
+                self._emit("disarmed", reason="script")
+            return
         if not self.armed:
             return
         timeout_s = self.params[Param.COMMAND_TIMEOUT_MS] / 1000.0

@@ -80,10 +80,13 @@ class Device:
 
 
 async def serve(device: Device, port: PtyPort, stop: asyncio.Event, period_s: float,
-                now_s: Callable[[], float] = time.monotonic) -> None:
-    """Run `device` on `port` until `stop` is set; `tick` every `period_s` of emulator time."""
+                now_s: Callable[[], float] = time.monotonic, t0: float | None = None) -> None:
+    """Run `device` on `port` until `stop` is set; `tick` every `period_s` of emulator time.
+
+    Devices served with the same `t0` share one emulator time line (one motion source).
+    """
     loop = asyncio.get_running_loop()
-    t0 = now_s()
+    t0 = now_s() if t0 is None else t0
 
     def on_readable() -> None:
         data = port.read()

@@ -37,7 +37,7 @@ def start_emulator(tmp_path: Path) -> Iterator[Callable[..., EmulatorProcess]]:
         process = subprocess.Popen([sys.executable, "-m", "sim", "fc", "--link", port, *args],
                                    stdout=subprocess.PIPE, text=True)
         ready = json.loads(process.stdout.readline())
-        assert ready["event"] == "ready"
+        assert ready["event"] == "ready" and ready["ports"]["fc"]["link"] == port
         emulator = EmulatorProcess(process, port, ready)
         started.append(emulator)
         return emulator

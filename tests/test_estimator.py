@@ -137,3 +137,16 @@ def test_simulated_flight_accuracy(profile):
         assert abs(accuracy[f"velocity_error_mean_{axis}"]) < 0.005
     assert abs(accuracy["velocity_error_mean_z"]) < 0.01 and accuracy["velocity_error_std_z"] < 0.02
     assert accuracy["attitude_error_rms_deg"] < 1.0
+
+
+def test_a_filter_that_drifted_away_reacquires_the_flow():
+    estimator = Estimator(IDEAL)
+    i = feed(estimator, 0, 1500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=True)
+    estimator.lift_off()
+    i = feed(estimator, i, 500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
+    from filters import _kernels as k
+    estimator._est[k.E_X] = estimator._est[k.E_V_PREV] = 1.5  # noqa: SLF001 - an error the gate would lock in
+    i = feed(estimator, i, 1000, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
+    health = estimator.health(i * 0.002)
+    assert health.flow_reacquisitions >= 1
+    assert abs(estimator.state().velocity_h_mps[0]) < 0.05

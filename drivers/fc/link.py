@@ -15,9 +15,6 @@ import logging
 from collections.abc import Callable
 from dataclasses import asdict, dataclass
 
-import serial
-import serial_asyncio
-
 from drivers.fc.messages import (
     Ack,
     AckResult,
@@ -34,6 +31,7 @@ from drivers.fc.messages import (
     Status,
 )
 from drivers.fc.protocol import NEED_DATA, CompanionProtocol, ConnectionState, LocalProtocolError
+from drivers.serial_port import SerialPortError, open_serial
 
 log = logging.getLogger(__name__)
 
@@ -147,20 +145,6 @@ class ImuSubscription:
         return self._queue.popleft()
 
 
-class _SerialProtocol(asyncio.Protocol):
-    def __init__(self, link: FcLink):
-        self._link = link
-
-    def connection_made(self, transport: asyncio.BaseTransport) -> None:
-        self._link._on_connection_made(transport)  # noqa: SLF001
-
-    def data_received(self, data: bytes) -> None:
-        self._link._on_data(data)  # noqa: SLF001
-
-    def connection_lost(self, exc: Exception | None) -> None:
-        self._link._on_connection_lost(exc)  # noqa: SLF001
-
-
 class FcLink:
     """The companion's link to the flight controller. Use as `async with FcLink(...) as link`."""
 
@@ -190,12 +174,10 @@ class FcLink:
         self._lost = loop.create_future()
         self._opened_at_s = self._now_s()
         try:
-            transport, _ = await serial_asyncio.create_serial_connection(
-                loop, lambda: _SerialProtocol(self), self.settings.port, baudrate=self.settings.baud
-            )
-        except (serial.SerialException, OSError) as exc:
-            raise FcPortError(f"cannot open flight-controller port {self.settings.port!r}: {exc}") from exc
-        self._transport = transport
+            self._transport = await open_serial(self.settings.port, self.settings.baud, self._on_data,
+                                                self._on_connection_lost, "flight-controller")
+        except SerialPortError as exc:
+            raise FcPortError(str(exc)) from exc
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
@@ -218,10 +200,6 @@ class FcLink:
         return self._protocol.peer
 
     # ------------------------------------------------------------------ transport callbacks
-
-    def _on_connection_made(self, transport: asyncio.BaseTransport) -> None:
-        assert isinstance(transport, asyncio.Transport)
-        self._transport = transport
 
     def _on_connection_lost(self, exc: Exception | None) -> None:
         error = FcLinkLost(f"flight-controller port closed: {exc or 'end of stream'}")
