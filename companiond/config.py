@@ -9,11 +9,12 @@ from __future__ import annotations
 
 import tomllib
 from pathlib import Path
-from typing import Any, Literal
+from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from drivers.fc.messages import PARAM_BOUNDS, Param
+from filters.estimator import EstimatorSettings
 
 EX_CONFIG = 78
 """sysexits.h: configuration error. systemd is told not to restart on it (RestartPreventExitStatus)."""
@@ -22,6 +23,16 @@ EX_CONFIG = 78
 def setting(default: Any, description: str, unit: str, **bounds: float) -> Any:
     """A config field: default, description, unit and bounds (ge/gt/le/lt) in one place."""
     return Field(default, description=description, json_schema_extra={"unit": unit}, **bounds)
+
+
+def _vector3(low: float, high: float) -> Any:
+    element = Annotated[float, Field(ge=low, le=high)]
+    return tuple[element, element, element]
+
+
+Scale3 = _vector3(0.9, 1.1)
+OffsetG3 = _vector3(-0.2, 0.2)
+Rate3 = _vector3(-0.5, 0.5)
 
 
 class Section(BaseModel):
@@ -80,13 +91,18 @@ class FcParamsConfig(Section):
         return {Param[name.upper()]: value for name, value in self if value is not None}
 
 
-class FcEmulatorConfig(Section):
-    """Used only with fc.backend = "emulated": the daemon starts `companiond-sim fc` itself."""
+class EmulatorConfig(Section):
+    """Used by the "emulated" backends: the daemon starts `companiond-sim devices` itself."""
 
-    seed: int = setting(1, "Noise seed of the emulated IMU.", "-", ge=0, le=2**31 - 1)
-    battery_v: float = setting(12.4, "Battery voltage the emulator reports.", "V", ge=0.0, le=60.0)
-    start_timeout_s: float = setting(10.0, "How long to wait for the emulator to publish its pty.", "s",
-                                     ge=0.5, le=60.0)
+    seed: int = setting(1, "Noise seed of the emulated sensors.", "-", ge=0, le=2**31 - 1)
+    motion: Literal["at-rest", "hover", "teleoperated"] = setting(
+        "at-rest", "What the emulated vehicle does: stand still, or replay a scripted flight "
+        "(hover, or the paper's Fig. 7-like teleoperated profile) from start-up.", "-")
+    battery_v: float = setting(12.4, "Battery voltage the emulated FC reports.", "V", ge=0.0, le=60.0)
+    px4flow_messages: Literal["rad", "flow", "both"] = setting(
+        "rad", "Which flow messages the emulated PX4Flow sends (OPTICAL_FLOW_RAD, OPTICAL_FLOW or both).", "-")
+    start_timeout_s: float = setting(20.0, "How long to wait for the emulator to publish its ptys.", "s",
+                                     ge=0.5, le=120.0)
 
 
 class FcConfig(Section):
@@ -112,7 +128,135 @@ class FcConfig(Section):
     max_buffered_rx_bytes: int = setting(4096, "Cap on received bytes awaiting decoding.", "bytes",
                                          ge=128, le=1048576)
     params: FcParamsConfig = Field(default_factory=FcParamsConfig, description="Low-level FC settings.")
-    emulator: FcEmulatorConfig = Field(default_factory=FcEmulatorConfig, description="Emulated FC backend.")
+
+
+class Px4FlowConfig(Section):
+    backend: Literal["serial", "emulated", "disabled"] = setting(
+        "serial", 'Where the PX4Flow is: "serial" opens `port`, "emulated" uses the emulator, '
+        '"disabled" flies without flow (the velocity estimate then drifts: for bench tests only).', "-")
+    port: str = setting("/dev/ttyACM0", "Serial device of the PX4Flow (USB CDC-ACM, or a UART).", "path")
+    baud: Literal[57600, 115200, 230400, 460800, 921600] = setting(
+        115200, "UART baud rate (ignored over USB).", "baud")
+    expected_rate_hz: float = setting(
+        50.0, "BFLOW_RATE set on the sensor; longer gaps are counted. The firmware default of 10 Hz "
+        "costs accuracy (docs/estimation.md).", "Hz", ge=1.0, le=400.0)
+    stale_timeout_s: float = setting(1.0, "No flow message this long: the link is restarted.", "s",
+                                     ge=0.1, le=10.0)
+    mount_yaw_deg: Literal[0, 90, 180, 270] = setting(
+        0, "Rotation of the sensor's x axis from the body x axis about Z_Q (clockwise seen from above).", "deg")
+    sensor_compensates: bool = setting(
+        False, "True if the firmware already removes rotation (BFLOW_GYRO_COM = 1): the integrated gyro is "
+        "then not subtracted again.", "-")
+    rad_timeout_s: float = setting(
+        0.5, "OPTICAL_FLOW is used only when no OPTICAL_FLOW_RAD arrived for this long.", "s", ge=0.05, le=10.0)
+
+
+_E = EstimatorSettings()
+
+
+class CalibrationConfig(Section):
+    """IMU calibration of model (3)-(4); `companiond calibrate accel` writes accel_scale and accel_offset_g."""
+
+    accel_scale: Scale3 = setting(_E.accel_scale, "Accelerometer scale b_as per axis (paper Table I).", "-")
+    accel_offset_g: OffsetG3 = setting(_E.accel_offset_g, "Accelerometer offset b_ao per axis (Table I).", "g")
+    gyro_offset_radps: Rate3 = setting(_E.gyro_offset_radps, "Gyro offset used until the first on-ground "
+                                       "average completes.", "rad/s")
+
+
+class AttitudeConfig(Section):
+    complementary_gain: float = setting(_E.complementary_gain, "alpha of (11) per IMU sample, in flight.", "-",
+                                        gt=0.0, le=0.1)
+    complementary_gain_ground: float = setting(_E.complementary_gain_ground,
+                                               "alpha on the ground, where the vehicle is static.", "-", gt=0.0, le=0.5)
+    acceleration_compensation_tau_s: float = setting(
+        _E.acceleration_compensation_tau_s, "Low-pass of the estimated acceleration removed from the tilt "
+        "reference (10); 0 keeps the paper's a_q = 0 assumption.", "s", ge=0.0, le=5.0)
+    acceleration_compensation_max_mps2: float = setting(
+        _E.acceleration_compensation_max_mps2, "Bound on each axis of that acceleration estimate.", "m/s^2",
+        ge=0.1, le=20.0)
+
+
+class VelocityConfig(Section):
+    """Noise and gates of the velocity Kalman filter (13)-(19)."""
+
+    sigma_accel_xy_mps2: float = setting(_E.sigma_accel_xy_mps2, "Process noise of the horizontal acceleration "
+                                         "input (vibration, attitude error).", "m/s^2", gt=0.0, le=20.0)
+    sigma_accel_z_mps2: float = setting(_E.sigma_accel_z_mps2, "Process noise of the vertical acceleration input.",
+                                        "m/s^2", gt=0.0, le=20.0)
+    sigma_d_rate_mps: float = setting(_E.sigma_d_rate_mps, "Process noise of the ground distance (floor steps).",
+                                      "m/s", gt=0.0, le=5.0)
+    sigma_accel_offset_mps2_rtsec: float = setting(
+        _E.sigma_accel_offset_mps2_rtsec, "Random walk of the accelerometer offsets in the on-ground form.",
+        "m/s^2/sqrt(s)", gt=0.0, le=1.0)
+    flow_sigma_mps: float = setting(_E.flow_sigma_mps, "Noise of one flow velocity measurement (16).", "m/s",
+                                    gt=0.0, le=2.0)
+    flow_min_quality: int = setting(_E.flow_min_quality, "Flow with a lower PX4Flow quality is not used.", "-",
+                                    ge=0, le=255)
+    flow_gate_chi2: float = setting(_E.flow_gate_chi2, "Chi-square gate on the flow innovation (2 dof); "
+                                    "0 disables.", "-", ge=0.0, le=1000.0)
+    flow_reacquire_after: int = setting(_E.flow_reacquire_after, "Consecutive gated-out flow measurements "
+                                        "after which the velocity covariance is re-inflated.", "-", ge=1, le=10000)
+    sonar_min_m: float = setting(_E.sonar_min_m, "Sonar readings below this are not used.", "m", ge=0.0, le=5.0)
+    sonar_max_m: float = setting(_E.sonar_max_m, "Sonar readings above this are not used.", "m", ge=0.1, le=10.0)
+    sonar_sigma_m: float = setting(_E.sonar_sigma_m, "Noise of one sonar distance (18).", "m", gt=0.0, le=1.0)
+    sonar_rate_max_gap_s: float = setting(_E.sonar_rate_max_gap_s, "Readings further apart give no distance "
+                                          "rate.", "s", gt=0.0, le=5.0)
+    sonar_gate_chi2: float = setting(_E.sonar_gate_chi2, "Chi-square gate on the sonar innovation; 0 disables.",
+                                     "-", ge=0.0, le=1000.0)
+    max_dt_s: float = setting(_E.max_dt_s, "Longest IMU step integrated; longer gaps are counted.", "s",
+                              gt=0.0, le=0.5)
+
+    @model_validator(mode="after")
+    def _sonar_window(self) -> VelocityConfig:
+        if self.sonar_min_m >= self.sonar_max_m:
+            raise ValueError(f"sonar_min_m ({self.sonar_min_m:g}) must be below sonar_max_m ({self.sonar_max_m:g})")
+        return self
+
+
+class GroundConfig(Section):
+    """The on-ground phase: form (19), zero-velocity pseudo-measurements, gyro-offset averaging."""
+
+    zero_velocity_sigma_mps: float = setting(_E.zero_velocity_sigma_mps, "Noise of the zero-velocity "
+                                             "pseudo-measurement.", "m/s", gt=0.0, le=1.0)
+    zero_velocity_every: int = setting(_E.zero_velocity_every, "IMU samples between pseudo-measurements.", "-",
+                                       ge=1, le=1000)
+    ground_clearance_m: float = setting(_E.ground_clearance_m, "Sonar-to-floor distance when landed.", "m",
+                                        ge=0.0, le=1.0)
+    gyro_average_s: float = setting(_E.gyro_average_s, "tau_s: length of the gyro-offset average.", "s",
+                                    ge=0.1, le=60.0)
+    gyro_spread_radps: float = setting(_E.gyro_spread_radps, "Peak-to-peak gyro reading per axis above which "
+                                       "the vehicle counts as moved and the average restarts.", "rad/s",
+                                       gt=0.0, le=5.0)
+    accel_spread_mps2: float = setting(_E.accel_spread_mps2, "Peak-to-peak |a| above which the average "
+                                       "restarts.", "m/s^2", gt=0.0, le=50.0)
+
+
+class EstimatorHealthConfig(Section):
+    imu_stale_s: float = setting(_E.imu_stale_s, "IMU older than this is stale.", "s", gt=0.0, le=5.0)
+    flow_stale_s: float = setting(_E.flow_stale_s, "In flight, no accepted flow for this long is stale.", "s",
+                                  gt=0.0, le=60.0)
+    range_stale_s: float = setting(_E.range_stale_s, "In flight, no accepted sonar for this long is stale.", "s",
+                                   gt=0.0, le=60.0)
+    divergence_sigma_v_mps: float = setting(_E.divergence_sigma_v_mps, "Velocity standard deviation above "
+                                            "which the filter counts as diverged.", "m/s", gt=0.0, le=100.0)
+    divergence_nis: float = setting(_E.divergence_nis, "Average normalised innovation above which the filter "
+                                    "counts as diverged.", "-", gt=0.0, le=1e6)
+    nis_average_samples: float = setting(_E.nis_average_samples, "Length of that average.", "samples",
+                                         ge=1.0, le=1e5)
+
+
+class EstimatorConfig(Section):
+    calibration: CalibrationConfig = Field(default_factory=CalibrationConfig, description="IMU calibration.")
+    attitude: AttitudeConfig = Field(default_factory=AttitudeConfig, description="Complementary filter.")
+    velocity: VelocityConfig = Field(default_factory=VelocityConfig, description="Velocity Kalman filter.")
+    ground: GroundConfig = Field(default_factory=GroundConfig, description="On-ground phase.")
+    health: EstimatorHealthConfig = Field(default_factory=EstimatorHealthConfig, description="Health bounds.")
+
+    def to_settings(self, imu_rate_hz: float) -> EstimatorSettings:
+        values: dict[str, Any] = {"imu_rate_hz": float(imu_rate_hz)}
+        for _, section in self:
+            values.update(dict(section))
+        return EstimatorSettings(**values)  # a key the settings lack is a programming error: TypeError
 
 
 class Config(Section):
@@ -122,6 +266,9 @@ class Config(Section):
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig,
                                          description="Restart policy of restartable tasks.")
     fc: FcConfig = Field(default_factory=FcConfig, description="Flight-controller link.")
+    px4flow: Px4FlowConfig = Field(default_factory=Px4FlowConfig, description="Optical flow and sonar.")
+    estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="State estimation.")
+    emulator: EmulatorConfig = Field(default_factory=EmulatorConfig, description="Emulated devices.")
 
 
 class ConfigError(Exception):

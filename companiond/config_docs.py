@@ -18,25 +18,39 @@ def _type_name(annotation: Any) -> str:
     origin = typing.get_origin(annotation)
     if origin is typing.Literal:
         return " \\| ".join(f"`{a!r}`".replace("'", '"') for a in typing.get_args(annotation))
+    if origin is tuple:
+        args = typing.get_args(annotation)
+        return f"{len(args)} x {_type_name(args[0])}"
+    if typing.get_origin(annotation) is typing.Annotated:
+        return _type_name(typing.get_args(annotation)[0])
     if origin in (typing.Union, types.UnionType):
         return " or ".join(_type_name(a) for a in typing.get_args(annotation) if a is not type(None)) + " (optional)"
     return getattr(annotation, "__name__", str(annotation))
 
 
 def _bounds(info: FieldInfo) -> str:
+    metadata = list(info.metadata)
+    prefix = ""
+    if typing.get_origin(info.annotation) is tuple:
+        element = typing.get_args(info.annotation)[0]
+        if typing.get_origin(element) is typing.Annotated:
+            metadata = [m for arg in typing.get_args(element)[1:] for m in getattr(arg, "metadata", [arg])]
+            prefix = "each "
     parts = []
-    for meta in info.metadata:
+    for meta in metadata:
         for attr, symbol in _BOUND_SYMBOLS.items():
             value = getattr(meta, attr, None)
             if value is not None:
                 parts.append(f"{symbol} {value:g}" if isinstance(value, float) else f"{symbol} {value}")
-    return ", ".join(parts) or "-"
+    return prefix + ", ".join(parts) if parts else "-"
 
 
 def _default(info: FieldInfo) -> str:
     if info.default is None:
         return "unset"
     value = info.get_default(call_default_factory=True)
+    if isinstance(value, tuple):
+        value = list(value)
     return f"`{value!r}`".replace("'", '"')
 
 

@@ -1,9 +1,10 @@
 """The daemon: one event loop, one root TaskGroup, a staged shutdown.
 
-Start-up: open the FC link (starting the emulator first for the emulated backend), handshake, wait
+Start-up: open the FC link (starting the emulator first for emulated backends), handshake, wait
 for the first IMU sample, write the configured FC parameters and read them back, compile kernels,
-then READY=1. Critical tasks (fc-link, fc-emulator, watchdog) fail the process; restartable ones
-(status) run under the supervisor. SIGTERM/SIGINT: stop taking commands, STOPPING=1, command the FC
+then READY=1. The estimator is fed from the FC link's IMU and status listeners. Critical tasks
+(fc-link, emulator, watchdog) fail the process; restartable ones (px4flow, status) run under the
+supervisor. SIGTERM/SIGINT: stop taking commands, STOPPING=1, command the FC
 to its safe state (LAND: on the ground it disarms at once, in the air it descends on its own), log
 the final statistics, close.
 """
@@ -19,12 +20,14 @@ from typing import Any
 
 from companiond.clock import Clock, SystemClock
 from companiond.config import Config
-from companiond.emulated import EmulatedFc, EmulatorError
+from companiond.emulated import EmulatedDevices, EmulatorError
+from companiond.estimation import EstimationService
 from companiond.kernels import warm_up_kernels
 from companiond.sdnotify import Notifier
 from companiond.supervisor import RestartPolicy, Supervisor
 from drivers.fc.link import FcLink, FcLinkError, FcLinkSettings
 from drivers.fc.messages import ArmAction
+from drivers.px4flow.link import Px4FlowLink, Px4FlowLinkSettings
 
 log = logging.getLogger(__name__)
 
@@ -63,6 +66,8 @@ class Daemon:
         self.accepting_commands = False
         self.watchdog_withheld = 0
         self.link: FcLink | None = None
+        self.px4flow: Px4FlowLink | None = None
+        self.estimation = EstimationService(config.estimator.to_settings(config.fc.imu_rate_hz))
         self._stop = asyncio.Event()
         self._stop_reason = ""
 
@@ -84,6 +89,7 @@ class Daemon:
         failsafe = "" if status is None or not status.failsafe_flags else f" failsafe={status.failsafe_flags!r}"
         return (f"fc={fc} imu={imu.rate_hz:.1f}Hz gaps={imu.gaps} lost={rx['frames_lost']} "
                 f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} "
+                f"{self.estimation.summary(self.clock.monotonic_s())} "
                 f"tasks: {self.supervisor.summary() or '-'}")
 
     def _imu_fresh(self) -> bool:
@@ -98,6 +104,17 @@ class Daemon:
             line = self.health_line()
             log.info("%s", line)
             self.notifier.status(line)
+
+    async def _run_px4flow(self, port: str) -> None:
+        """One life of the PX4Flow link: open, feed the estimator, watch; raises on loss (restartable)."""
+        flow = self.config.px4flow
+        settings = Px4FlowLinkSettings(port=port, baud=flow.baud, expected_rate_hz=flow.expected_rate_hz,
+                                       stale_timeout_s=flow.stale_timeout_s, mount_yaw_deg=flow.mount_yaw_deg,
+                                       sensor_compensates=flow.sensor_compensates, rad_timeout_s=flow.rad_timeout_s)
+        async with Px4FlowLink(settings, self.clock.monotonic_s) as link:
+            self.px4flow = link
+            link.add_listener(self.estimation.on_flow)
+            await link.run()
 
     async def _watchdog(self, interval_s: float, critical: list[asyncio.Task[None]]) -> None:
         """WATCHDOG=1 only while running (not stopping), every critical task alive and the IMU flowing."""
@@ -176,13 +193,13 @@ class Daemon:
         return report
 
     async def _run_with(self, stack: contextlib.AsyncExitStack) -> RunReport:
-        fc = self.config.fc
-        emulator: EmulatedFc | None = None
-        port = fc.port
-        if fc.backend == "emulated":
-            emulator = await stack.enter_async_context(EmulatedFc(fc, self.config.daemon.runtime_dir))
-            port = emulator.port
-        self.link = link = await stack.enter_async_context(FcLink(link_settings(self.config, port), self.clock.monotonic_s))
+        config = self.config
+        emulator = await stack.enter_async_context(EmulatedDevices(config))
+        fc_port = emulator.ports.get("fc", config.fc.port)
+        flow_port = emulator.ports.get("px4flow", config.px4flow.port)
+        self.link = link = await stack.enter_async_context(FcLink(link_settings(config, fc_port), self.clock.monotonic_s))
+        link.add_imu_listener(self.estimation.on_imu)
+        link.add_status_listener(self.estimation.on_status)
         await self._connect(link)
         await asyncio.to_thread(warm_up_kernels)
         self.accepting_commands = True
@@ -192,9 +209,12 @@ class Daemon:
         try:
             async with asyncio.TaskGroup() as group:
                 critical = [group.create_task(link.run(), name="fc-link")]
-                if emulator is not None:
-                    critical.append(group.create_task(emulator.run(), name="fc-emulator"))
+                if emulator.needed:
+                    critical.append(group.create_task(emulator.run(), name="emulator"))
                 others = [group.create_task(self.supervisor.supervise("status", self._report_status), name="status")]
+                if config.px4flow.backend != "disabled":
+                    others.append(group.create_task(self.supervisor.supervise(
+                        "px4flow", lambda: self._run_px4flow(flow_port)), name="px4flow"))
                 if self.notifier.watchdog_interval_s is not None:
                     critical.append(group.create_task(
                         self._watchdog(self.notifier.watchdog_interval_s, list(critical)), name="watchdog"))

@@ -1,7 +1,9 @@
-"""The emulated flight-controller backend: the daemon starts `companiond-sim fc` and connects to its pty.
+"""The emulated backends: the daemon starts `companiond-sim devices` and connects to its ptys.
 
-The emulator is a separate process, as the real board is a separate computer: it keeps its own
-500 Hz schedule and its own failsafes, and the daemon reaches it only through the serial protocol.
+One emulator process serves every device whose backend is "emulated", sharing one motion source,
+as the real devices share one vehicle. It is a separate process, as the flight controller is a
+separate computer: it keeps its own schedules and failsafes, and the daemon reaches it only
+through the wire protocols.
 """
 
 from __future__ import annotations
@@ -13,7 +15,7 @@ import logging
 import sys
 from pathlib import Path
 
-from companiond.config import FcConfig
+from companiond.config import Config
 
 log = logging.getLogger(__name__)
 
@@ -22,43 +24,65 @@ class EmulatorError(Exception):
     """The emulator could not be started or stopped running (local)."""
 
 
-class EmulatedFc:
-    """`async with EmulatedFc(...) as fc:` starts the emulator; `fc.port` is the path to open."""
+class EmulatedDevices:
+    """`async with EmulatedDevices(config) as devices:`; `devices.ports["fc"]` is the path to open."""
 
-    def __init__(self, config: FcConfig, runtime_dir: str):
+    def __init__(self, config: Config):
         self._config = config
-        self.port = str(Path(runtime_dir) / "fc")
+        runtime = Path(config.daemon.runtime_dir)
+        self.ports: dict[str, str] = {}
+        if config.fc.backend == "emulated":
+            self.ports["fc"] = str(runtime / "fc")
+        if config.px4flow.backend == "emulated":
+            self.ports["px4flow"] = str(runtime / "px4flow")
         self._process: asyncio.subprocess.Process | None = None
 
-    async def __aenter__(self) -> EmulatedFc:
-        emulator = self._config.emulator
-        params = self._config.params
-        args = [sys.executable, "-m", "sim", "fc", "--link", self.port, "--seed", str(emulator.seed),
-                "--battery-v", str(emulator.battery_v), "--imu-rate-hz", str(self._config.imu_rate_hz)]
-        if params.command_timeout_ms is not None:
-            args += ["--command-timeout-ms", str(int(params.command_timeout_ms))]
-        self._process = await asyncio.create_subprocess_exec(*args, stdout=asyncio.subprocess.PIPE)
+    @property
+    def needed(self) -> bool:
+        return bool(self.ports)
+
+    def _arguments(self) -> list[str]:
+        config = self._config
+        emulator = config.emulator
+        args = [sys.executable, "-m", "sim", "devices", "--seed", str(emulator.seed), "--motion", emulator.motion,
+                "--battery-v", str(emulator.battery_v), "--imu-rate-hz", str(config.fc.imu_rate_hz),
+                "--px4flow-rate-hz", str(config.px4flow.expected_rate_hz),
+                "--px4flow-messages", emulator.px4flow_messages]
+        if "fc" in self.ports:
+            args += ["--fc-link", self.ports["fc"]]
+            if config.fc.params.command_timeout_ms is not None:
+                args += ["--command-timeout-ms", str(int(config.fc.params.command_timeout_ms))]
+        if "px4flow" in self.ports:
+            args += ["--px4flow-link", self.ports["px4flow"]]
+        return args
+
+    async def __aenter__(self) -> EmulatedDevices:
+        if not self.needed:
+            return self
+        self._process = await asyncio.create_subprocess_exec(*self._arguments(), stdout=asyncio.subprocess.PIPE)
+        assert self._process.stdout is not None
         try:
-            line = await asyncio.wait_for(self._process.stdout.readline(), emulator.start_timeout_s)
+            line = await asyncio.wait_for(self._process.stdout.readline(), self._config.emulator.start_timeout_s)
             ready = json.loads(line)
             if ready.get("event") != "ready":
                 raise ValueError(line)
         except (TimeoutError, ValueError) as exc:
             await self._stop()
-            raise EmulatorError(f"flight-controller emulator did not start: {exc!r}") from None
-        log.info("emulated flight controller on %s -> %s", self.port, ready["pty"])
+            raise EmulatorError(f"device emulator did not start: {exc!r}") from None
+        for name, port in ready["ports"].items():
+            log.info("emulated %s on %s -> %s (motion: %s)", name, port["link"], port["pty"], ready["motion"])
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:
         await self._stop()
 
     async def run(self) -> None:
-        """Relay the emulator's events to the log; raises when the emulator exits (like an unplugged FC)."""
+        """Relay the emulator's events to the log; raises when the emulator exits (like unplugged devices)."""
         assert self._process is not None and self._process.stdout is not None
         while line := await self._process.stdout.readline():
             log.debug("emulator: %s", line.decode(errors="replace").rstrip())
         code = await self._process.wait()
-        raise EmulatorError(f"flight-controller emulator exited with code {code}")
+        raise EmulatorError(f"device emulator exited with code {code}")
 
     async def _stop(self) -> None:
         process = self._process

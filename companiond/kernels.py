@@ -1,8 +1,7 @@
 """Numba kernels compiled before the daemon reports READY.
 
 Each entry names a module with a `warm_up()` function that calls its kernels once on small inputs
-(from numba's on-disk cache this takes milliseconds; cold, about half a second per kernel). The
-estimation and occupancy packages add their modules here as their kernels land.
+(from numba's on-disk cache this takes milliseconds; cold, a few seconds in all).
 """
 
 from __future__ import annotations
@@ -13,7 +12,7 @@ import time
 
 log = logging.getLogger(__name__)
 
-KERNEL_MODULES: tuple[str, ...] = ()
+KERNEL_MODULES: tuple[str, ...] = ("filters.estimator",)
 
 
 def warm_up_kernels(modules: tuple[str, ...] = KERNEL_MODULES) -> float:

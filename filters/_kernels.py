@@ -36,7 +36,14 @@ E_F = 31  # 3: bias-corrected specific force (5a), Q
 E_W = 34  # 3: bias-corrected angular rate (5b), Q
 E_V_PREV = 37  # 3: KF velocity after the previous predict
 E_ACC_H = 40  # 3: low-passed derivative of the KF velocity, H (the vehicle's estimated acceleration)
-EST_SIZE = 43
+E_T = 43  # FC time of the last IMU sample, s (NaN before the first)
+E_T_RX = 44  # local receive time of the last IMU sample, s
+E_IMU_COUNT = 45
+E_IMU_GAPS = 46  # steps outside (0, max_dt], and non-finite samples
+E_WIN_RESTARTS = 47
+E_GROUND_TIME = 48  # s spent in the on-ground form since entering it
+E_R = 49  # 9: R_h_from_q of the current roll and pitch, row-major (kept by store_rotation)
+EST_SIZE = 58
 
 # ---- params: constants
 P_ACC_SCALE = 0  # 3
@@ -53,7 +60,21 @@ P_WIN_ACC_SPREAD = 14  # m/s^2, peak-to-peak limit of |a| while averaging
 P_ALPHA_GROUND = 15  # complementary gain while on the ground (static: trust the accelerometer more)
 P_ACC_COMP_TAU = 16  # s, low-pass of the acceleration estimate removed from (10); 0 disables
 P_ACC_COMP_MAX = 17  # m/s^2, bound on each axis of that estimate (a velocity reset is not an acceleration)
-PARAMS_SIZE = 18
+P_MAX_DT = 18  # s, longest step integrated
+P_ZUPT_EVERY = 19  # IMU samples between zero-velocity pseudo-measurements on the ground
+P_ZUPT_SIGMA = 20  # m/s
+P_CLEARANCE = 21  # m, ground distance when landed
+P_CLEARANCE_SIGMA = 22  # m
+PARAMS_SIZE = 23
+
+# One buffer holds everything, so a per-sample call unboxes a single array; the scratch region
+# spares the per-sample kernel its temporary allocations.
+B_EST = 0
+B_P = EST_SIZE
+B_PARAMS = EST_SIZE + 49
+B_SCRATCH = B_PARAMS + PARAMS_SIZE
+SCRATCH_SIZE = 28  # M = E P, rows 0-3, of predict_in_place
+BUFFER_SIZE = B_SCRATCH + SCRATCH_SIZE
 
 WINDOW_ACCUMULATING = 0
 WINDOW_RESTARTED = 1
@@ -125,31 +146,59 @@ def complementary_step(est, params, dt):
     is still the accelerometer's.
     """
     fx, fy, fz = est[E_F + 0], est[E_F + 1], est[E_F + 2]
-    roll, pitch = est[E_ROLL], est[E_PITCH]
     on_ground = est[E_N] == 7.0
-    if not on_ground and params[P_ACC_COMP_TAU] > 0.0 and est[E_ATT_INIT] != 0.0:
-        R = np.empty((3, 3))
-        rotation_h_from_q(roll, pitch, R)
+    initialised = est[E_ATT_INIT] != 0.0
+    if not on_ground and params[P_ACC_COMP_TAU] > 0.0 and initialised:
         a0, a1, a2 = est[E_ACC_H + 0], est[E_ACC_H + 1], est[E_ACC_H + 2]
-        fx -= R[0, 0] * a0 + R[1, 0] * a1 + R[2, 0] * a2
-        fy -= R[0, 1] * a0 + R[1, 1] * a1 + R[2, 1] * a2
-        fz -= R[0, 2] * a0 + R[1, 2] * a1 + R[2, 2] * a2
+        r = E_R
+        fx -= est[r + 0] * a0 + est[r + 3] * a1 + est[r + 6] * a2
+        fy -= est[r + 1] * a0 + est[r + 4] * a1 + est[r + 7] * a2
+        fz -= est[r + 2] * a0 + est[r + 5] * a1 + est[r + 8] * a2
     roll_acc = math.atan2(-fy, -fz)
     pitch_acc = math.atan2(fx, math.sqrt(fy * fy + fz * fz))
-    if est[E_ATT_INIT] == 0.0:
-        est[E_ROLL] = roll = roll_acc
-        est[E_PITCH] = pitch = pitch_acc
+    if not initialised:
+        est[E_ROLL] = roll_acc
+        est[E_PITCH] = pitch_acc
         est[E_ATT_INIT] = 1.0
+        store_rotation(est)
+    roll, pitch = est[E_ROLL], est[E_PITCH]
+    # sin/cos of the current angles, from the cached rotation (R[1,1] = c_r, R[1,2] = -s_r, ...)
+    sr, cr = -est[E_R + 5], est[E_R + 4]
+    sp, cp = -est[E_R + 6], est[E_R + 0]
+    tp = sp / cp
     wx, wy, wz = est[E_W + 0], est[E_W + 1], est[E_W + 2]
-    sr, cr = math.sin(roll), math.cos(roll)
-    cp = math.cos(pitch)
-    tp = math.sin(pitch) / cp
     roll_rate = wx + sr * tp * wy + cr * tp * wz
     pitch_rate = cr * wy - sr * wz
     est[E_YAW_RATE] = (sr * wy + cr * wz) / cp
     alpha = params[P_ALPHA_GROUND] if on_ground else params[P_ALPHA]
     est[E_ROLL] = (1.0 - alpha) * (roll + roll_rate * dt) + alpha * roll_acc
     est[E_PITCH] = (1.0 - alpha) * (pitch + pitch_rate * dt) + alpha * pitch_acc
+    store_rotation(est)
+
+
+@kernel
+def store_rotation(est):
+    """Cache R_h_from_q = R_y(pitch) R_x(roll) of the current angles in est[E_R:E_R + 9]."""
+    roll, pitch = est[E_ROLL], est[E_PITCH]
+    sr, cr = math.sin(roll), math.cos(roll)
+    sp, cp = math.sin(pitch), math.cos(pitch)
+    r = E_R
+    est[r + 0] = cp
+    est[r + 1] = sp * sr
+    est[r + 2] = sp * cr
+    est[r + 3] = 0.0
+    est[r + 4] = cr
+    est[r + 5] = -sr
+    est[r + 6] = -sp
+    est[r + 7] = cp * sr
+    est[r + 8] = cp * cr
+
+
+@kernel
+def load_rotation(est, R):
+    for i in range(3):
+        for j in range(3):
+            R[i, j] = est[E_R + 3 * i + j]
 
 
 @kernel
@@ -169,31 +218,15 @@ def track_acceleration(est, params, dt):
 
 
 @kernel
-def rotation_h_from_q(roll, pitch, R):
-    """R_y(pitch) R_x(roll) into the 3 x 3 array R."""
-    sr, cr = math.sin(roll), math.cos(roll)
-    sp, cp = math.sin(pitch), math.cos(pitch)
-    R[0, 0] = cp
-    R[0, 1] = sp * sr
-    R[0, 2] = sp * cr
-    R[1, 0] = 0.0
-    R[1, 1] = cr
-    R[1, 2] = -sr
-    R[2, 0] = -sp
-    R[2, 1] = cp * sr
-    R[2, 2] = cp * cr
-
-
-@kernel
-def transition(est, params, dt, A, Bu, Qd):
+def transition(est, params, dt, A, Bu, Qd, R):
     """A_k, B_k u_k and the process noise of (14)-(15), or of (19b)-(19c) when 7 states are active."""
     n = int(est[E_N])
-    R = np.empty((3, 3))
-    rotation_h_from_q(est[E_ROLL], est[E_PITCH], R)
-    f = np.empty(3)
-    for i in range(3):
-        # In the 4-state form the offsets learned on the ground are applied as a fixed correction.
-        f[i] = est[E_F + i] - (est[E_ACC_OFF + i] if n == 4 else 0.0)
+    load_rotation(est, R)
+    # In the 4-state form the offsets learned on the ground are applied as a fixed correction.
+    fixed = 1.0 if n == 4 else 0.0
+    f0 = est[E_F + 0] - fixed * est[E_ACC_OFF + 0]
+    f1 = est[E_F + 1] - fixed * est[E_ACC_OFF + 1]
+    f2 = est[E_F + 2] - fixed * est[E_ACC_OFF + 2]
     for i in range(n):
         for j in range(n):
             A[i, j] = 1.0 if i == j else 0.0
@@ -202,7 +235,7 @@ def transition(est, params, dt, A, Bu, Qd):
     g = params[P_G]
     for i in range(3):
         # B u = dt R (a_bar + R^T g_H) = dt (R a_bar + g_H), g_H = (0, 0, g)
-        Bu[i] = dt * (R[i, 0] * f[0] + R[i, 1] * f[1] + R[i, 2] * f[2] + (g if i == 2 else 0.0))
+        Bu[i] = dt * (R[i, 0] * f0 + R[i, 1] * f1 + R[i, 2] * f2 + (g if i == 2 else 0.0))
     Bu[3] = 0.0
     if n == 7:
         for i in range(3):
@@ -222,28 +255,35 @@ def transition(est, params, dt, A, Bu, Qd):
 
 
 @kernel
-def kf_predict(x, P, n, A, Bu, Qd):
-    """(14): x = A x + B u; P = A P A^T + Q, over the first n states."""
-    x_new = np.empty(n)
+def kf_predict(x, P, n, A, Bu, Qd, x_new, M):
+    """(14): x = A x + B u; P = A P A^T + Q, over the first n states (x_new, M: n-sized scratch).
+
+    A is the identity plus a few entries E (one for (15), ten for (19b)), so with M = E P:
+    A P A^T = P + M + M^T + E M^T, which costs O(nnz(E) n) instead of O(n^3).
+    """
     for i in range(n):
-        acc = Bu[i]
+        x_new[i] = x[i] + Bu[i]
         for j in range(n):
-            acc += A[i, j] * x[j]
-        x_new[i] = acc
-    AP = np.empty((n, n))
+            M[i, j] = 0.0
     for i in range(n):
         for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += A[i, k] * P[k, j]
-            AP[i, j] = acc
+            e = A[i, j] - (1.0 if i == j else 0.0)
+            if e != 0.0:
+                x_new[i] += e * x[j]
+                for c in range(n):
+                    M[i, c] += e * P[j, c]
     for i in range(n):
         x[i] = x_new[i]
+    # P + M + M^T + Q first, then E M^T (which reads M, not P).
+    for i in range(n):
         for j in range(n):
-            acc = Qd[i, j]
-            for k in range(n):
-                acc += AP[i, k] * A[j, k]
-            P[i, j] = acc
+            P[i, j] += M[i, j] + M[j, i] + Qd[i, j]
+    for a in range(n):
+        for c in range(n):
+            e = A[a, c] - (1.0 if a == c else 0.0)
+            if e != 0.0:
+                for b in range(n):
+                    P[a, b] += e * M[b, c]
 
 
 @kernel
@@ -368,23 +408,110 @@ def kf_update(x, P, n, z, H, Rm, m, gate):
 
 
 @kernel
-def imu_step(est, P, params, ax, ay, az, gx, gy, gz, dt, learn_gyro):
-    """One IMU sample: (5) bias correction, gyro-offset window, (7)-(11) attitude, (14) KF predict."""
-    window = WINDOW_ACCUMULATING
-    if learn_gyro:
-        window = gyro_window_step(est, params, ax, ay, az, gx, gy, gz)
+def predict_in_place(buf, params, dt):
+    """(14) with the A, B u and Q of `transition`, exploiting their structure, on the flat buffer.
+
+    Same mathematics as transition() + kf_predict() (a test holds them equal), without building A
+    or creating array views: A = I + E with E[3, 2] = -dt and, in the 7-state form,
+    E[i, 4 + j] = -dt R[i, j]; with M = E P, P' = P + M + M^T + E M^T + Q. M has rows 0-3 only and
+    lives in the scratch region.
+    """
+    n = int(buf[E_N])
+    r = E_R
+    x = E_X
+    p = B_P
+    m = B_SCRATCH
+    fixed = 1.0 if n == 4 else 0.0
+    f0 = buf[E_F + 0] - fixed * buf[E_ACC_OFF + 0]
+    f1 = buf[E_F + 1] - fixed * buf[E_ACC_OFF + 1]
+    f2 = buf[E_F + 2] - fixed * buf[E_ACC_OFF + 2]
+    g = params[P_G]
+    # M = E P (rows 0..3), before P changes
+    for c in range(n):
+        buf[m + 21 + c] = -dt * buf[p + 14 + c]  # row 3: -dt P[2, c]
+        for i in range(3):
+            acc = 0.0
+            if n == 7:
+                for j in range(3):
+                    acc += buf[r + 3 * i + j] * buf[p + 7 * (4 + j) + c]
+            buf[m + 7 * i + c] = -dt * acc
+    # state: x' = x + B u + E x
+    vz = buf[x + 2]
+    for i in range(3):
+        acc = buf[r + 3 * i] * f0 + buf[r + 3 * i + 1] * f1 + buf[r + 3 * i + 2] * f2 + (g if i == 2 else 0.0)
+        if n == 7:
+            for j in range(3):
+                acc -= buf[r + 3 * i + j] * buf[x + 4 + j]
+        buf[x + i] += dt * acc
+    buf[x + 3] -= dt * vz
+    # P + M + M^T
+    for a in range(n):
+        for b in range(n):
+            extra = 0.0
+            if a < 4:
+                extra += buf[m + 7 * a + b]
+            if b < 4:
+                extra += buf[m + 7 * b + a]
+            buf[p + 7 * a + b] += extra
+    # + E M^T (only columns b < 4 are nonzero) + Q
+    for b in range(4):
+        buf[p + 7 * 3 + b] += -dt * buf[m + 7 * b + 2]
+        if n == 7:
+            for a in range(3):
+                acc = 0.0
+                for j in range(3):
+                    acc += buf[r + 3 * a + j] * buf[m + 7 * b + 4 + j]
+                buf[p + 7 * a + b] -= dt * acc
+    sxy = params[P_SIGMA_ACC_XY] * dt
+    sz = params[P_SIGMA_ACC_Z] * dt
+    sd = params[P_SIGMA_D_RATE] * dt
+    buf[p + 0] += sxy * sxy
+    buf[p + 8] += sxy * sxy
+    buf[p + 16] += sz * sz
+    buf[p + 24] += sd * sd
+    if n == 7:
+        qb = params[P_SIGMA_BIAS] * params[P_SIGMA_BIAS] * dt
+        for i in range(4, 7):
+            buf[p + 8 * i] += qb
+
+
+@kernel
+def imu_sample(buf, t_s, t_rx_s, ax, ay, az, gx, gy, gz, motors_off):
+    """One IMU sample: dt from the FC clock and validity, (5) bias correction, the gyro-offset
+    window (on the ground, motors off), (7)-(11) attitude, (14) predict, and on the ground the
+    zero-velocity pseudo-measurement every P_ZUPT_EVERY samples."""
+    est = buf  # B_EST = 0: the est indices address the buffer directly, no view needed
+    params = buf[B_PARAMS:B_SCRATCH]
+    if not math.isfinite(ax + ay + az + gx + gy + gz):
+        est[E_IMU_GAPS] += 1.0
+        return
+    last = est[E_T]
+    max_dt = params[P_MAX_DT]
+    if math.isnan(last):
+        dt = 0.0
+    else:
+        dt = t_s - last
+        if not (0.0 < dt <= max_dt):
+            est[E_IMU_GAPS] += 1.0
+            dt = min(max(dt, 0.0), max_dt)
+    est[E_T] = t_s
+    est[E_T_RX] = t_rx_s
+    on_ground = est[E_N] == 7.0
+    if on_ground and motors_off:
+        if gyro_window_step(est, params, ax, ay, az, gx, gy, gz) == WINDOW_RESTARTED:
+            est[E_WIN_RESTARTS] += 1.0
     correct_imu(est, params, ax, ay, az, gx, gy, gz)
     track_acceleration(est, params, dt)
     complementary_step(est, params, dt)
-    n = int(est[E_N])
-    A = np.empty((n, n))
-    Qd = np.empty((n, n))
-    Bu = np.empty(n)
-    transition(est, params, dt, A, Bu, Qd)
-    kf_predict(est[E_X:E_X + 7], P, n, A, Bu, Qd)
+    predict_in_place(buf, params, dt)
     for i in range(3):
         est[E_V_PREV + i] = est[E_X + i]
-    return window
+    est[E_IMU_COUNT] += 1.0
+    if on_ground:
+        est[E_GROUND_TIME] += dt
+        if est[E_IMU_COUNT] % params[P_ZUPT_EVERY] == 0.0:
+            P = buf[B_P:B_PARAMS].reshape((7, 7))
+            zero_velocity_update(est, P, params[P_ZUPT_SIGMA], params[P_CLEARANCE], params[P_CLEARANCE_SIGMA])
 
 
 @kernel
@@ -396,13 +523,12 @@ def flow_update(est, P, rate_x, rate_y, sigma_v, gate):
     rows of R_h_from_q^T (v_q = R^T v_h), which is the paper's C_flow = [I 0] in level flight.
     """
     n = int(est[E_N])
-    roll, pitch = est[E_ROLL], est[E_PITCH]
     d_hat = est[E_X + 3]
     if d_hat <= 0.0:
         return -np.inf
-    range_hat = d_hat / (math.cos(roll) * math.cos(pitch))
+    range_hat = d_hat / est[E_R + 8]  # R[2, 2] = cos(roll) cos(pitch)
     R = np.empty((3, 3))
-    rotation_h_from_q(roll, pitch, R)
+    load_rotation(est, R)
     z = np.empty(2)
     z[0] = rate_x * range_hat
     z[1] = rate_y * range_hat
@@ -420,7 +546,7 @@ def flow_update(est, P, rate_x, rate_y, sigma_v, gate):
 def range_update(est, P, range_m, d_rate, use_rate, sigma_d, sigma_rate, gate):
     """(18): sonar distance (tilt-corrected to the vertical) and its rate between readings."""
     n = int(est[E_N])
-    d_meas = range_m * math.cos(est[E_ROLL]) * math.cos(est[E_PITCH])
+    d_meas = range_m * est[E_R + 8]  # cos(roll) cos(pitch)
     m = 2 if use_rate else 1
     z = np.empty(m)
     H = np.zeros((m, n))

@@ -143,8 +143,11 @@ class EstimatorHealth:
 class Estimator:
     def __init__(self, settings: EstimatorSettings = EstimatorSettings()):
         self.settings = s = settings
-        self._params = np.zeros(k.PARAMS_SIZE)
-        p = self._params
+        # est, P and params are views into one buffer: the per-sample kernel unboxes one array.
+        self._buf = np.zeros(k.BUFFER_SIZE)
+        self._est = self._buf[k.B_EST:k.B_P]
+        self._P = self._buf[k.B_P:k.B_PARAMS].reshape(7, 7)
+        self._params = p = self._buf[k.B_PARAMS:k.B_SCRATCH]
         p[k.P_ACC_SCALE: k.P_ACC_SCALE + 3] = s.accel_scale
         p[k.P_ACC_OFF: k.P_ACC_OFF + 3] = np.asarray(s.accel_offset_g) * s.g_mps2
         p[k.P_ALPHA] = s.complementary_gain
@@ -159,25 +162,26 @@ class Estimator:
         p[k.P_WIN_N] = round(s.gyro_average_s * s.imu_rate_hz)
         p[k.P_WIN_GYRO_SPREAD] = s.gyro_spread_radps
         p[k.P_WIN_ACC_SPREAD] = s.accel_spread_mps2
-        self._est = np.zeros(k.EST_SIZE)
+        p[k.P_MAX_DT] = s.max_dt_s
+        p[k.P_ZUPT_EVERY] = s.zero_velocity_every
+        p[k.P_ZUPT_SIGMA] = s.zero_velocity_sigma_mps
+        p[k.P_CLEARANCE] = s.ground_clearance_m
+        p[k.P_CLEARANCE_SIGMA] = s.initial_sigma_d_m
         self._est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3] = s.gyro_offset_radps
-        self._P = np.zeros((7, 7))
+        self._est[k.E_T] = math.nan
+        self._est[k.E_T_RX] = -math.inf
         k.reset_gyro_window(self._est)
+        k.store_rotation(self._est)
         self._est[k.E_X: k.E_X + 4] = (0.0, 0.0, 0.0, s.ground_clearance_m)
         for i, sigma in enumerate((s.initial_sigma_v_mps,) * 3 + (s.initial_sigma_d_m,)):
             self._P[i, i] = sigma ** 2
         self._enter_ground_form(offsets=np.zeros(3))
-        self._last_imu_t_s: float | None = None
-        self._imu_count = 0
         self._last_range: tuple[float, float] | None = None  # (t_s, vertical distance)
-        self._t_s = 0.0
-        self._rx = {"imu": -math.inf, "flow": -math.inf, "range": -math.inf}
+        self._rx = {"flow": -math.inf, "range": -math.inf}
         self._counts = dict.fromkeys(("flow_accepted", "flow_rejected", "flow_invalid", "range_accepted",
-                                      "range_rejected", "range_invalid", "imu_gaps", "gyro_window_restarts",
-                                      "flow_reacquisitions"), 0)
+                                      "range_rejected", "range_invalid", "flow_reacquisitions"), 0)
         self._flow_rejected_in_row = 0
         self._nis = {"flow": 0.0, "range": 0.0}
-        self._ground_time_s = 0.0
 
     # ------------------------------------------------------------------ modes
 
@@ -190,7 +194,7 @@ class Estimator:
         for i in range(4, 7):
             P[i, i] = s.initial_sigma_offset_mps2 ** 2
         est[k.E_ACC_OFF: k.E_ACC_OFF + 3] = 0.0
-        self._ground_time_s = 0.0
+        est[k.E_GROUND_TIME] = 0.0
 
     @property
     def on_ground(self) -> bool:
@@ -216,31 +220,13 @@ class Estimator:
 
     def imu(self, t_s: float, t_rx_s: float, accel_q_mps2: Vector3, gyro_q_radps: Vector3,
             motors_off: bool) -> None:
-        """One IMU sample at FC time `t_s`; gyro offsets are learned only on the ground, motors off."""
-        last = self._last_imu_t_s
-        dt = 1.0 / self.settings.imu_rate_hz if last is None else t_s - last
-        if not 0.0 < dt <= self.settings.max_dt_s:
-            self._counts["imu_gaps"] += last is not None
-            dt = min(max(dt, 0.0), self.settings.max_dt_s)
-        self._last_imu_t_s = t_s
-        ax, ay, az = accel_q_mps2
-        gx, gy, gz = gyro_q_radps
-        if not (math.isfinite(ax + ay + az + gx + gy + gz)):
-            self._counts["imu_gaps"] += 1
-            return
-        est = self._est
-        learn = self.on_ground and motors_off
-        window = k.imu_step(est, self._P, self._params, ax, ay, az, gx, gy, gz, dt, learn)
-        if window == k.WINDOW_RESTARTED:
-            self._counts["gyro_window_restarts"] += 1
-        self._imu_count += 1
-        self._t_s = t_s
-        self._rx["imu"] = t_rx_s
-        if self.on_ground:
-            self._ground_time_s += dt
-            if self._imu_count % self.settings.zero_velocity_every == 0:
-                k.zero_velocity_update(est, self._P, self.settings.zero_velocity_sigma_mps,
-                                       self.settings.ground_clearance_m, self.settings.initial_sigma_d_m)
+        """One IMU sample at FC time `t_s`; gyro offsets are learned only on the ground, motors off.
+
+        Steps outside (0, max_dt] (gaps, repeats) are clamped and counted, non-finite samples
+        dropped and counted (EstimatorHealth.imu_gaps); everything runs in one kernel call.
+        """
+        k.imu_sample(self._buf, t_s, t_rx_s, accel_q_mps2[0], accel_q_mps2[1], accel_q_mps2[2],
+                     gyro_q_radps[0], gyro_q_radps[1], gyro_q_radps[2], motors_off)
 
     def flow(self, t_rx_s: float, rate_x_per_s: float, rate_y_per_s: float, quality: int) -> bool:
         """Rotation-compensated flow converted to v_q / range (1/s); True if it was used."""
@@ -304,7 +290,7 @@ class Estimator:
         x = est[k.E_X: k.E_X + 7]
         offsets = x[4:7] if self.on_ground else est[k.E_ACC_OFF: k.E_ACC_OFF + 3]
         return VehicleState(
-            t_s=self._t_s,
+            t_s=float(est[k.E_T]) if math.isfinite(est[k.E_T]) else 0.0,
             velocity_h_mps=(float(x[0]), float(x[1]), float(x[2])),
             velocity_sigma_h_mps=tuple(float(math.sqrt(max(P[i, i], 0.0))) for i in range(3)),  # type: ignore[arg-type]
             ground_distance_m=float(x[3]),
@@ -319,6 +305,7 @@ class Estimator:
     def health(self, now_s: float) -> EstimatorHealth:
         s, est, P = self.settings, self._est, self._P
         ages = {kind: now_s - t for kind, t in self._rx.items()}
+        ages["imu"] = now_s - float(est[k.E_T_RX])
         n = int(est[k.E_N])
         diverged, reason = False, ""
         if not np.all(np.isfinite(est[k.E_X: k.E_X + n])) or not np.all(np.isfinite(P[:n, :n])):
@@ -327,7 +314,7 @@ class Estimator:
             diverged, reason = True, "velocity covariance above bound"
         elif max(self._nis.values()) > s.divergence_nis:
             diverged, reason = True, "innovations inconsistent with the model"
-        offsets_learned = bool(self._ground_time_s >= s.gyro_average_s or not self.on_ground)
+        offsets_learned = bool(est[k.E_GROUND_TIME] >= s.gyro_average_s or not self.on_ground)
         return EstimatorHealth(
             mode="ground" if self.on_ground else "flight",
             gyro_calibrated=bool(est[k.E_GYRO_CAL]),
@@ -338,6 +325,7 @@ class Estimator:
             range_stale=not self.on_ground and ages["range"] > s.range_stale_s,
             flow_nis=self._nis["flow"], range_nis=self._nis["range"],
             diverged=diverged, divergence_reason=reason,
+            imu_gaps=int(est[k.E_IMU_GAPS]), gyro_window_restarts=int(est[k.E_WIN_RESTARTS]),
             **self._counts,
         )
 

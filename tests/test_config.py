@@ -43,7 +43,12 @@ def test_check_config_prints_the_effective_configuration(capsys):
     ("[camera]\nfps = 30\n", "camera: unknown key"),
     ("[daemon]\nlog_level = 'loud'\n", "daemon.log_level: "),
     ("[supervisor]\nbackoff_initial_s = 5.0\nbackoff_max_s = 1.0\n", "supervisor: backoff_max_s (1) is below"),
+    ("[estimator.calibration]\naccel_scale = [1.0, 1.0]\n", "estimator.calibration.accel_scale.2: required"),
+    ("[estimator.calibration]\naccel_scale = [1.0, 1.5, 1.0]\n", "estimator.calibration.accel_scale.1: "),
+    ("[estimator.velocity]\nsonar_min_m = 3.0\n", "estimator.velocity: sonar_min_m (3) must be below"),
+    ("[px4flow]\nmount_yaw_deg = 45\n", "px4flow.mount_yaw_deg: "),
 ])
+
 def test_invalid_values_exit_78_with_the_dotted_path(tmp_path, capsys, text, expected):
     code, err = check(tmp_path, text, capsys)
     assert code == EX_CONFIG
@@ -102,8 +107,13 @@ def test_every_field_has_a_description_a_unit_and_bounds():
         assert info.description, path
         assert isinstance(info.json_schema_extra, dict) and info.json_schema_extra.get("unit"), path
         base = [a for a in typing.get_args(info.annotation) if a is not type(None)] or [info.annotation]
+        metadata = info.metadata
+        if typing.get_origin(info.annotation) is tuple:  # vectors: every element bounded
+            element = typing.get_args(info.annotation)[0]
+            base = [typing.get_args(element)[0]]
+            metadata = [m for arg in typing.get_args(element)[1:] for m in arg.metadata]
         if base[0] in (int, float):
-            kinds = {type(m).__name__ for m in info.metadata}
+            kinds = {type(m).__name__ for m in metadata}
             assert kinds & {"Ge", "Gt"} and kinds & {"Le", "Lt"}, f"{path} needs lower and upper bounds"
 
 
@@ -121,3 +131,8 @@ def test_reference_names_every_field():
 
 def test_to_toml_round_trips_the_defaults():
     assert parse_config(tomllib.loads(to_toml(Config()))) == Config()
+
+
+def test_estimator_section_maps_onto_the_filter_settings():
+    from filters.estimator import EstimatorSettings
+    assert Config().estimator.to_settings(500) == EstimatorSettings()

@@ -16,6 +16,14 @@ def make_params(**overrides) -> np.ndarray:
     return Estimator(EstimatorSettings(**overrides))._params.copy()  # noqa: SLF001
 
 
+def test_buffer_views_share_memory():
+    estimator = Estimator()
+    buf = estimator._buf  # noqa: SLF001
+    assert np.shares_memory(buf, estimator._P) and np.shares_memory(buf, estimator._params)  # noqa: SLF001
+    assert estimator._P.shape == (7, 7) and len(estimator._params) == k.PARAMS_SIZE  # noqa: SLF001
+    assert len(buf) == k.BUFFER_SIZE
+
+
 def random_state(rng, n: int) -> tuple[np.ndarray, np.ndarray]:
     est = np.zeros(k.EST_SIZE)
     est[k.E_ROLL], est[k.E_PITCH] = rng.uniform(-0.3, 0.3, 2)
@@ -25,6 +33,7 @@ def random_state(rng, n: int) -> tuple[np.ndarray, np.ndarray]:
     est[k.E_N] = n
     est[k.E_GYRO_OFF:k.E_GYRO_OFF + 3] = rng.normal(0, 0.02, 3)
     est[k.E_ACC_OFF:k.E_ACC_OFF + 3] = rng.normal(0, 0.05, 3)
+    k.store_rotation(est)
     M = rng.normal(0, 0.1, (7, 7))
     P = M @ M.T + np.eye(7) * 0.01
     return est, P
@@ -70,7 +79,7 @@ def test_predict_matches_the_reference(n, seed):
     est[k.E_F:k.E_F + 3] = rng.normal([0, 0, -9.8], 1.0)
     dt = rng.uniform(0.001, 0.02)
     A, Bu, Q = np.empty((n, n)), np.empty(n), np.empty((n, n))
-    k.transition(est, params, dt, A, Bu, Q)
+    k.transition(est, params, dt, A, Bu, Q, np.empty((3, 3)))
     A_ref, Bu_ref, Q_ref = ref.transition(n, est[k.E_ROLL], est[k.E_PITCH], est[k.E_F:k.E_F + 3],
                                           est[k.E_ACC_OFF:k.E_ACC_OFF + 3], params, dt)
     np.testing.assert_allclose(A, A_ref, atol=1e-15)
@@ -78,9 +87,29 @@ def test_predict_matches_the_reference(n, seed):
     np.testing.assert_allclose(Q, Q_ref, rtol=1e-12, atol=1e-20)
     x = est[k.E_X:k.E_X + n].copy()
     x_ref, P_ref = ref.predict(x, P[:n, :n].copy(), A_ref, Bu_ref, Q_ref)
-    k.kf_predict(est[k.E_X:k.E_X + 7], P, n, A, Bu, Q)
+    k.kf_predict(est[k.E_X:k.E_X + 7], P, n, A, Bu, Q, np.empty(n), np.empty((n, n)))
     np.testing.assert_allclose(est[k.E_X:k.E_X + n], x_ref, rtol=1e-12, atol=1e-14)
     np.testing.assert_allclose(P[:n, :n], P_ref, rtol=1e-11, atol=1e-14)
+
+
+@pytest.mark.parametrize("n", [4, 7])
+@pytest.mark.parametrize("seed", range(5))
+def test_structured_predict_equals_the_generic_one(n, seed):
+    rng = np.random.default_rng(300 + seed)
+    estimator = Estimator()
+    buf = estimator._buf  # noqa: SLF001
+    est, P = random_state(rng, n)
+    buf[k.B_EST:k.B_P] = est
+    buf[k.B_P:k.B_PARAMS] = P.ravel()
+    buf[k.E_F:k.E_F + 3] = rng.normal([0, 0, -9.8], 1.0)
+    params = buf[k.B_PARAMS:k.B_SCRATCH]
+    generic_est, generic_P = buf[k.B_EST:k.B_P].copy(), P.copy()
+    A, Bu, Q = np.empty((n, n)), np.empty(n), np.empty((n, n))
+    k.transition(generic_est, params, 0.004, A, Bu, Q, np.empty((3, 3)))
+    k.kf_predict(generic_est[k.E_X:k.E_X + 7], generic_P, n, A, Bu, Q, np.empty(n), np.empty((n, n)))
+    k.predict_in_place(buf, params, 0.004)
+    np.testing.assert_allclose(buf[k.E_X:k.E_X + n], generic_est[k.E_X:k.E_X + n], rtol=1e-13, atol=1e-15)
+    np.testing.assert_allclose(buf[k.B_P:k.B_PARAMS].reshape(7, 7)[:n, :n], generic_P[:n, :n], rtol=1e-12, atol=1e-16)
 
 
 @pytest.mark.parametrize("n", [4, 7])
@@ -133,8 +162,8 @@ def test_velocity_filter_agrees_with_filterpy_to_1e_9():
             est[k.E_F:k.E_F + 3] = rng.normal([0, 0, -9.8], 0.5)
             dt = 0.002
             A, Bu, Q = np.empty((n, n)), np.empty(n), np.empty((n, n))
-            k.transition(est, params, dt, A, Bu, Q)
-            k.kf_predict(est[k.E_X:k.E_X + 7], P, n, A, Bu, Q)
+            k.transition(est, params, dt, A, Bu, Q, np.empty((3, 3)))
+            k.kf_predict(est[k.E_X:k.E_X + 7], P, n, A, Bu, Q, np.empty(n), np.empty((n, n)))
             kf.F, kf.Q, kf.B = A.copy(), Q.copy(), Bu.reshape(n, 1).copy()
             kf.predict(u=np.array([[1.0]]))
             if step % 10 == 0:
@@ -163,6 +192,16 @@ def test_gyro_window_learns_when_still_and_restarts_when_moved():
     codes.append(k.gyro_window_step(est, params, 0.0, 0.0, -9.8, *offset))
     assert codes[-1] == k.WINDOW_COMPLETED and est[k.E_GYRO_CAL] == 1.0
     np.testing.assert_allclose(est[k.E_GYRO_OFF:k.E_GYRO_OFF + 3], offset, atol=3e-4)
+
+
+def test_cached_rotation_matches_the_frames_module():
+    from filters.frames import R_h_from_q
+    est = np.zeros(k.EST_SIZE)
+    est[k.E_ROLL], est[k.E_PITCH] = 0.3, -0.2
+    k.store_rotation(est)
+    R = np.empty((3, 3))
+    k.load_rotation(est, R)
+    np.testing.assert_allclose(R, R_h_from_q(0.3, -0.2), atol=1e-15)
 
 
 def test_invert_small_matches_numpy():

@@ -14,6 +14,7 @@ from collections.abc import Sequence
 
 GROUPS: dict[str, str] = {
     "fc": "companiond.bench.fc",
+    "estimator": "companiond.bench.estimator",
 }
 
 
@@ -25,10 +26,14 @@ def main(only: Sequence[str] | None = None, as_json: bool = False) -> int:
         return 2
     results: dict[str, float] = {}
     targets: dict[str, tuple[str, float]] = {}
+    notes: list[str] = []
     for name in names:
         module = importlib.import_module(GROUPS[name])
-        results.update(module.run())
+        figures = module.run()
+        results.update(figures)
         targets.update(getattr(module, "TARGETS", {}))
+        if hasattr(module, "table_ii"):
+            notes.append(module.table_ii(figures))
     if as_json:
         print(json.dumps(results, sort_keys=True))
         return 0
@@ -40,6 +45,9 @@ def main(only: Sequence[str] | None = None, as_json: bool = False) -> int:
             met = value >= bound if op == ">=" else value <= bound
             line += f"   target {op} {_format(bound)}: {'met' if met else 'MISSED'}"
         print(line)
+    for note in notes:
+        print()
+        print(note)
     return 0
 
 

@@ -56,6 +56,10 @@ class FcRequestTimeout(FcLinkError):
     """A request got no answer after every retry (remote or link)."""
 
 
+class FcListenerError(FcLinkError):
+    """A listener (the estimator) raised on a sample: a local bug, fatal for the link."""
+
+
 class FcRequestRejected(FcLinkError):
     """The FC answered a request with an error result (remote refused)."""
 
@@ -157,6 +161,7 @@ class FcLink:
         self._pending: dict[int, asyncio.Future[Ack | ParamValue]] = {}
         self._hello_waiter: asyncio.Future[HelloAck] | None = None
         self._listeners: list[Callable[[ImuSample], None]] = []
+        self._status_listeners: list[Callable[[Status], None]] = []
         self._subscriptions: list[ImuSubscription] = []
         self.latest_imu: ImuSample | None = None
         self.latest_status: Status | None = None
@@ -202,7 +207,9 @@ class FcLink:
     # ------------------------------------------------------------------ transport callbacks
 
     def _on_connection_lost(self, exc: Exception | None) -> None:
-        error = FcLinkLost(f"flight-controller port closed: {exc or 'end of stream'}")
+        self._fail(FcLinkLost(f"flight-controller port closed: {exc or 'end of stream'}"))
+
+    def _fail(self, error: FcLinkError) -> None:
         if self._lost is not None and not self._lost.done():
             self._lost.set_exception(error)
             self._lost.exception()  # mark retrieved: run() may not be awaiting yet
@@ -213,6 +220,13 @@ class FcLink:
             subscription._close(error)  # noqa: SLF001
 
     def _on_data(self, data: bytes) -> None:
+        try:
+            self._dispatch(data)
+        except Exception as exc:  # noqa: BLE001 - a listener's bug must fail the link, not vanish in the loop
+            self._fail(FcListenerError(f"IMU/status listener failed: {type(exc).__name__}: {exc}"))
+            self.close()
+
+    def _dispatch(self, data: bytes) -> None:
         protocol = self._protocol
         protocol.receive_data(data, self._now_s())
         while (event := protocol.next_event()) is not NEED_DATA:
@@ -220,6 +234,8 @@ class FcLink:
                 self._on_imu(event)
             elif type(event) is Status:
                 self.latest_status = event
+                for listener in self._status_listeners:
+                    listener(event)
             elif type(event) is Ack or type(event) is ParamValue:
                 future = self._pending.get(event.request_seq)
                 if future is not None and not future.done():
@@ -249,6 +265,10 @@ class FcLink:
     def add_imu_listener(self, listener: Callable[[ImuSample], None]) -> None:
         """Call `listener(sample)` in the event loop for every IMU sample, as it is decoded."""
         self._listeners.append(listener)
+
+    def add_status_listener(self, listener: Callable[[Status], None]) -> None:
+        """Call `listener(status)` for every status frame (about 10 Hz)."""
+        self._status_listeners.append(listener)
 
     def subscribe_imu(self, maxlen: int = 64) -> ImuSubscription:
         subscription = ImuSubscription(maxlen, self.imu, self._subscriptions.remove)

@@ -72,11 +72,22 @@ class Px4FlowLink:
         self._listeners.append(listener)
 
     def _on_lost(self, exc: Exception | None) -> None:
+        self._fail(Px4FlowLost(f"PX4Flow port closed: {exc or 'end of stream'}"))
+
+    def _fail(self, error: Px4FlowError) -> None:
         if self._lost is not None and not self._lost.done():
-            self._lost.set_exception(Px4FlowLost(f"PX4Flow port closed: {exc or 'end of stream'}"))
+            self._lost.set_exception(error)
             self._lost.exception()
 
     def _on_data(self, data: bytes) -> None:
+        try:
+            self._dispatch(data)
+        except Exception as exc:  # noqa: BLE001 - a listener's bug must surface, not vanish in the loop
+            self._fail(Px4FlowError(f"flow listener failed: {type(exc).__name__}: {exc}"))
+            if self._transport is not None:
+                self._transport.close()
+
+    def _dispatch(self, data: bytes) -> None:
         for sample in self._decoder.receive_data(data, self._now_s()):
             self.samples += 1
             last = self._last_t_sensor_us
