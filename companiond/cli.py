@@ -3,6 +3,7 @@
     companiond run --config /etc/companiond/config.toml
     companiond check-config [PATH]
     companiond bench [--json] [--only GROUP]
+    companiond calibrate accel (--config PATH [--out CSV] | --fit CSV) [--write CONFIG]
 """
 
 from __future__ import annotations
@@ -70,6 +71,15 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     return bench_main(only=args.only, as_json=args.json)
 
 
+def _cmd_calibrate(args: argparse.Namespace) -> int:
+    from companiond.calibrate import main as calibrate_main
+
+    if args.orientations < 6:
+        print("companiond calibrate: --orientations must be at least 6", file=sys.stderr)
+        return 2
+    return calibrate_main(args)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="companiond", description="On-board daemon of a teleoperated quadrotor.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -87,6 +97,18 @@ def main(argv: Sequence[str] | None = None) -> int:
     bench.add_argument("--json", action="store_true", help="print one JSON object on stdout")
     bench.add_argument("--only", action="append", help="run only this group (repeatable)")
     bench.set_defaults(func=_cmd_bench)
+
+    calibrate = sub.add_parser("calibrate", help="IMU calibration")
+    calibrate_sub = calibrate.add_subparsers(dest="sensor", required=True)
+    accel = calibrate_sub.add_parser("accel", help="accelerometer: collect >= 6 still orientations and fit (3)")
+    source = accel.add_mutually_exclusive_group(required=True)
+    source.add_argument("--config", help="collect live over the FC link of this configuration")
+    source.add_argument("--fit", metavar="CSV", help="fit samples saved earlier (columns ax_g, ay_g, az_g)")
+    accel.add_argument("--out", metavar="CSV", help="save the collected samples here")
+    accel.add_argument("--write", metavar="CONFIG", help="write the result into this config file")
+    accel.add_argument("--orientations", type=int, default=7, help="how many to collect (>= 6)")
+    accel.add_argument("--timeout-s", type=float, default=300.0)
+    accel.set_defaults(func=_cmd_calibrate)
 
     args = parser.parse_args(argv)
     return args.func(args)

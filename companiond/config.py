@@ -95,9 +95,9 @@ class EmulatorConfig(Section):
     """Used by the "emulated" backends: the daemon starts `companiond-sim devices` itself."""
 
     seed: int = setting(1, "Noise seed of the emulated sensors.", "-", ge=0, le=2**31 - 1)
-    motion: Literal["at-rest", "hover", "teleoperated"] = setting(
-        "at-rest", "What the emulated vehicle does: stand still, or replay a scripted flight "
-        "(hover, or the paper's Fig. 7-like teleoperated profile) from start-up.", "-")
+    motion: Literal["at-rest", "hover", "teleoperated", "tumble"] = setting(
+        "at-rest", "What the emulated vehicle does: stand still, or replay from start-up a scripted flight "
+        "(hover, or the paper's Fig. 7-like teleoperated profile) or the calibration tumble.", "-")
     battery_v: float = setting(12.4, "Battery voltage the emulated FC reports.", "V", ge=0.0, le=60.0)
     px4flow_messages: Literal["rad", "flow", "both"] = setting(
         "rad", "Which flow messages the emulated PX4Flow sends (OPTICAL_FLOW_RAD, OPTICAL_FLOW or both).", "-")

@@ -4,7 +4,8 @@
     companiond-sim fc --link /tmp/companiond/fc          (the flight controller alone)
 
 All devices of one process share one motion source (`--motion`): `at-rest`, or a scripted
-trajectory (`hover`, `teleoperated`) replayed from start-up. stdout carries one JSON object per
+trajectory replayed from start-up (`hover`, `teleoperated`, or `tumble`: the vehicle turned onto
+each face in turn, for `companiond calibrate accel`). stdout carries one JSON object per
 line: first {"event": "ready", "ports": {...}}, then what the devices do (armed, disarmed,
 failsafe, param_set), and {"event": "stopped", ...} on exit.
 """
@@ -27,7 +28,7 @@ from sim.px4flow_emulator import Px4FlowEmulator, Px4FlowEmulatorSettings
 from sim.px4flow_model import Px4FlowModel
 from sim.pty_port import PtyPort, serve
 
-MOTIONS = ("at-rest", "hover", "teleoperated")
+MOTIONS = ("at-rest", "hover", "teleoperated", "tumble")
 
 
 def _emit(event: dict[str, object]) -> None:

@@ -159,3 +159,37 @@ def teleoperated(rate_hz: float = 500.0) -> Truth:
         Segment(28.0),
     ]
     return build(segments, Phases(3.0, 4.0, 30.0, 31.0), 32.0, rate_hz)
+
+
+TUMBLE_ATTITUDES_RAD = [(0.0, 0.0), (math.pi, 0.0), (0.0, math.pi / 2 - 0.05), (0.0, -math.pi / 2 + 0.05),
+                        (math.pi / 2, 0.0), (-math.pi / 2, 0.0), (0.6, 0.5)]
+
+
+def tumble(rate_hz: float = 500.0, hold_s: float = 3.0, turn_s: float = 1.5) -> Truth:
+    """The accelerometer-calibration routine: held still on each face in turn, turned by hand between.
+
+    On the ground and motors off throughout; the faces are the six of TUMBLE_ATTITUDES_RAD plus one
+    oblique orientation (pitch stops 3 degrees short of 90 to stay clear of the Euler singularity).
+    """
+    dt = 1.0 / rate_hz
+    keys: list[tuple[float, float, float]] = []  # (time, roll, pitch)
+    t = 0.0
+    for roll, pitch in TUMBLE_ATTITUDES_RAD:
+        keys += [(t, roll, pitch), (t + hold_s, roll, pitch)]
+        t += hold_s + turn_s
+    times = np.arange(round((t - turn_s + hold_s / 2) * rate_hz)) * dt
+    key_t = np.array([k[0] for k in keys])
+    roll = np.interp(times, key_t, [k[1] for k in keys])
+    pitch = np.interp(times, key_t, [k[2] for k in keys])
+    yaw = np.zeros_like(times)
+    euler_rates = np.gradient(np.column_stack([roll, pitch, yaw]), dt, axis=0)
+    sr, cr, sp, cp = np.sin(roll), np.cos(roll), np.sin(pitch), np.cos(pitch)
+    omega = np.column_stack([euler_rates[:, 0] - sp * euler_rates[:, 2],
+                             cr * euler_rates[:, 1] + sr * cp * euler_rates[:, 2],
+                             -sr * euler_rates[:, 1] + cr * cp * euler_rates[:, 2]])
+    g = STANDARD_GRAVITY_MPS2
+    specific_force = g * np.column_stack([sp, -cp * sr, -cp * cr])
+    zeros = np.zeros((len(times), 3))
+    end = float(times[-1]) + 1.0
+    return Truth(times, zeros, zeros, zeros, zeros, roll, pitch, yaw, omega, specific_force,
+                 np.full(len(times), 0.08), Phases(end, end, end, end))
