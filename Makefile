@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 demo: $(STAMP)
-	$(BIN)/python -m companiond.demo --config config.toml --duration-s 10
+	$(BIN)/python -m companiond.demo --config config.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

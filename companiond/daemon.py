@@ -66,6 +66,7 @@ class Daemon:
         self.accepting_commands = False
         self.watchdog_withheld = 0
         self.link: FcLink | None = None
+        self.emulator: EmulatedDevices | None = None
         self.px4flow: Px4FlowLink | None = None
         self.estimation = EstimationService(config.estimator.to_settings(config.fc.imu_rate_hz))
         self._stop = asyncio.Event()
@@ -194,7 +195,7 @@ class Daemon:
 
     async def _run_with(self, stack: contextlib.AsyncExitStack) -> RunReport:
         config = self.config
-        emulator = await stack.enter_async_context(EmulatedDevices(config))
+        self.emulator = emulator = await stack.enter_async_context(EmulatedDevices(config))
         fc_port = emulator.ports.get("fc", config.fc.port)
         flow_port = emulator.ports.get("px4flow", config.px4flow.port)
         self.link = link = await stack.enter_async_context(FcLink(link_settings(config, fc_port), self.clock.monotonic_s))

@@ -1,42 +1,126 @@
-"""`make demo`: the daemon against the emulated flight controller for a while, then its link statistics.
+"""`make demo`: the daemon, unmodified, on emulated devices replaying a teleoperated flight.
 
-    python -m companiond.demo --config config.toml --duration-s 10
+    python -m companiond.demo --config config.toml --motion teleoperated --duration-s 34
 
-The daemon runs unmodified (the config's fc.backend = "emulated" starts the emulator on a pty);
-when the duration is up it stops as on SIGTERM, commanding the FC to its safe state first.
+The emulator (started by the daemon, fc and px4flow backends "emulated") replays the paper's
+Fig. 7-like profile: 3 s on the ground, lift-off, a zig-zag at up to 0.5 m/s, a u-turn, landing. The
+demo prints the live estimate next to the ground truth of the replayed trajectory, then a report:
+estimation errors over the flight, estimator health and the link statistics.
 """
 
 from __future__ import annotations
 
 import argparse
+import asyncio
+import math
 import sys
+import time
 
-from companiond.cli import load_or_report, run_daemon
-from companiond.config import EX_CONFIG
-from companiond.daemon import RunReport
+import numpy as np
+
+from companiond.cli import _new_event_loop, load_or_report
+from companiond.config import EX_CONFIG, Config
+from companiond.daemon import Daemon, RunReport
+from companiond.logs import setup_logging
+from sim import trajectory
 
 
-def format_report(report: RunReport) -> str:
+def _with_motion(config: Config, motion: str) -> Config:
+    emulator = config.emulator.model_copy(update={"motion": motion})
+    return config.model_copy(update={"emulator": emulator})
+
+
+class Observer:
+    """Samples the daemon's estimate and the replayed truth at a fixed period."""
+
+    def __init__(self, daemon: Daemon, truth: trajectory.Truth | None, period_s: float):
+        self.daemon = daemon
+        self.truth = truth
+        self.period_s = period_s
+        self.rows: list[tuple[float, np.ndarray, np.ndarray | None, bool]] = []
+
+    async def run(self) -> None:
+        printed_header = False
+        while True:
+            await asyncio.sleep(self.period_s)
+            emulator = self.daemon.emulator
+            if emulator is None or emulator.t0_monotonic_s is None or self.daemon.link is None:
+                continue
+            t = time.monotonic() - emulator.t0_monotonic_s
+            state = self.daemon.estimation.state()
+            estimate = np.array([*state.velocity_h_mps, state.ground_distance_m,
+                                 math.degrees(state.roll_rad), math.degrees(state.pitch_rad)])
+            truth = None
+            if self.truth is not None and t <= self.truth.t_s[-1]:
+                i = self.truth.index_at(t)
+                tr = self.truth
+                truth = np.array([*tr.velocity_h_mps[i], tr.height_m[i], math.degrees(tr.roll_rad[i]),
+                                  math.degrees(tr.pitch_rad[i])])
+            self.rows.append((t, estimate, truth, not state.on_ground))
+            if not printed_header:
+                print("   t s | mode   |  vx est / true |  vy est / true |  vz est / true |  d est / true")
+                printed_header = True
+            shown = truth if truth is not None else np.full(6, math.nan)
+            print(f"{t:6.1f} | {'flight' if not state.on_ground else 'ground'} | "
+                  + " | ".join(f"{estimate[k]:+6.2f} / {shown[k]:+5.2f}" for k in range(4)), flush=True)
+
+    def report(self) -> str:
+        airborne = [(e, tr) for t, e, tr, flying in self.rows if tr is not None and flying and tr[3] > 0.3]
+        if not airborne:
+            return "no airborne samples with ground truth (motion at-rest, or the flight did not start)"
+        error = np.array([e - tr for e, tr in airborne])
+        lines = [f"estimate vs truth over {len(airborne)} airborne samples (printed at {1 / self.period_s:g} Hz):"]
+        for k, name in enumerate(("vx m/s", "vy m/s", "vz m/s", "d m", "roll deg", "pitch deg")):
+            lines.append(f"  {name:<9} mean {error[:, k].mean():+.4f}  std {error[:, k].std():.4f}")
+        return "\n".join(lines)
+
+
+def format_report(report: RunReport, daemon: Daemon) -> str:
+    health = daemon.estimation.health(time.monotonic())
     lines = [f"companiond demo: exit {report.exit_code} ({report.reason})",
-             f"flight controller armed at exit: {report.fc_armed_at_exit}"]
+             f"flight controller armed at exit: {report.fc_armed_at_exit}",
+             f"estimator: mode {health.mode}, gyro calibrated {health.gyro_calibrated}, flow "
+             f"{health.flow_accepted} accepted / {health.flow_rejected} gated / {health.flow_invalid} invalid, sonar "
+             f"{health.range_accepted} / {health.range_rejected} / {health.range_invalid}, diverged {health.diverged}"]
+    if daemon.px4flow is not None:
+        lines.append("px4flow: " + ", ".join(f"{k} {v}" for k, v in daemon.px4flow.stats().items() if v))
     for group, counters in report.fc_stats.items():
-        lines.append(f"  [{group}]")
-        for key, value in counters.items():
-            shown = f"{value:.2f}" if isinstance(value, float) else str(value)
-            lines.append(f"    {key:<20} {shown:>12}")
+        shown = ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in counters.items())
+        lines.append(f"fc {group}: {shown}")
     return "\n".join(lines)
+
+
+async def _main(config: Config, duration_s: float, motion: str) -> tuple[RunReport, Daemon, Observer]:
+    daemon = Daemon(config)
+    truth = getattr(trajectory, motion)() if motion in ("hover", "teleoperated") else None
+    observer = Observer(daemon, truth, 0.5)
+    watcher = asyncio.create_task(observer.run(), name="demo-observer")
+    try:
+        report = await daemon.run(duration_s=duration_s)
+    finally:
+        watcher.cancel()
+    return report, daemon, observer
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="companiond-demo", description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="config.toml")
-    parser.add_argument("--duration-s", type=float, default=10.0)
+    parser.add_argument("--motion", default="teleoperated", choices=("at-rest", "hover", "teleoperated"))
+    parser.add_argument("--duration-s", type=float, default=34.0)
     args = parser.parse_args(argv)
     config = load_or_report(args.config)
     if config is None:
         return EX_CONFIG
-    report = run_daemon(config, args.duration_s)
-    sys.stdout.write(format_report(report) + "\n")
+    if config.fc.backend != "emulated":
+        print("companiond demo: the demo needs fc.backend = \"emulated\"", file=sys.stderr)
+        return EX_CONFIG
+    config = _with_motion(config, args.motion)
+    setup_logging("warning")
+    with asyncio.Runner(loop_factory=_new_event_loop) as runner:
+        report, daemon, observer = runner.run(_main(config, args.duration_s, args.motion))
+    print()
+    print(observer.report())
+    print(format_report(report, daemon))
     return report.exit_code
 
 

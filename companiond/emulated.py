@@ -36,6 +36,8 @@ class EmulatedDevices:
         if config.px4flow.backend == "emulated":
             self.ports["px4flow"] = str(runtime / "px4flow")
         self._process: asyncio.subprocess.Process | None = None
+        self.t0_monotonic_s: float | None = None
+        """When the emulator's time line (and a scripted motion) started, on time.monotonic()."""
 
     @property
     def needed(self) -> bool:
@@ -69,6 +71,7 @@ class EmulatedDevices:
         except (TimeoutError, ValueError) as exc:
             await self._stop()
             raise EmulatorError(f"device emulator did not start: {exc!r}") from None
+        self.t0_monotonic_s = ready.get("t0_monotonic_s")
         for name, port in ready["ports"].items():
             log.info("emulated %s on %s -> %s (motion: %s)", name, port["link"], port["pty"], ready["motion"])
         return self

@@ -66,11 +66,11 @@ async def _run(args: argparse.Namespace) -> int:
         if not served:
             print("companiond-sim: no device to serve (give --fc-link and/or --px4flow-link)", file=sys.stderr)
             return 2
-        _emit({"event": "ready", "motion": args.motion,
+        t0 = time.monotonic()  # system-wide CLOCK_MONOTONIC: another process can place itself on this timeline
+        _emit({"event": "ready", "motion": args.motion, "t0_monotonic_s": t0,
                "ports": {name: {"pty": port.path, "link": str(port.link_path)} for name, port in ports.items()}})
         if args.duration_s is not None:
             loop.call_later(args.duration_s, stop.set)
-        t0 = time.monotonic()
         async with asyncio.TaskGroup() as group:
             for device, port, period in served:
                 group.create_task(serve(device, port, stop, period, t0=t0), name=f"serve-{port.path}")

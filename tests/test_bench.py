@@ -22,3 +22,15 @@ def test_unknown_group_is_refused():
     result = subprocess.run([sys.executable, "-m", "companiond", "bench", "--only", "gpu"],
                             capture_output=True, text=True, timeout=60)
     assert result.returncode == 2 and "unknown group" in result.stderr
+
+
+def test_estimator_group_reports_accuracy_and_speed_keys():
+    result = subprocess.run([sys.executable, "-m", "companiond", "bench", "--json", "--only", "estimator"],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for axis in "xyz":
+        assert f"velocity_error_mean_{axis}" in figures and f"velocity_error_std_{axis}" in figures
+    for key in ("attitude_error_rms_deg", "estimator_step_us", "filterpy_step_us", "estimator_vs_filterpy"):
+        assert figures[key] > 0
+    assert abs(figures["estimator_vs_filterpy"] - figures["filterpy_step_us"] / figures["estimator_step_us"]) < 1e-9
