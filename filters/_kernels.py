@@ -322,12 +322,35 @@ def invert_small(S, m, S_inv):
 
 
 @kernel
+def mat_mul(A, B, out):
+    """out = A @ B (explicit loops: numba's np.dot would need SciPy's BLAS)."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[1]):
+            acc = 0.0
+            for k in range(A.shape[1]):
+                acc += A[i, k] * B[k, j]
+            out[i, j] = acc
+
+
+@kernel
+def mat_mul_bt(A, B, out):
+    """out = A @ B^T."""
+    for i in range(A.shape[0]):
+        for j in range(B.shape[0]):
+            acc = 0.0
+            for k in range(A.shape[1]):
+                acc += A[i, k] * B[j, k]
+            out[i, j] = acc
+
+
+@kernel
 def kf_update(x, P, n, z, H, Rm, m, gate):
     """Joseph-form update with chi-square gating; returns the NIS, negated when rejected.
 
     y = z - H x, S = H P H^T + R, K = P H^T S^-1; x += K y;
     P = (I - K H) P (I - K H)^T + K R K^T. gate <= 0 disables gating.
     """
+    Pn = P[:n, :n]
     y = np.empty(m)
     for i in range(m):
         acc = z[i]
@@ -335,19 +358,12 @@ def kf_update(x, P, n, z, H, Rm, m, gate):
             acc -= H[i, j] * x[j]
         y[i] = acc
     PHt = np.empty((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for k in range(n):
-                acc += P[i, k] * H[j, k]
-            PHt[i, j] = acc
+    mat_mul_bt(Pn, H, PHt)
     S = np.empty((m, m))
+    mat_mul(H, PHt, S)
     for i in range(m):
         for j in range(m):
-            acc = Rm[i, j]
-            for k in range(n):
-                acc += H[i, k] * PHt[k, j]
-            S[i, j] = acc
+            S[i, j] += Rm[i, j]
     S_inv = np.empty((m, m))
     if not invert_small(S, m, S_inv):
         return -np.inf
@@ -358,52 +374,29 @@ def kf_update(x, P, n, z, H, Rm, m, gate):
     if gate > 0.0 and nis > gate:
         return -nis
     K = np.empty((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for k in range(m):
-                acc += PHt[i, k] * S_inv[k, j]
-            K[i, j] = acc
+    mat_mul(PHt, S_inv, K)
     for i in range(n):
         acc = 0.0
         for j in range(m):
             acc += K[i, j] * y[j]
         x[i] += acc
     IKH = np.empty((n, n))
+    mat_mul(K, H, IKH)
     for i in range(n):
         for j in range(n):
-            acc = 1.0 if i == j else 0.0
-            for k in range(m):
-                acc -= K[i, k] * H[k, j]
-            IKH[i, j] = acc
+            IKH[i, j] = (1.0 if i == j else 0.0) - IKH[i, j]
     T = np.empty((n, n))
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += IKH[i, k] * P[k, j]
-            T[i, j] = acc
+    mat_mul(IKH, Pn, T)
+    joseph = np.empty((n, n))
+    mat_mul_bt(T, IKH, joseph)
     KR = np.empty((n, m))
-    for i in range(n):
-        for j in range(m):
-            acc = 0.0
-            for k in range(m):
-                acc += K[i, k] * Rm[k, j]
-            KR[i, j] = acc
-    for i in range(n):
-        for j in range(n):
-            acc = 0.0
-            for k in range(n):
-                acc += T[i, k] * IKH[j, k]
-            for k in range(m):
-                acc += KR[i, k] * K[j, k]
-            P[i, j] = acc
+    mat_mul(K, Rm, KR)
+    noise = np.empty((n, n))
+    mat_mul_bt(KR, K, noise)
     # Symmetrise: rounding must not let P drift asymmetric over millions of updates.
     for i in range(n):
-        for j in range(i + 1, n):
-            s = 0.5 * (P[i, j] + P[j, i])
-            P[i, j] = s
-            P[j, i] = s
+        for j in range(n):
+            Pn[i, j] = 0.5 * (joseph[i, j] + noise[i, j] + joseph[j, i] + noise[j, i])
     return nis
 
 
