@@ -1,0 +1,410 @@
+"""numba kernels of the bin-occupancy filter and the avoidance; only @kernel code lives here.
+
+Wrappers that check shapes and dtypes: occupancy/map.py and occupancy/avoidance.py. The map is a
+float32 array (n_rho, n_psi, n_z) of occupancy probabilities; `geo` packs the region:
+[rho_max, d_rho, n_rho, n_psi, d_psi, z_min, d_z, n_z].
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from filters.jit import kernel
+
+G_RHO_MAX, G_D_RHO, G_N_RHO, G_N_PSI, G_D_PSI, G_Z_MIN, G_D_Z, G_N_Z = range(8)
+GEO_SIZE = 8
+
+# measurement constants
+M_FX, M_FY, M_CX, M_CY, M_RANGE_MIN, M_RANGE_MAX, M_FLOOR_Z, M_CEILING_Z, M_BLOCK = range(9)
+MEAS_SIZE = 9
+
+# BOF update constants
+U_P_D, U_P_FA, U_EPS, U_MIN_VALID, U_FREE_MARGIN = range(5)
+UPD_SIZE = 5
+
+
+@kernel
+def fast_atan2(y, x):
+    """atan2 with a rational-free polynomial, max error about 1e-5 rad (bins are 0.1 rad)."""
+    ax, ay = abs(x), abs(y)
+    big = max(ax, ay)
+    if big == 0.0:
+        return 0.0
+    a = min(ax, ay) / big
+    s = a * a
+    r = ((-0.0464964749 * s + 0.15931422) * s - 0.327622764) * s * a + a
+    if ay > ax:
+        r = 1.5707963267948966 - r
+    if x < 0.0:
+        r = math.pi - r
+    if y < 0.0:
+        r = -r
+    return r
+
+
+@kernel
+def measure(depth_mm, rays, R_hc, t_h, geo, meas, hits, block_min, block_valid, bin_of_pixel):
+    """Depth (uint16 mm, 0 = none) -> per-bin hits, and per-block nearest depth and valid count.
+
+    A pixel becomes a point in H (p = R_hc (ray * d) + t_h); it is counted in its bin if its depth is
+    within the sensor's range, it lies in S, and it is neither within the floor margin (z beyond
+    M_FLOOR_Z, H is z-down) nor above the ceiling limit (z below M_CEILING_Z).
+
+    Two passes: a branch-free one (float32, vectorisable) computes each pixel's flat bin index or -1
+    into `bin_of_pixel`, then a scatter counts them.
+    """
+    height, width = depth_mm.shape
+    block_statistics(depth_mm, int(meas[M_BLOCK]), block_min, block_valid)
+    n_psi, n_z = int(geo[G_N_PSI]), int(geo[G_N_Z])
+    inv_d_rho = np.float32(1.0 / geo[G_D_RHO])
+    inv_d_psi = np.float32(1.0 / geo[G_D_PSI])
+    inv_d_z = np.float32(1.0 / geo[G_D_Z])
+    z_min = np.float32(geo[G_Z_MIN])
+    rho_max2 = np.float32(geo[G_RHO_MAX] * geo[G_RHO_MAX])
+    range_min, range_max = np.float32(meas[M_RANGE_MIN]), np.float32(meas[M_RANGE_MAX])
+    floor_z = np.float32(min(meas[M_FLOOR_Z], 1e30))
+    ceiling_z = np.float32(max(meas[M_CEILING_Z], -1e30))
+    r00, r01, r02 = np.float32(R_hc[0, 0]), np.float32(R_hc[0, 1]), np.float32(R_hc[0, 2])
+    r10, r11, r12 = np.float32(R_hc[1, 0]), np.float32(R_hc[1, 1]), np.float32(R_hc[1, 2])
+    r20, r21, r22 = np.float32(R_hc[2, 0]), np.float32(R_hc[2, 1]), np.float32(R_hc[2, 2])
+    tx, ty, tz = np.float32(t_h[0]), np.float32(t_h[1]), np.float32(t_h[2])
+    pi32 = np.float32(math.pi)
+    half_pi32 = np.float32(math.pi / 2)
+    stride_j, stride_i = n_z, n_psi * n_z
+    for v in range(height):
+        for u in range(width):
+            d = np.float32(depth_mm[v, u]) * np.float32(0.001)
+            rx, ry, rz = rays[v, u, 0] * d, rays[v, u, 1] * d, rays[v, u, 2] * d
+            x = r00 * rx + r01 * ry + r02 * rz + tx
+            y = r10 * rx + r11 * ry + r12 * rz + ty
+            z = r20 * rx + r21 * ry + r22 * rz + tz
+            fk = (z - z_min) * inv_d_z
+            rho2 = x * x + y * y
+            ok = ((d >= range_min) & (d <= range_max) & (z <= floor_z) & (z >= ceiling_z)
+                  & (fk >= 0) & (fk < n_z) & (rho2 < rho_max2))
+            # fast_atan2, branch-free
+            ax, ay = abs(x), abs(y)
+            big = max(ax, ay) + np.float32(1e-30)
+            a = min(ax, ay) / big
+            sq = a * a
+            r = ((np.float32(-0.0464964749) * sq + np.float32(0.15931422)) * sq - np.float32(0.327622764)) * sq * a + a
+            r = half_pi32 - r if ay > ax else r
+            r = pi32 - r if x < 0 else r
+            r = -r if y < 0 else r
+            j = min(int((r + pi32) * inv_d_psi), n_psi - 1)
+            i = int(math.sqrt(rho2) * inv_d_rho)
+            flat = i * stride_i + j * stride_j + int(fk)
+            bin_of_pixel[v, u] = flat if ok else -1
+    flat_hits = hits.reshape(-1)
+    flat_hits[:] = 0
+    for v in range(height):
+        for u in range(width):
+            b = bin_of_pixel[v, u]
+            if b >= 0:
+                flat_hits[b] += 1
+
+
+@kernel
+def pool_min(depth_mm, factor, out):
+    """factor x factor min-pooling of the valid (non-zero) depths; 0 where none is valid.
+
+    The nearest depth of each cell is kept, so a thin obstacle is never averaged away: pooling is
+    conservative. A bin's face covers tens of pixels at every range of S, so the pooled resolution
+    still resolves every bin.
+    """
+    n_v, n_u = out.shape
+    for pv in range(n_v):
+        for pu in range(n_u):
+            nearest = 65535
+            for v in range(pv * factor, (pv + 1) * factor):
+                for u in range(pu * factor, (pu + 1) * factor):
+                    raw = depth_mm[v, u]
+                    if raw != 0 and raw < nearest:
+                        nearest = raw
+            out[pv, pu] = 0 if nearest == 65535 else nearest
+
+
+@kernel
+def block_statistics(depth_mm, block, block_min, block_valid):
+    """Per image block: the nearest valid depth (m) and the number of valid pixels."""
+    n_bv, n_bu = block_min.shape
+    for bv in range(n_bv):
+        for bu in range(n_bu):
+            nearest = 65535
+            count = 0
+            for v in range(bv * block, (bv + 1) * block):
+                for u in range(bu * block, (bu + 1) * block):
+                    raw = depth_mm[v, u]
+                    if raw != 0:
+                        count += 1
+                        nearest = min(nearest, raw)
+            block_valid[bv, bu] = count
+            block_min[bv, bu] = nearest * 0.001 if count else np.inf
+
+
+@kernel
+def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ring_rho, ring_threshold,
+               sector_cos, sector_sin, layer_z, observed):
+    """Bin-occupancy update (Erdinc, Willett, Bar-Shalom 2009) of every bin the camera saw.
+
+    Each bin centre is projected into the image. A bin with at least its ring's hit threshold is a
+    detection: p = P_D p / (P_D p + P_FA (1 - p)). A bin in front of the nearest surface measured
+    in its image block (and beyond the sensor's minimum range, in a block with enough valid pixels)
+    is observed free: p = (1 - P_D) p / ((1 - P_D) p + (1 - P_FA)(1 - p)). Everything else (outside
+    the field of view, behind a surface, too close, behind invalid pixels) keeps its state.
+    `observed` receives 1 (detection), -1 (free) or 0 per bin. Returns the number of detections.
+    """
+    n_rho, n_psi, n_z = prob.shape
+    fx, fy, cx, cy = meas[M_FX], meas[M_FY], meas[M_CX], meas[M_CY]
+    range_min = meas[M_RANGE_MIN]
+    block = int(meas[M_BLOCK])
+    n_bv, n_bu = block_min.shape
+    width, height = n_bu * block, n_bv * block
+    p_d, p_fa, eps = upd[U_P_D], upd[U_P_FA], upd[U_EPS]
+    min_valid = upd[U_MIN_VALID] * block * block
+    margin = upd[U_FREE_MARGIN]
+    detections = 0
+    observed[:] = 0
+    for i in range(n_rho):
+        rho = ring_rho[i]
+        threshold = ring_threshold[i]
+        for j in range(n_psi):
+            bx, by = rho * sector_cos[j], rho * sector_sin[j]
+            # zc and xc are linear in z: if the column's two ends are both too close (or behind), or
+            # both beyond the same side of the image, so is every bin between them.
+            dx, dy = bx - t_h[0], by - t_h[1]
+            za, zb = layer_z[0] - t_h[2], layer_z[n_z - 1] - t_h[2]
+            zc_a = R_ch[2, 0] * dx + R_ch[2, 1] * dy + R_ch[2, 2] * za
+            zc_b = R_ch[2, 0] * dx + R_ch[2, 1] * dy + R_ch[2, 2] * zb
+            if zc_a < range_min and zc_b < range_min:
+                continue
+            if zc_a > 0.0 and zc_b > 0.0:
+                ua = fx * (R_ch[0, 0] * dx + R_ch[0, 1] * dy + R_ch[0, 2] * za) / zc_a + cx
+                ub = fx * (R_ch[0, 0] * dx + R_ch[0, 1] * dy + R_ch[0, 2] * zb) / zc_b + cx
+                if (ua < 0.0 and ub < 0.0) or (ua >= width and ub >= width):
+                    continue
+            for k in range(n_z):
+                dz = layer_z[k] - t_h[2]
+                zc = R_ch[2, 0] * dx + R_ch[2, 1] * dy + R_ch[2, 2] * dz
+                if zc < range_min:
+                    continue
+                xc = R_ch[0, 0] * dx + R_ch[0, 1] * dy + R_ch[0, 2] * dz
+                yc = R_ch[1, 0] * dx + R_ch[1, 1] * dy + R_ch[1, 2] * dz
+                u = fx * xc / zc + cx
+                v = fy * yc / zc + cy
+                if u < 0.0 or v < 0.0 or u >= width or v >= height:
+                    continue
+                p = prob[i, j, k]
+                if hits[i, j, k] >= threshold:
+                    p = p_d * p / (p_d * p + p_fa * (1.0 - p))
+                    observed[i, j, k] = 1
+                    detections += 1
+                else:
+                    bv, bu = int(v) // block, int(u) // block
+                    if block_valid[bv, bu] < min_valid or zc + margin >= block_min[bv, bu]:
+                        continue
+                    p = (1.0 - p_d) * p / ((1.0 - p_d) * p + (1.0 - p_fa) * (1.0 - p))
+                    observed[i, j, k] = -1
+                prob[i, j, k] = min(max(p, eps), 1.0 - eps)
+    return detections
+
+
+@kernel
+def sample(prob, geo, x, y, z, outside):
+    """Trilinear interpolation of the map at H point (x, y, z), psi wrapping; `outside` beyond S."""
+    n_rho, n_psi, n_z = prob.shape
+    rho = math.sqrt(x * x + y * y)
+    if rho >= geo[G_RHO_MAX] or z < geo[G_Z_MIN] or z >= geo[G_Z_MIN] + n_z * geo[G_D_Z]:
+        return outside
+    fr = min(max(rho / geo[G_D_RHO] - 0.5, 0.0), n_rho - 1.0)
+    fp = (fast_atan2(y, x) + math.pi) / geo[G_D_PSI] - 0.5
+    fz = min(max((z - geo[G_Z_MIN]) / geo[G_D_Z] - 0.5, 0.0), n_z - 1.0)
+    i0 = min(int(fr), n_rho - 2) if n_rho > 1 else 0
+    k0 = min(int(fz), n_z - 2) if n_z > 1 else 0
+    j_floor = math.floor(fp)
+    wr, wz, wp = fr - i0, fz - k0, fp - j_floor
+    j0 = int(j_floor) % n_psi
+    j1 = (j0 + 1) % n_psi
+    i1, k1 = min(i0 + 1, n_rho - 1), min(k0 + 1, n_z - 1)
+    c00 = prob[i0, j0, k0] * (1 - wz) + prob[i0, j0, k1] * wz
+    c01 = prob[i0, j1, k0] * (1 - wz) + prob[i0, j1, k1] * wz
+    c10 = prob[i1, j0, k0] * (1 - wz) + prob[i1, j0, k1] * wz
+    c11 = prob[i1, j1, k0] * (1 - wz) + prob[i1, j1, k1] * wz
+    c0 = c00 * (1 - wp) + c01 * wp
+    c1 = c10 * (1 - wp) + c11 * wp
+    return c0 * (1 - wr) + c1 * wr
+
+
+@kernel
+def _column_weights(geo, n_rho, n_psi, x, y):
+    """Horizontal interpolation weights at (x, y): (inside, i0, i1, wr, j0, j1, wp)."""
+    rho = math.sqrt(x * x + y * y)
+    if rho >= geo[G_RHO_MAX]:
+        return False, 0, 0, 0.0, 0, 0, 0.0
+    fr = min(max(rho / geo[G_D_RHO] - 0.5, 0.0), n_rho - 1.0)
+    i0 = min(int(fr), max(n_rho - 2, 0))
+    i1 = min(i0 + 1, n_rho - 1)
+    fp = (fast_atan2(y, x) + math.pi) / geo[G_D_PSI] - 0.5
+    j_floor = math.floor(fp)
+    j0 = int(j_floor) % n_psi
+    return True, i0, i1, fr - i0, j0, (j0 + 1) % n_psi, fp - j_floor
+
+
+@kernel
+def _accumulate_column(prob, column, weight, geo, layer_z, z_offset, prior):
+    """column[k] += weight * (map interpolated at (the source column, z_k + z_offset)), prior outside.
+
+    Same interpolation as sample(), with the horizontal weights computed once for the column.
+    """
+    n_rho, n_psi, n_z = prob.shape
+    inside, i0, i1, wr, j0, j1, wp = _column_weights(geo, n_rho, n_psi, column[n_z], column[n_z + 1])
+    z_min, d_z = geo[G_Z_MIN], geo[G_D_Z]
+    z_max = z_min + n_z * d_z
+    for k in range(n_z):
+        z = layer_z[k] + z_offset
+        if not inside or z < z_min or z >= z_max:
+            column[k] += weight * prior
+            continue
+        fz = min(max((z - z_min) / d_z - 0.5, 0.0), n_z - 1.0)
+        ka = min(int(fz), n_z - 2) if n_z > 1 else 0
+        kb = min(ka + 1, n_z - 1)
+        wz = fz - ka
+        c0 = (prob[i0, j0, ka] * (1 - wp) + prob[i0, j1, ka] * wp) * (1 - wr) + \
+             (prob[i1, j0, ka] * (1 - wp) + prob[i1, j1, ka] * wp) * wr
+        c1 = (prob[i0, j0, kb] * (1 - wp) + prob[i0, j1, kb] * wp) * (1 - wr) + \
+             (prob[i1, j0, kb] * (1 - wp) + prob[i1, j1, kb] * wp) * wr
+        column[k] += weight * (c0 * (1 - wz) + c1 * wz)
+
+
+@kernel
+def predict(prob, out, geo, vx_dt, vy_dt, vz_dt, yaw_dt, spread_m, survival, birth, prior, eps, ring_rho,
+            sector_cos, sector_sin, layer_z):
+    """Move the obstacle state with the vehicle: each bin takes the value at its source position.
+
+    A static point at p (old H) is at R_z(-yaw_dt) (p - v dt) in the new H, so the new bin centre c
+    comes from p = R_z(yaw_dt) c + v dt, interpolated (trilinear, psi wrapping); sources outside S
+    take the prior. The horizontal source position depends only on the bin's column (ring, sector),
+    so its square root and arctangent are computed once per column, not per bin. With spread_m > 0
+    the value is averaged with four samples displaced by +-spread_m in x and y (the uncertainty of
+    v dt). Then survival and birth: p = survival p + birth (1 - p).
+    """
+    n_rho, n_psi, n_z = prob.shape
+    c, s = math.cos(yaw_dt), math.sin(yaw_dt)
+    column = np.empty(n_z + 2)
+    # Columns holding nothing above eps (most of S): when every source column of a bin is empty and
+    # the prior is eps, the interpolated value is exactly eps and the work can be skipped.
+    empty = np.empty((n_rho, n_psi), dtype=np.bool_)
+    for i in range(n_rho):
+        for j in range(n_psi):
+            m = prob[i, j, 0]
+            for k in range(1, n_z):
+                m = max(m, prob[i, j, k])
+            empty[i, j] = m <= eps
+    empty_value = min(max(survival * eps + birth * (1.0 - eps), eps), 1.0 - eps)
+    skip_possible = prior <= eps and spread_m == 0.0
+    for i in range(n_rho):
+        rho = ring_rho[i]
+        for j in range(n_psi):
+            x0, y0 = rho * sector_cos[j], rho * sector_sin[j]
+            sx = c * x0 - s * y0 + vx_dt
+            sy = s * x0 + c * y0 + vy_dt
+            if skip_possible:
+                inside, i0, i1, _, j0, j1, _ = _column_weights(geo, n_rho, n_psi, sx, sy)
+                if not inside or (empty[i0, j0] and empty[i0, j1] and empty[i1, j0] and empty[i1, j1]):
+                    for k in range(n_z):
+                        out[i, j, k] = empty_value
+                    continue
+            column[:n_z] = 0.0
+            if spread_m > 0.0:
+                for dx, dy, w in ((0.0, 0.0, 2.0 / 6.0), (spread_m, 0.0, 1.0 / 6.0), (-spread_m, 0.0, 1.0 / 6.0),
+                                  (0.0, spread_m, 1.0 / 6.0), (0.0, -spread_m, 1.0 / 6.0)):
+                    column[n_z], column[n_z + 1] = sx + dx, sy + dy
+                    _accumulate_column(prob, column, w, geo, layer_z, vz_dt, prior)
+            else:
+                column[n_z], column[n_z + 1] = sx, sy
+                _accumulate_column(prob, column, 1.0, geo, layer_z, vz_dt, prior)
+            for k in range(n_z):
+                p = survival * column[k] + birth * (1.0 - column[k])
+                out[i, j, k] = min(max(p, eps), 1.0 - eps)
+
+
+@kernel
+def collision_probability(prob, mask):
+    """(20): 1 - prod over S_R of (1 - p), computed as a sum of logs."""
+    log_free = 0.0
+    n_rho, n_psi, n_z = prob.shape
+    for i in range(n_rho):
+        for j in range(n_psi):
+            for k in range(n_z):
+                if mask[i, j, k]:
+                    log_free += math.log1p(-prob[i, j, k])
+    return -math.expm1(log_free)
+
+
+@kernel
+def near_obstacles(prob, geo, p_min, reach_rho, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z, out):
+    """Bins with p > p_min within reach: rows (x, y, z, log(1 - p)); returns how many were written."""
+    n_rho, n_psi, n_z = prob.shape
+    count = 0
+    for i in range(n_rho):
+        rho = ring_rho[i]
+        if rho > reach_rho:
+            break
+        for j in range(n_psi):
+            for k in range(n_z):
+                p = prob[i, j, k]
+                z = layer_z[k]
+                if p > p_min and z_lo <= z <= z_hi and count < out.shape[0]:
+                    out[count, 0] = rho * sector_cos[j]
+                    out[count, 1] = rho * sector_sin[j]
+                    out[count, 2] = z
+                    out[count, 3] = math.log1p(-p)
+                    count += 1
+    return count
+
+
+@kernel
+def candidate_costs(obstacles, count, displacements, restricted_rho, z_min, z_max, w_t, costs):
+    """Paper (21), collision part: sum over steps of w_t (1 - prod over S_R of (1 - p)).
+
+    displacements: (n_candidates, n_steps, 3) vehicle displacement at each step; an obstacle bin at
+    c enters S_R after a displacement delta when |c_xy - delta_xy| < restricted_rho and
+    z_min < c_z - delta_z < z_max. Adds into costs[n_candidates].
+    """
+    n_candidates, n_steps, _ = displacements.shape
+    r2 = restricted_rho * restricted_rho
+    for a in range(n_candidates):
+        total = 0.0
+        for t in range(n_steps):
+            dx, dy, dz = displacements[a, t, 0], displacements[a, t, 1], displacements[a, t, 2]
+            log_free = 0.0
+            for o in range(count):
+                ex = obstacles[o, 0] - dx
+                ey = obstacles[o, 1] - dy
+                ez = obstacles[o, 2] - dz
+                if ex * ex + ey * ey < r2 and z_min < ez < z_max:
+                    log_free += obstacles[o, 3]
+            total += w_t * -math.expm1(log_free)
+        costs[a] += total
+
+
+@kernel
+def repulsion(prob, mask, p_min, gain, ring_rho, sector_cos, sector_sin):
+    """Paper (22): u_A = sum over S_O of -a p_i / (1 - prod(1 - p)) x_i / |x_i|, S_O = S_Rb bins with p > p_min."""
+    n_rho, n_psi, n_z = prob.shape
+    log_free = 0.0
+    sx, sy = 0.0, 0.0
+    for i in range(n_rho):
+        for j in range(n_psi):
+            for k in range(n_z):
+                p = prob[i, j, k]
+                if mask[i, j, k] and p > p_min:
+                    log_free += math.log1p(-p)
+                    sx += p * sector_cos[j]
+                    sy += p * sector_sin[j]
+    joint = -math.expm1(log_free)
+    if joint <= 0.0:
+        return 0.0, 0.0
+    return -gain * sx / joint, -gain * sy / joint

@@ -1,0 +1,157 @@
+"""The obstacle state: a bin-occupancy filter over S, updated from depth frames and moved with the
+estimated motion (paper section V-A). Checks shapes and dtypes once, then calls the kernels."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from occupancy import _kernels as k
+from occupancy.geometry import DepthCamera, Region
+
+
+@dataclass(frozen=True, slots=True)
+class BofSettings:
+    p_detect: float = 0.9
+    """P_D: a bin holding an obstacle produces enough hits."""
+    p_false_alarm: float = 0.02
+    """P_FA: an empty bin produces enough hits (noise, flying pixels)."""
+    eps: float = 1e-6
+    """Probabilities are kept in [eps, 1 - eps]."""
+    prior: float = 1e-6
+    """Bins entering S from outside; small, because (20) multiplies over every bin of S_R."""
+    survival_per_s: float = 0.85
+    """Fraction of an occupancy kept per second where the camera does not look (memory)."""
+    birth_per_s: float = 1e-7
+    """Kept small enough that the equilibrium of empty bins, birth / (1 - survival), stays below eps."""
+    hit_fraction: float = 0.03
+    """Detection threshold: this fraction of the pixels a bin's face covers at its range ..."""
+    min_hits: int = 4
+    """... and never fewer than this."""
+    grid_width_px: int = 160
+    """Depth frames are min-pooled to this width first (conservative: the nearest depth is kept)."""
+    block_px: int = 4
+    """Side, in pooled pixels, of the image blocks whose nearest depth decides which bins are seen free."""
+    min_valid_fraction: float = 0.5
+    """A block with fewer valid pixels observes nothing (invalid pixels are not free space)."""
+    free_margin_m: float = 0.1
+    """A bin is free only if it lies this far in front of the nearest surface of its block."""
+    floor_margin_m: float = 0.15
+    """Points within this of the floor (from the estimated ground distance) are not obstacles."""
+    ceiling_height_m: float | None = None
+    """If set, points this far above the floor (minus the margin) are not obstacles either."""
+    min_spread_m: float = 0.005
+    """Below this displacement uncertainty per step, prediction skips the spreading stencil."""
+
+
+@dataclass(frozen=True, slots=True)
+class UpdateStats:
+    detections: int
+    free: int
+    valid_pixels: int
+
+
+def pooled_camera(camera: DepthCamera, factor: int) -> DepthCamera:
+    """The pinhole model of a factor x factor pooled image (pixel centres move with the cells)."""
+    if factor == 1:
+        return camera
+    return replace(camera, width=camera.width // factor, height=camera.height // factor, fx=camera.fx / factor,
+                   fy=camera.fy / factor, cx=(camera.cx + 0.5) / factor - 0.5, cy=(camera.cy + 0.5) / factor - 0.5)
+
+
+class ObstacleMap:
+    def __init__(self, region: Region = Region(), camera: DepthCamera = DepthCamera(),
+                 settings: BofSettings = BofSettings()):
+        self.region, self.camera, self.settings = region, camera, settings
+        self._factor = max(1, camera.width // settings.grid_width_px)
+        grid = pooled_camera(camera, self._factor)
+        self.grid_camera = grid
+        if camera.width % self._factor or camera.height % self._factor or grid.width % settings.block_px \
+                or grid.height % settings.block_px:
+            raise ValueError(f"image {camera.width}x{camera.height} does not divide into pooling {self._factor} "
+                             f"and blocks of {settings.block_px}")
+        self._pooled = np.empty((grid.height, grid.width), dtype=np.uint16)
+        self.prob = np.full(region.shape, settings.prior, dtype=np.float32)
+        self._next = np.empty_like(self.prob)
+        self.hits = np.zeros(region.shape, dtype=np.int32)
+        self.observed = np.zeros(region.shape, dtype=np.int8)
+        self._block_min = np.empty((grid.height // settings.block_px, grid.width // settings.block_px), np.float32)
+        self._block_valid = np.empty(self._block_min.shape, dtype=np.int32)
+        self._bin_of_pixel = np.empty((grid.height, grid.width), dtype=np.int32)
+        self._rays = grid.rays_c()
+        self._geo = np.array([region.rho_max_m, region.d_rho_m, region.n_rho, region.n_psi, region.d_psi_rad,
+                              region.z_min_m, region.d_z_m, region.n_z], dtype=np.float64)
+        self.ring_rho = region.rho_centres()
+        psi = region.psi_centres()
+        self.sector_cos, self.sector_sin = np.cos(psi), np.sin(psi)
+        self.layer_z = region.z_centres()
+        expected_px = region.d_psi_rad * grid.fx * region.d_z_m * grid.fy / self.ring_rho
+        self._ring_threshold = np.maximum(settings.min_hits, settings.hit_fraction * expected_px)
+        self._upd = np.array([settings.p_detect, settings.p_false_alarm, settings.eps, settings.min_valid_fraction,
+                              settings.free_margin_m], dtype=np.float64)
+        self.restricted = region.restricted_mask()
+        self.boundary = region.boundary_mask()
+
+    def reset(self) -> None:
+        self.prob.fill(self.settings.prior)
+
+    def _meas(self, ground_distance_m: float) -> np.ndarray:
+        s, c = self.settings, self.grid_camera
+        floor_z = ground_distance_m - s.floor_margin_m if math.isfinite(ground_distance_m) else math.inf
+        ceiling_z = -math.inf
+        if s.ceiling_height_m is not None and math.isfinite(ground_distance_m):
+            ceiling_z = ground_distance_m - s.ceiling_height_m + s.floor_margin_m
+        return np.array([c.fx, c.fy, c.cx, c.cy, c.range_min_m, c.range_max_m, floor_z, ceiling_z, s.block_px])
+
+    def update(self, depth_mm: np.ndarray, roll_rad: float, pitch_rad: float, ground_distance_m: float) -> UpdateStats:
+        """Measurement update from one depth frame (uint16 millimetres, 0 = no data)."""
+        c = self.camera
+        if depth_mm.shape != (c.height, c.width) or depth_mm.dtype != np.uint16:
+            raise ValueError(f"depth frame must be uint16 {c.height}x{c.width}, got {depth_mm.dtype} {depth_mm.shape}")
+        if not (math.isfinite(roll_rad) and math.isfinite(pitch_rad)):
+            raise ValueError("roll and pitch must be finite")
+        R_hc, t_h = c.pose_h(roll_rad, pitch_rad)
+        meas = self._meas(ground_distance_m)
+        if self._factor > 1:
+            k.pool_min(depth_mm, self._factor, self._pooled)
+            depth_mm = self._pooled
+        k.measure(depth_mm, self._rays, R_hc, t_h, self._geo, meas, self.hits, self._block_min, self._block_valid,
+                  self._bin_of_pixel)
+        detections = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid, np.ascontiguousarray(R_hc.T),
+                                  t_h, self._geo, meas, self._upd, self.ring_rho, self._ring_threshold,
+                                  self.sector_cos, self.sector_sin, self.layer_z, self.observed)
+        return UpdateStats(int(detections), int(np.count_nonzero(self.observed < 0)), int(self._block_valid.sum()))
+
+    def predict(self, velocity_h_mps: tuple[float, float, float], yaw_rate_radps: float, dt_s: float,
+                velocity_sigma_mps: float = 0.0) -> None:
+        """Move the state by the vehicle's motion over dt_s (velocity in H, yaw rate about Z_H)."""
+        if not (dt_s >= 0.0 and math.isfinite(dt_s)) or not all(math.isfinite(v) for v in (*velocity_h_mps, yaw_rate_radps)):
+            raise ValueError("predict needs finite velocity, yaw rate and dt >= 0")
+        s = self.settings
+        spread = velocity_sigma_mps * dt_s
+        survival = s.survival_per_s ** dt_s
+        birth = 1.0 - (1.0 - s.birth_per_s) ** dt_s
+        vx, vy, vz = velocity_h_mps
+        k.predict(self.prob, self._next, self._geo, vx * dt_s, vy * dt_s, vz * dt_s, yaw_rate_radps * dt_s,
+                  spread if spread >= s.min_spread_m else 0.0, survival, birth, s.prior, s.eps, self.ring_rho,
+                  self.sector_cos, self.sector_sin, self.layer_z)
+        self.prob, self._next = self._next, self.prob
+
+    def collision_probability(self) -> float:
+        """Paper (20) over S_R."""
+        return float(k.collision_probability(self.prob, self.restricted))
+
+    @property
+    def nbytes(self) -> int:
+        return self.prob.nbytes + self._next.nbytes + self.hits.nbytes + self.observed.nbytes
+
+
+def warm_up() -> None:
+    obstacle_map = ObstacleMap()
+    obstacle_map.update(np.full((240, 320), 2000, dtype=np.uint16), 0.0, 0.0, 1.0)
+    obstacle_map.predict((0.1, 0.0, 0.0), 0.1, 0.033, 0.5)
+    obstacle_map.collision_probability()
+    from occupancy.avoidance import Avoidance, OperatorCommand
+    Avoidance(obstacle_map).step(OperatorCommand((0.3, 0.0, 0.0), 0.0), 0.033)
