@@ -331,35 +331,66 @@ def predict(prob, out, geo, vx_dt, vy_dt, vz_dt, yaw_dt, spread_m, survival, bir
 
 
 @kernel
-def collision_probability(prob, mask):
-    """(20): 1 - prod over S_R of (1 - p), computed as a sum of logs."""
-    log_free = 0.0
+def decay(prob, survival, birth, eps):
+    """The BOF's Markov prediction without motion: p = survival p + birth (1 - p), clipped."""
     n_rho, n_psi, n_z = prob.shape
     for i in range(n_rho):
         for j in range(n_psi):
             for k in range(n_z):
-                if mask[i, j, k]:
+                p = survival * prob[i, j, k] + birth * (1.0 - prob[i, j, k])
+                prob[i, j, k] = min(max(p, eps), 1.0 - eps)
+
+
+@kernel
+def _to_h(pose, x, y, z):
+    """Grid coordinates -> H: p_h = R_z(-heading) (c - offset); pose = [dx, dy, dz, cos h, sin h]."""
+    ex, ey = x - pose[0], y - pose[1]
+    return pose[3] * ex + pose[4] * ey, -pose[4] * ex + pose[3] * ey, z - pose[2]
+
+
+@kernel
+def collision_probability(prob, pose, restricted_rho, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z):
+    """(20): 1 - prod over S_R of (1 - p), as a sum of logs; S_R around the vehicle's pose in the grid."""
+    n_rho, n_psi, n_z = prob.shape
+    reach = restricted_rho + math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
+    r2 = restricted_rho * restricted_rho
+    log_free = 0.0
+    for i in range(n_rho):
+        rho = ring_rho[i]
+        if rho > reach + 0.1:
+            break
+        for j in range(n_psi):
+            hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
+            if hx * hx + hy * hy >= r2:
+                continue
+            for k in range(n_z):
+                hz = layer_z[k] - pose[2]
+                if z_lo < hz < z_hi:
                     log_free += math.log1p(-prob[i, j, k])
     return -math.expm1(log_free)
 
 
 @kernel
-def near_obstacles(prob, geo, p_min, reach_rho, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z, out):
-    """Bins with p > p_min within reach: rows (x, y, z, log(1 - p)); returns how many were written."""
+def near_obstacles(prob, pose, p_min, reach_rho, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z, out):
+    """Bins with p > p_min within reach of the vehicle: rows (x, y, z in H, log(1 - p)); returns the count."""
     n_rho, n_psi, n_z = prob.shape
+    limit = reach_rho + math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
     count = 0
     for i in range(n_rho):
         rho = ring_rho[i]
-        if rho > reach_rho:
+        if rho > limit + 0.1:
             break
         for j in range(n_psi):
+            hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
+            if hx * hx + hy * hy > reach_rho * reach_rho:
+                continue
             for k in range(n_z):
                 p = prob[i, j, k]
-                z = layer_z[k]
-                if p > p_min and z_lo <= z <= z_hi and count < out.shape[0]:
-                    out[count, 0] = rho * sector_cos[j]
-                    out[count, 1] = rho * sector_sin[j]
-                    out[count, 2] = z
+                hz = layer_z[k] - pose[2]
+                if p > p_min and z_lo <= hz <= z_hi and count < out.shape[0]:
+                    out[count, 0] = hx
+                    out[count, 1] = hy
+                    out[count, 2] = hz
                     out[count, 3] = math.log1p(-p)
                     count += 1
     return count
@@ -391,19 +422,34 @@ def candidate_costs(obstacles, count, displacements, restricted_rho, z_min, z_ma
 
 
 @kernel
-def repulsion(prob, mask, p_min, gain, ring_rho, sector_cos, sector_sin):
-    """Paper (22): u_A = sum over S_O of -a p_i / (1 - prod(1 - p)) x_i / |x_i|, S_O = S_Rb bins with p > p_min."""
+def repulsion(prob, pose, restricted_rho, width, z_lo, z_hi, p_min, gain, ring_rho, sector_cos, sector_sin, layer_z):
+    """Paper (22): u_A = sum over S_O of -a p_i / (1 - prod(1 - p)) x_i / |x_i|, S_O = S_Rb bins with p > p_min.
+
+    S_Rb: the bins of S_R within `width` of its cylindrical wall, around the vehicle's pose; x_i in H.
+    """
     n_rho, n_psi, n_z = prob.shape
+    reach = restricted_rho + math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
+    inner2 = (restricted_rho - width) ** 2
+    outer2 = restricted_rho * restricted_rho
     log_free = 0.0
     sx, sy = 0.0, 0.0
     for i in range(n_rho):
+        rho = ring_rho[i]
+        if rho > reach + 0.1:
+            break
         for j in range(n_psi):
+            hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
+            r2 = hx * hx + hy * hy
+            if r2 < inner2 or r2 >= outer2 or r2 == 0.0:
+                continue
+            norm = math.sqrt(r2)
             for k in range(n_z):
                 p = prob[i, j, k]
-                if mask[i, j, k] and p > p_min:
+                hz = layer_z[k] - pose[2]
+                if p > p_min and z_lo < hz < z_hi:
                     log_free += math.log1p(-p)
-                    sx += p * sector_cos[j]
-                    sy += p * sector_sin[j]
+                    sx += p * hx / norm
+                    sy += p * hy / norm
     joint = -math.expm1(log_free)
     if joint <= 0.0:
         return 0.0, 0.0

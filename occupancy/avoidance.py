@@ -11,9 +11,11 @@ of changing the operator's input follow: w_psi |d psi| (rad) + w_z |d u_z| (m/s)
 two terms the paper leaves implicit: w_rho (1 - scale), so that slowing down is not free, and
 w_switch |d psi - previous d psi|, so that the choice does not ping-pong between two equally good
 sides (a wall straight ahead, a corner). Why these numbers: the horizon (1.25 s, 5 steps) covers
-the stopping distance at the 1 m/s speed limit plus the 0.5 m of S_R; 11 directions x 4 speeds x 3
-climbs + stop = 135 candidates keep one optimisation within a millisecond; w_rho = 5 makes stopping
-dearer than turning up to 95 degrees, so the vehicle slides along a wall instead of stopping at it.
+the stopping distance at the 1 m/s speed limit plus the 0.5 m of S_R; 11 directions x 4 speeds x 5
+climbs + 5 stops = 225 candidates keep one optimisation within a millisecond; w_rho = 5 makes
+stopping dearer than turning up to 95 degrees, so the vehicle slides along a wall at an angle
+instead of stopping at it, and dearer than slowing down while climbing 0.5 m/s, so that it goes
+over or under a beam instead of waiting in front of it.
 
 Evaluating (21) only needs the bins that can reach S_R within the horizon and that are not
 negligible (p > p_min): they are gathered once per step, and each candidate sums their log(1 - p)
@@ -47,10 +49,11 @@ class AvoidanceSettings:
     steps: int = 5
     direction_offsets_deg: tuple[float, ...] = (0.0, 15.0, 30.0, 45.0, 60.0, 90.0)
     speed_scales: tuple[float, ...] = (1.0, 0.7, 0.4, 0.15)
-    climb_offsets_mps: tuple[float, ...] = (0.0, -0.3, 0.3)
+    climb_offsets_mps: tuple[float, ...] = (0.0, -0.25, 0.25, -0.5, 0.5)
     """Added to the operator's vertical speed (H z-down: negative climbs)."""
-    p_min: float = 1e-3
-    """Bins below this occupancy are ignored by (21)."""
+    p_min: float = 0.05
+    """Bins below this occupancy are ignored by (21): the faint tails that interpolating the state
+    leaves around surfaces (and single false alarms) would otherwise add up over S_R."""
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -121,7 +124,7 @@ class Avoidance:
         # Only bins that some candidate can bring into S_R within the horizon matter.
         reach = region.restricted_rho_m + speed * s.horizon_s + region.d_rho_m
         z_reach = float(np.max(np.abs(vz))) * s.horizon_s + region.d_z_m
-        count = k.near_obstacles(m.prob, m._geo, s.p_min, reach, region.restricted_z_min_m - z_reach,  # noqa: SLF001
+        count = k.near_obstacles(m.prob, m.pose, s.p_min, reach, region.restricted_z_min_m - z_reach,
                                  region.restricted_z_max_m + z_reach, m.ring_rho, m.sector_cos, m.sector_sin,
                                  m.layer_z, self._obstacles)
         self._costs[:] = (s.w_psi * np.abs(offsets) + s.w_z * np.abs(climbs) + s.w_rho * (1.0 - scales)
@@ -146,8 +149,10 @@ class Avoidance:
         else:
             passive, offset, scale, climb, collision = np.zeros(3), 0.0, 0.0, 0.0, 0.0
             self._previous_offset = 0.0
-        ax, ay = k.repulsion(m.prob, m.boundary, s.active_p_min, s.active_gain_mps, m.ring_rho, m.sector_cos,
-                             m.sector_sin)
+        region = m.region
+        ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m, region.restricted_z_min_m,
+                             region.restricted_z_max_m, s.active_p_min, s.active_gain_mps, m.ring_rho, m.sector_cos,
+                             m.sector_sin, m.layer_z)
         active = np.array([ax, ay])
         norm = math.hypot(ax, ay)
         if norm > s.active_max_mps:

@@ -43,7 +43,11 @@ class BofSettings:
     ceiling_height_m: float | None = None
     """If set, points this far above the floor (minus the margin) are not obstacles either."""
     min_spread_m: float = 0.005
-    """Below this displacement uncertainty per step, prediction skips the spreading stencil."""
+    """Below this accumulated displacement uncertainty, re-centring skips the spreading stencil."""
+    recentre_m: float = 0.3
+    """The grid stays put in the world while the vehicle moves in it (exact, no resampling); once the
+    vehicle is this far from the grid's centre, horizontally or vertically, the grid is resampled
+    around it (one interpolation). Resampling every frame would smear the memory."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,18 +95,29 @@ class ObstacleMap:
         self._ring_threshold = np.maximum(settings.min_hits, settings.hit_fraction * expected_px)
         self._upd = np.array([settings.p_detect, settings.p_false_alarm, settings.eps, settings.min_valid_fraction,
                               settings.free_margin_m], dtype=np.float64)
-        self.restricted = region.restricted_mask()
-        self.boundary = region.boundary_mask()
+        self.pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
+        self._heading = 0.0
+        self._spread_var = 0.0
+        self.recentres = 0
 
     def reset(self) -> None:
         self.prob.fill(self.settings.prior)
+        self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
+        self._heading = 0.0
+        self._spread_var = 0.0
+
+    # The vehicle's pose in the grid: position `pose[0:3]` and heading (cos, sin) in `pose[3:5]`.
+    def _grid_from_h(self) -> np.ndarray:
+        c, s = self.pose[3], self.pose[4]
+        return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
     def _meas(self, ground_distance_m: float) -> np.ndarray:
         s, c = self.settings, self.grid_camera
-        floor_z = ground_distance_m - s.floor_margin_m if math.isfinite(ground_distance_m) else math.inf
+        dz = self.pose[2]
+        floor_z = ground_distance_m - s.floor_margin_m + dz if math.isfinite(ground_distance_m) else math.inf
         ceiling_z = -math.inf
         if s.ceiling_height_m is not None and math.isfinite(ground_distance_m):
-            ceiling_z = ground_distance_m - s.ceiling_height_m + s.floor_margin_m
+            ceiling_z = ground_distance_m - s.ceiling_height_m + s.floor_margin_m + dz
         return np.array([c.fx, c.fy, c.cx, c.cy, c.range_min_m, c.range_max_m, floor_z, ceiling_z, s.block_px])
 
     def update(self, depth_mm: np.ndarray, roll_rad: float, pitch_rad: float, ground_distance_m: float) -> UpdateStats:
@@ -113,35 +128,62 @@ class ObstacleMap:
         if not (math.isfinite(roll_rad) and math.isfinite(pitch_rad)):
             raise ValueError("roll and pitch must be finite")
         R_hc, t_h = c.pose_h(roll_rad, pitch_rad)
+        R_gh = self._grid_from_h()
+        R_gc, t_g = R_gh @ R_hc, R_gh @ t_h + self.pose[:3]
         meas = self._meas(ground_distance_m)
         if self._factor > 1:
             k.pool_min(depth_mm, self._factor, self._pooled)
             depth_mm = self._pooled
-        k.measure(depth_mm, self._rays, R_hc, t_h, self._geo, meas, self.hits, self._block_min, self._block_valid,
+        k.measure(depth_mm, self._rays, R_gc, t_g, self._geo, meas, self.hits, self._block_min, self._block_valid,
                   self._bin_of_pixel)
-        detections = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid, np.ascontiguousarray(R_hc.T),
-                                  t_h, self._geo, meas, self._upd, self.ring_rho, self._ring_threshold,
+        detections = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid, np.ascontiguousarray(R_gc.T),
+                                  t_g, self._geo, meas, self._upd, self.ring_rho, self._ring_threshold,
                                   self.sector_cos, self.sector_sin, self.layer_z, self.observed)
         return UpdateStats(int(detections), int(np.count_nonzero(self.observed < 0)), int(self._block_valid.sum()))
 
     def predict(self, velocity_h_mps: tuple[float, float, float], yaw_rate_radps: float, dt_s: float,
                 velocity_sigma_mps: float = 0.0) -> None:
-        """Move the state by the vehicle's motion over dt_s (velocity in H, yaw rate about Z_H)."""
+        """Move the vehicle through the grid over dt_s (velocity in H, yaw rate about Z_H), apply the
+        BOF's survival and birth, and re-centre the grid on the vehicle when it has moved far enough."""
         if not (dt_s >= 0.0 and math.isfinite(dt_s)) or not all(math.isfinite(v) for v in (*velocity_h_mps, yaw_rate_radps)):
             raise ValueError("predict needs finite velocity, yaw rate and dt >= 0")
         s = self.settings
-        spread = velocity_sigma_mps * dt_s
+        self.pose[:3] += self._grid_from_h() @ (np.asarray(velocity_h_mps, dtype=float) * dt_s)
+        self._heading += yaw_rate_radps * dt_s
+        self.pose[3], self.pose[4] = math.cos(self._heading), math.sin(self._heading)
+        self._spread_var += (velocity_sigma_mps * dt_s) ** 2
         survival = s.survival_per_s ** dt_s
         birth = 1.0 - (1.0 - s.birth_per_s) ** dt_s
-        vx, vy, vz = velocity_h_mps
-        k.predict(self.prob, self._next, self._geo, vx * dt_s, vy * dt_s, vz * dt_s, yaw_rate_radps * dt_s,
-                  spread if spread >= s.min_spread_m else 0.0, survival, birth, s.prior, s.eps, self.ring_rho,
-                  self.sector_cos, self.sector_sin, self.layer_z)
+        k.decay(self.prob, survival, birth, s.eps)
+        if math.hypot(self.pose[0], self.pose[1]) > s.recentre_m or abs(self.pose[2]) > s.recentre_m:
+            self.recentre()
+
+    def recentre(self) -> None:
+        """Resample the grid around the vehicle, aligned with H (one trilinear interpolation)."""
+        s = self.settings
+        spread = math.sqrt(self._spread_var)
+        dx, dy, dz = self.pose[:3]
+        k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading, spread if spread >= s.min_spread_m else 0.0,
+                  1.0, 0.0, s.prior, s.eps, self.ring_rho, self.sector_cos, self.sector_sin, self.layer_z)
         self.prob, self._next = self._next, self.prob
+        self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
+        self._heading = 0.0
+        self._spread_var = 0.0
+        self.recentres += 1
 
     def collision_probability(self) -> float:
-        """Paper (20) over S_R."""
-        return float(k.collision_probability(self.prob, self.restricted))
+        """Paper (20) over S_R (around the vehicle, wherever it is in the grid)."""
+        r = self.region
+        return float(k.collision_probability(self.prob, self.pose, r.restricted_rho_m, r.restricted_z_min_m,
+                                             r.restricted_z_max_m, self.ring_rho, self.sector_cos, self.sector_sin,
+                                             self.layer_z))
+
+    def occupancy_h(self, p_min: float) -> np.ndarray:
+        """(N, 4) rows (x, y, z in H, p) of every bin above p_min: for views and tests."""
+        idx = np.argwhere(self.prob > p_min)
+        c = self.region.centres_h()[idx[:, 0], idx[:, 1], idx[:, 2]]
+        h = (c - self.pose[:3]) @ self._grid_from_h()  # R^T (c - offset), row-wise
+        return np.column_stack([h, self.prob[idx[:, 0], idx[:, 1], idx[:, 2]]])
 
     @property
     def nbytes(self) -> int:
