@@ -27,14 +27,14 @@ UPD_SIZE = 5
 
 @kernel
 def fast_atan2(y, x):
-    """atan2 with a rational-free polynomial, max error about 1e-5 rad (bins are 0.1 rad)."""
+    """atan2 from the Abramowitz-Stegun 4.4.47 polynomial on [0, 1]: error about 1e-5 rad (sectors: 0.1 rad)."""
     ax, ay = abs(x), abs(y)
     big = max(ax, ay)
     if big == 0.0:
         return 0.0
     a = min(ax, ay) / big
     s = a * a
-    r = ((-0.0464964749 * s + 0.15931422) * s - 0.327622764) * s * a + a
+    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
     if ay > ax:
         r = 1.5707963267948966 - r
     if x < 0.0:
@@ -89,7 +89,8 @@ def measure(depth_mm, rays, R_hc, t_h, geo, meas, hits, block_min, block_valid, 
             big = max(ax, ay) + np.float32(1e-30)
             a = min(ax, ay) / big
             sq = a * a
-            r = ((np.float32(-0.0464964749) * sq + np.float32(0.15931422)) * sq - np.float32(0.327622764)) * sq * a + a
+            r = a * (np.float32(0.9998660) + sq * (np.float32(-0.3302995) + sq * (np.float32(0.1801410) + sq * (
+                np.float32(-0.0851330) + sq * np.float32(0.0208351)))))
             r = half_pi32 - r if ay > ax else r
             r = pi32 - r if x < 0 else r
             r = -r if y < 0 else r

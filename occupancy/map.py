@@ -79,7 +79,7 @@ class ObstacleMap:
         self._pooled = np.empty((grid.height, grid.width), dtype=np.uint16)
         self.prob = np.full(region.shape, settings.prior, dtype=np.float32)
         self._next = np.empty_like(self.prob)
-        self.hits = np.zeros(region.shape, dtype=np.int32)
+        self.hits = np.zeros(region.shape, dtype=np.int16)  # pooled frames have at most 160 x 120 points
         self.observed = np.zeros(region.shape, dtype=np.int8)
         self._block_min = np.empty((grid.height // settings.block_px, grid.width // settings.block_px), np.float32)
         self._block_valid = np.empty(self._block_min.shape, dtype=np.int32)

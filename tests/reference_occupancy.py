@@ -1,0 +1,131 @@
+"""Plain-NumPy references of the occupancy kernels, vectorised and written for clarity."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from occupancy.geometry import Region
+
+
+def fast_atan2(y, x):
+    """The kernels' polynomial arctangent (so that bin boundaries agree), vectorised."""
+    ax, ay = np.abs(x), np.abs(y)
+    a = np.minimum(ax, ay) / (np.maximum(ax, ay) + 1e-30)
+    s = a * a
+    r = a * (0.9998660 + s * (-0.3302995 + s * (0.1801410 + s * (-0.0851330 + s * 0.0208351))))
+    r = np.where(ay > ax, math.pi / 2 - r, r)
+    r = np.where(x < 0, math.pi - r, r)
+    return np.where(y < 0, -r, r)
+
+
+def measure(depth_mm, rays, R_hc, t_h, region: Region, range_min, range_max, floor_z, ceiling_z):
+    d = depth_mm.astype(np.float64) * 0.001
+    p = (rays.astype(np.float64) * d[..., None]) @ R_hc.T + t_h
+    x, y, z = p[..., 0], p[..., 1], p[..., 2]
+    fk = (z - region.z_min_m) / region.d_z_m
+    rho = np.hypot(x, y)
+    ok = (d >= range_min) & (d <= range_max) & (z <= floor_z) & (z >= ceiling_z) & (fk >= 0) & (fk < region.n_z) \
+        & (rho < region.rho_max_m)
+    i = (rho[ok] / region.d_rho_m).astype(int)
+    j = np.minimum(((fast_atan2(y[ok], x[ok]) + math.pi) / region.d_psi_rad).astype(int), region.n_psi - 1)
+    hits = np.zeros(region.shape, dtype=np.int64)
+    np.add.at(hits, (i, j, fk[ok].astype(int)), 1)
+    return hits
+
+
+def block_statistics(depth_mm, block):
+    h, w = depth_mm.shape
+    tiles = depth_mm.reshape(h // block, block, w // block, block).swapaxes(1, 2).reshape(h // block, w // block, -1)
+    valid = (tiles > 0).sum(axis=2)
+    nearest = np.where(tiles > 0, tiles, 65535).min(axis=2) * 0.001
+    return np.where(valid > 0, nearest, np.inf), valid
+
+
+def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, region, fx, fy, cx, cy, range_min, block,
+               threshold, p_d, p_fa, eps, min_valid_fraction, margin):
+    c = region.centres_h() - t_h
+    pc = c @ R_ch.T
+    with np.errstate(divide="ignore", invalid="ignore"):
+        u = fx * pc[..., 0] / pc[..., 2] + cx
+        v = fy * pc[..., 1] / pc[..., 2] + cy
+    n_bv, n_bu = block_min.shape
+    in_view = (pc[..., 2] >= range_min) & (u >= 0) & (v >= 0) & (u < n_bu * block) & (v < n_bv * block)
+    detected = in_view & (hits >= threshold[:, None, None])
+    bu = np.clip(np.where(in_view, u, 0).astype(int) // block, 0, n_bu - 1)
+    bv = np.clip(np.where(in_view, v, 0).astype(int) // block, 0, n_bv - 1)
+    free = in_view & ~detected & (block_valid[bv, bu] >= min_valid_fraction * block * block) \
+        & (pc[..., 2] + margin < block_min[bv, bu])
+    p = prob.astype(np.float64)
+    p_det = p_d * p / (p_d * p + p_fa * (1 - p))
+    p_free = (1 - p_d) * p / ((1 - p_d) * p + (1 - p_fa) * (1 - p))
+    out = np.where(detected, p_det, np.where(free, p_free, p))
+    return np.where(detected | free, np.clip(out, eps, 1 - eps), p), detected, free
+
+
+def sample(prob, region: Region, x, y, z, outside):
+    """Trilinear interpolation with psi wrapping (vectorised over points)."""
+    n_rho, n_psi, n_z = prob.shape
+    rho = np.hypot(x, y)
+    out_of_s = (rho >= region.rho_max_m) | (z < region.z_min_m) | (z >= region.z_min_m + n_z * region.d_z_m)
+    fr = np.clip(rho / region.d_rho_m - 0.5, 0, n_rho - 1)
+    fp = (fast_atan2(y, x) + math.pi) / region.d_psi_rad - 0.5
+    fz = np.clip((z - region.z_min_m) / region.d_z_m - 0.5, 0, n_z - 1)
+    i0 = np.minimum(fr.astype(int), n_rho - 2)
+    k0 = np.minimum(fz.astype(int), n_z - 2)
+    jf = np.floor(fp)
+    wr, wz, wp = fr - i0, fz - k0, fp - jf
+    j0 = jf.astype(int) % n_psi
+    j1 = (j0 + 1) % n_psi
+    i1, k1 = np.minimum(i0 + 1, n_rho - 1), np.minimum(k0 + 1, n_z - 1)
+    P = prob.astype(np.float64)
+
+    def lerp_z(i, j):
+        return P[i, j, k0] * (1 - wz) + P[i, j, k1] * wz
+
+    value = (lerp_z(i0, j0) * (1 - wp) + lerp_z(i0, j1) * wp) * (1 - wr) + (lerp_z(i1, j0) * (1 - wp) + lerp_z(i1, j1) * wp) * wr
+    return np.where(out_of_s, outside, value)
+
+
+def recentre(prob, region, dx, dy, dz, yaw, prior, eps):
+    c = region.centres_h()
+    cy_, sy_ = math.cos(yaw), math.sin(yaw)
+    sx = cy_ * c[..., 0] - sy_ * c[..., 1] + dx
+    sy = sy_ * c[..., 0] + cy_ * c[..., 1] + dy
+    return np.clip(sample(prob, region, sx, sy, c[..., 2] + dz, prior), eps, 1 - eps)
+
+
+def to_h(region, pose):
+    c = region.centres_h()
+    e = c - np.asarray(pose[:3])
+    cos_h, sin_h = pose[3], pose[4]
+    return np.stack([cos_h * e[..., 0] + sin_h * e[..., 1], -sin_h * e[..., 0] + cos_h * e[..., 1], e[..., 2]], axis=-1)
+
+
+def collision_probability(prob, region, pose):
+    h = to_h(region, pose)
+    inside = (np.hypot(h[..., 0], h[..., 1]) < region.restricted_rho_m) & (h[..., 2] > region.restricted_z_min_m) \
+        & (h[..., 2] < region.restricted_z_max_m)
+    return 1.0 - np.prod(1.0 - prob[inside].astype(np.float64))
+
+
+def repulsion(prob, region, pose, p_min, gain):
+    h = to_h(region, pose)
+    r = np.hypot(h[..., 0], h[..., 1])
+    s_o = (r >= region.restricted_rho_m - region.boundary_width_m) & (r < region.restricted_rho_m) \
+        & (h[..., 2] > region.restricted_z_min_m) & (h[..., 2] < region.restricted_z_max_m) & (prob > p_min) & (r > 0)
+    p = prob[s_o].astype(np.float64)
+    if len(p) == 0:
+        return 0.0, 0.0
+    joint = 1.0 - np.prod(1.0 - p)
+    unit = h[s_o][:, :2] / r[s_o][:, None]
+    return tuple(-gain * (p[:, None] * unit).sum(axis=0) / joint)
+
+
+def candidate_costs(obstacles, displacements, restricted_rho, z_min, z_max, w_t):
+    """obstacles: (N, 4) rows (x, y, z, log(1 - p)); displacements (C, T, 3)."""
+    e = obstacles[None, None, :, :3] - displacements[:, :, None, :]
+    inside = (e[..., 0] ** 2 + e[..., 1] ** 2 < restricted_rho ** 2) & (e[..., 2] > z_min) & (e[..., 2] < z_max)
+    log_free = np.where(inside, obstacles[None, None, :, 3], 0.0).sum(axis=2)
+    return (w_t * -np.expm1(log_free)).sum(axis=1)

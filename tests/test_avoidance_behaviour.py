@@ -1,0 +1,122 @@
+"""What users rely on, flown in closed loop through rendered depth frames (sim/avoidance_run.py)."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from occupancy.avoidance import OperatorCommand
+from sim.avoidance_run import constant, fly
+from sim.depth_camera import Box, World, staircase_wall, wall_ahead
+
+RESTRICTED_RHO_M = 0.5
+
+
+def test_a_wall_ahead_stops_the_vehicle_before_it_enters_s_r():
+    flight = fly(World((wall_ahead(2.0),)), constant((0.5, 0.0, 0.0)), 10.0)
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+    assert abs(flight.velocity_h_mps[-1][0]) < 0.02  # however long the operator pushes
+    assert flight.position_ned_m[-1][0] > 0.8  # it did fly towards the wall first
+
+
+def test_a_wall_at_an_angle_makes_the_command_slide_along_it():
+    flight = fly(World(staircase_wall((1.5, -2.0), math.radians(45), 6.0)), constant((0.5, 0.0, 0.0)), 8.0)
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+    end = flight.position_ned_m[-1]
+    assert end[0] > 2.5 and end[1] > 0.5  # moved along the wall's direction (45 degrees)
+
+
+def test_a_gap_wider_than_the_robot_is_passed():
+    gap = World((Box((2.0, -5.0, -3.0), (2.2, -0.75, 0.0)), Box((2.0, 0.75, -3.0), (2.2, 5.0, 0.0))))
+    flight = fly(gap, constant((0.5, 0.0, 0.0)), 10.0)
+    assert flight.position_ned_m[-1][0] > 2.3  # through the wall line
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+
+
+def test_an_obstacle_out_of_view_after_a_90_degree_turn_is_still_avoided():
+    pillar = World((Box((1.4, -0.2, -3.0), (1.8, 0.2, 0.0)),))
+
+    def command(t, position, yaw):
+        if t < 2.0:
+            return OperatorCommand((0.0, 0.0, 0.0), 0.0)  # look at the pillar
+        if t < 2.0 + (math.pi / 2) / 0.8:
+            return OperatorCommand((0.0, 0.0, 0.0), -0.8)  # turn left: the pillar leaves the view
+        return OperatorCommand((0.0, 0.5, 0.0), 0.0)  # sideways (right in H) = towards the pillar
+
+    flight = fly(pillar, command, 10.0)
+    assert math.degrees(flight.yaw_rad[-1]) == pytest.approx(-90.0, abs=2.0)
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+
+
+def test_a_beam_across_the_path_is_passed_over_or_under():
+    beam = World((Box((2.0, -5.0, -1.15), (2.2, 5.0, -0.85)),))  # at the flight height of 1 m
+    flight = fly(beam, constant((0.5, 0.0, 0.0)), 10.0)
+    assert flight.position_ned_m[-1][0] > 2.6
+    heights = -flight.position_ned_m[:, 2]
+    assert heights.max() > 1.3 or heights.min() < 0.6
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+
+
+def speckle(rng, fraction=0.1, frames=60):
+    """Noise-only frames for the first `frames`: `fraction` of the pixels at random depths, the rest invalid."""
+
+    def override(n, depth):
+        if n >= frames:
+            return depth
+        frame = np.zeros_like(depth)
+        mask = rng.random(depth.shape) < fraction
+        frame[mask] = rng.integers(300, 4000, size=int(mask.sum()))
+        return frame
+
+    return override
+
+
+def test_noise_only_frames_leave_no_phantom_obstacle_once_the_scene_is_seen():
+    room = World((wall_ahead(3.0),))
+    flight = fly(room, constant((0.0, 0.0, 0.0)), 4.0, frame_override=speckle(np.random.default_rng(3)))
+    occupied = flight.obstacle_map.occupancy_h(0.5)
+    assert len(occupied) > 0 and occupied[:, 0].min() > 2.7  # only the wall at 3 m is left
+    assert flight.obstacle_map.collision_probability() < 0.01
+
+
+def test_false_alarms_nobody_can_clear_still_decay():
+    # Nothing in range returns depth, so the phantoms are never seen free: the survival
+    # probability alone must let them fade.
+    flight = fly(World((), floor_z_m=None), constant((0.0, 0.0, 0.0)), 12.0,
+                 frame_override=speckle(np.random.default_rng(4)))
+    assert len(flight.obstacle_map.occupancy_h(0.5)) == 0
+
+
+def test_drift_into_an_obstacle_is_pushed_back_by_the_active_term():
+    # No command; the estimate claims 8 cm/s towards the wall while the vehicle hovers still.
+    flight = fly(World((wall_ahead(0.8),)), constant((0.0, 0.0, 0.0)), 8.0, velocity_bias_h_mps=(0.08, 0.0, 0.0))
+    assert any(r.active_h_mps[0] < 0.0 for r in flight.results)
+    assert all(r.passive_h_mps == (0.0, 0.0, 0.0) for r in flight.results)
+    assert flight.position_ned_m[:, 0].min() < -0.1  # moved away from the wall
+
+
+def test_no_command_and_nothing_near_gives_exactly_zero():
+    flight = fly(World((wall_ahead(2.5),)), constant((0.0, 0.0, 0.0)), 3.0)
+    assert {r.velocity_h_mps for r in flight.results} == {(0.0, 0.0, 0.0)}
+
+
+def test_flying_low_over_the_floor_is_not_stopped_by_it():
+    flight = fly(World(()), constant((0.5, 0.0, 0.0)), 6.0, start_ned_m=(0.0, 0.0, -0.4))
+    assert flight.position_ned_m[-1][0] > 2.5
+    assert flight.obstacle_map.collision_probability() < 0.05
+
+
+def test_the_yaw_rate_passes_through():
+    flight = fly(World((wall_ahead(1.2),)), constant((0.5, 0.0, 0.0), 0.3), 2.0)
+    assert all(r.yaw_rate_radps == 0.3 for r in flight.results)
+
+
+def test_output_respects_speed_and_acceleration_limits():
+    flight = fly(World(()), constant((3.0, 0.0, 2.0)), 3.0)
+    velocities = np.array([r.velocity_h_mps for r in flight.results])
+    assert np.max(np.hypot(velocities[:, 0], velocities[:, 1])) <= 1.0 + 1e-9
+    assert np.max(np.abs(velocities[:, 2])) <= 0.5 + 1e-9
+    steps = np.linalg.norm(np.diff(velocities, axis=0), axis=1)
+    assert steps.max() <= 3.0 / 30.0 + 1e-9
