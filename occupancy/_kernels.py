@@ -45,66 +45,73 @@ def fast_atan2(y, x):
 
 
 @kernel
-def measure(depth_mm, rays, R_hc, t_h, geo, meas, hits, block_min, block_valid, bin_of_pixel):
+def measure(depth_mm, ray_x, ray_y, R_hc, t_h, geo, meas, hits, block_min, block_valid, scratch, bin_of_pixel):
     """Depth (uint16 mm, 0 = none) -> per-bin hits, and per-block nearest depth and valid count.
 
-    A pixel becomes a point in H (p = R_hc (ray * d) + t_h); it is counted in its bin if its depth is
-    within the sensor's range, it lies in S, and it is neither within the floor margin (z beyond
-    M_FLOOR_Z, H is z-down) nor above the ceiling limit (z below M_CEILING_Z).
-
-    Two passes: a branch-free one (float32, vectorisable) computes each pixel's flat bin index or -1
-    into `bin_of_pixel`, then a scatter counts them.
+    A pixel becomes a point in H (p = R_hc (ray * d) + t_h, the ray at unit depth); it is counted
+    in its bin if its depth is within the sensor's range, it lies in S, and it is neither within
+    the floor margin (z beyond M_FLOOR_Z, H is z-down) nor above the ceiling limit (z below
+    M_CEILING_Z). The work is split into simple loops over flat arrays so that the arithmetic
+    vectorises: coordinates, then angles, then bin indices (-1 for rejected pixels), then the
+    scatter. `scratch` is float32 (3, n_pixels); `bin_of_pixel` int32 (n_pixels,).
     """
     height, width = depth_mm.shape
     block_statistics(depth_mm, int(meas[M_BLOCK]), block_min, block_valid)
+    depth = depth_mm.reshape(-1)
+    n = depth.shape[0]
+    xs, ys, zs = scratch[0], scratch[1], scratch[2]
+    r00, r01, r02 = np.float32(R_hc[0, 0]), np.float32(R_hc[0, 1]), np.float32(R_hc[0, 2])
+    r10, r11, r12 = np.float32(R_hc[1, 0]), np.float32(R_hc[1, 1]), np.float32(R_hc[1, 2])
+    r20, r21, r22 = np.float32(R_hc[2, 0]), np.float32(R_hc[2, 1]), np.float32(R_hc[2, 2])
+    tx, ty, tz = np.float32(t_h[0]), np.float32(t_h[1]), np.float32(t_h[2])
+    milli = np.float32(0.001)
+    for p in range(n):
+        d = np.float32(depth[p]) * milli
+        rx, ry = ray_x[p] * d, ray_y[p] * d
+        xs[p] = r00 * rx + r01 * ry + r02 * d + tx
+        ys[p] = r10 * rx + r11 * ry + r12 * d + ty
+        zs[p] = r20 * rx + r21 * ry + r22 * d + tz
+    # psi by fast_atan2 (written out on float32), then rho^2 over x
+    pi32, half_pi32 = np.float32(math.pi), np.float32(math.pi / 2)
+    for p in range(n):
+        x, y = xs[p], ys[p]
+        ax, ay = abs(x), abs(y)
+        a = min(ax, ay) / (max(ax, ay) + np.float32(1e-30))
+        sq = a * a
+        r = a * (np.float32(0.9998660) + sq * (np.float32(-0.3302995) + sq * (np.float32(0.1801410) + sq * (
+            np.float32(-0.0851330) + sq * np.float32(0.0208351)))))
+        r = half_pi32 - r if ay > ax else r
+        r = pi32 - r if x < 0 else r
+        ys[p] = -r if y < 0 else r
+        xs[p] = x * x + y * y
     n_psi, n_z = int(geo[G_N_PSI]), int(geo[G_N_Z])
     inv_d_rho = np.float32(1.0 / geo[G_D_RHO])
     inv_d_psi = np.float32(1.0 / geo[G_D_PSI])
     inv_d_z = np.float32(1.0 / geo[G_D_Z])
     z_min = np.float32(geo[G_Z_MIN])
+    n_z32 = np.float32(n_z)
     rho_max2 = np.float32(geo[G_RHO_MAX] * geo[G_RHO_MAX])
     range_min, range_max = np.float32(meas[M_RANGE_MIN]), np.float32(meas[M_RANGE_MAX])
     floor_z = np.float32(min(meas[M_FLOOR_Z], 1e30))
     ceiling_z = np.float32(max(meas[M_CEILING_Z], -1e30))
-    r00, r01, r02 = np.float32(R_hc[0, 0]), np.float32(R_hc[0, 1]), np.float32(R_hc[0, 2])
-    r10, r11, r12 = np.float32(R_hc[1, 0]), np.float32(R_hc[1, 1]), np.float32(R_hc[1, 2])
-    r20, r21, r22 = np.float32(R_hc[2, 0]), np.float32(R_hc[2, 1]), np.float32(R_hc[2, 2])
-    tx, ty, tz = np.float32(t_h[0]), np.float32(t_h[1]), np.float32(t_h[2])
-    pi32 = np.float32(math.pi)
-    half_pi32 = np.float32(math.pi / 2)
     stride_j, stride_i = n_z, n_psi * n_z
-    for v in range(height):
-        for u in range(width):
-            d = np.float32(depth_mm[v, u]) * np.float32(0.001)
-            rx, ry, rz = rays[v, u, 0] * d, rays[v, u, 1] * d, rays[v, u, 2] * d
-            x = r00 * rx + r01 * ry + r02 * rz + tx
-            y = r10 * rx + r11 * ry + r12 * rz + ty
-            z = r20 * rx + r21 * ry + r22 * rz + tz
-            fk = (z - z_min) * inv_d_z
-            rho2 = x * x + y * y
-            ok = ((d >= range_min) & (d <= range_max) & (z <= floor_z) & (z >= ceiling_z)
-                  & (fk >= 0) & (fk < n_z) & (rho2 < rho_max2))
-            # fast_atan2, branch-free
-            ax, ay = abs(x), abs(y)
-            big = max(ax, ay) + np.float32(1e-30)
-            a = min(ax, ay) / big
-            sq = a * a
-            r = a * (np.float32(0.9998660) + sq * (np.float32(-0.3302995) + sq * (np.float32(0.1801410) + sq * (
-                np.float32(-0.0851330) + sq * np.float32(0.0208351)))))
-            r = half_pi32 - r if ay > ax else r
-            r = pi32 - r if x < 0 else r
-            r = -r if y < 0 else r
-            j = min(int((r + pi32) * inv_d_psi), n_psi - 1)
-            i = int(math.sqrt(rho2) * inv_d_rho)
-            flat = i * stride_i + j * stride_j + int(fk)
-            bin_of_pixel[v, u] = flat if ok else -1
+    for p in range(n):
+        d = np.float32(depth[p]) * milli
+        z = zs[p]
+        fk = (z - z_min) * inv_d_z
+        rho2 = xs[p]
+        ok = ((d >= range_min) & (d <= range_max) & (z <= floor_z) & (z >= ceiling_z)
+              & (fk >= 0) & (fk < n_z32) & (rho2 < rho_max2))
+        j = min(int((ys[p] + pi32) * inv_d_psi), n_psi - 1)
+        i = int(math.sqrt(rho2) * inv_d_rho)
+        flat = i * stride_i + j * stride_j + int(fk)
+        bin_of_pixel[p] = flat if ok else -1
     flat_hits = hits.reshape(-1)
     flat_hits[:] = 0
-    for v in range(height):
-        for u in range(width):
-            b = bin_of_pixel[v, u]
-            if b >= 0:
-                flat_hits[b] += 1
+    for p in range(n):
+        b = bin_of_pixel[p]
+        if b >= 0:
+            flat_hits[b] += 1
 
 
 @kernel
@@ -113,18 +120,25 @@ def pool_min(depth_mm, factor, out):
 
     The nearest depth of each cell is kept, so a thin obstacle is never averaged away: pooling is
     conservative. A bin's face covers tens of pixels at every range of S, so the pooled resolution
-    still resolves every bin.
+    still resolves every bin. Branch-free: d - 1 in uint16 turns 0 (no data) into 65535, the
+    largest value, so a plain min ignores it, and + 1 turns an all-invalid cell back into 0.
     """
     n_v, n_u = out.shape
+    one = np.uint16(1)
+    if factor == 2:  # the QVGA case, unrolled so that it vectorises
+        for pv in range(n_v):
+            for pu in range(n_u):
+                a = min(np.uint16(depth_mm[2 * pv, 2 * pu] - one), np.uint16(depth_mm[2 * pv, 2 * pu + 1] - one))
+                b = min(np.uint16(depth_mm[2 * pv + 1, 2 * pu] - one), np.uint16(depth_mm[2 * pv + 1, 2 * pu + 1] - one))
+                out[pv, pu] = np.uint16(min(a, b) + one)
+        return
     for pv in range(n_v):
         for pu in range(n_u):
-            nearest = 65535
+            nearest = np.uint16(65535)
             for v in range(pv * factor, (pv + 1) * factor):
                 for u in range(pu * factor, (pu + 1) * factor):
-                    raw = depth_mm[v, u]
-                    if raw != 0 and raw < nearest:
-                        nearest = raw
-            out[pv, pu] = 0 if nearest == 65535 else nearest
+                    nearest = min(nearest, np.uint16(depth_mm[v, u] - one))
+            out[pv, pu] = np.uint16(nearest + one)
 
 
 @kernel
@@ -155,7 +169,7 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
     in its image block (and beyond the sensor's minimum range, in a block with enough valid pixels)
     is observed free: p = (1 - P_D) p / ((1 - P_D) p + (1 - P_FA)(1 - p)). Everything else (outside
     the field of view, behind a surface, too close, behind invalid pixels) keeps its state.
-    `observed` receives 1 (detection), -1 (free) or 0 per bin. Returns the number of detections.
+    `observed` receives 1 (detection), -1 (free) or 0 per bin. Returns (detections, free bins).
     """
     n_rho, n_psi, n_z = prob.shape
     fx, fy, cx, cy = meas[M_FX], meas[M_FY], meas[M_CX], meas[M_CY]
@@ -167,6 +181,7 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
     min_valid = upd[U_MIN_VALID] * block * block
     margin = upd[U_FREE_MARGIN]
     detections = 0
+    free = 0
     observed[:] = 0
     for i in range(n_rho):
         rho = ring_rho[i]
@@ -208,8 +223,9 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
                         continue
                     p = (1.0 - p_d) * p / ((1.0 - p_d) * p + (1.0 - p_fa) * (1.0 - p))
                     observed[i, j, k] = -1
+                    free += 1
                 prob[i, j, k] = min(max(p, eps), 1.0 - eps)
-    return detections
+    return detections, free
 
 
 @kernel

@@ -83,8 +83,11 @@ class ObstacleMap:
         self.observed = np.zeros(region.shape, dtype=np.int8)
         self._block_min = np.empty((grid.height // settings.block_px, grid.width // settings.block_px), np.float32)
         self._block_valid = np.empty(self._block_min.shape, dtype=np.int32)
-        self._bin_of_pixel = np.empty((grid.height, grid.width), dtype=np.int32)
-        self._rays = grid.rays_c()
+        self._bin_of_pixel = np.empty(grid.height * grid.width, dtype=np.int32)
+        self._scratch = np.empty((3, grid.height * grid.width), dtype=np.float32)
+        rays = grid.rays_c()
+        self._ray_x = np.ascontiguousarray(rays[..., 0]).reshape(-1)
+        self._ray_y = np.ascontiguousarray(rays[..., 1]).reshape(-1)
         self._geo = np.array([region.rho_max_m, region.d_rho_m, region.n_rho, region.n_psi, region.d_psi_rad,
                               region.z_min_m, region.d_z_m, region.n_z], dtype=np.float64)
         self.ring_rho = region.rho_centres()
@@ -134,12 +137,12 @@ class ObstacleMap:
         if self._factor > 1:
             k.pool_min(depth_mm, self._factor, self._pooled)
             depth_mm = self._pooled
-        k.measure(depth_mm, self._rays, R_gc, t_g, self._geo, meas, self.hits, self._block_min, self._block_valid,
-                  self._bin_of_pixel)
-        detections = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid, np.ascontiguousarray(R_gc.T),
+        k.measure(depth_mm, self._ray_x, self._ray_y, R_gc, t_g, self._geo, meas, self.hits, self._block_min,
+                  self._block_valid, self._scratch, self._bin_of_pixel)
+        detections, free = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid, np.ascontiguousarray(R_gc.T),
                                   t_g, self._geo, meas, self._upd, self.ring_rho, self._ring_threshold,
                                   self.sector_cos, self.sector_sin, self.layer_z, self.observed)
-        return UpdateStats(int(detections), int(np.count_nonzero(self.observed < 0)), int(self._block_valid.sum()))
+        return UpdateStats(int(detections), int(free), int(self._block_valid.sum()))
 
     def predict(self, velocity_h_mps: tuple[float, float, float], yaw_rate_radps: float, dt_s: float,
                 velocity_sigma_mps: float = 0.0) -> None:
@@ -187,13 +190,21 @@ class ObstacleMap:
 
     @property
     def nbytes(self) -> int:
+        """The state and its double buffer, with the per-bin scratch (hits, observed)."""
         return self.prob.nbytes + self._next.nbytes + self.hits.nbytes + self.observed.nbytes
+
+    @property
+    def frame_scratch_nbytes(self) -> int:
+        """Per-pixel scratch of the measurement (pooled frame, coordinates, bin of each pixel)."""
+        return self._pooled.nbytes + self._scratch.nbytes + self._bin_of_pixel.nbytes + self._block_min.nbytes
 
 
 def warm_up() -> None:
     obstacle_map = ObstacleMap()
     obstacle_map.update(np.full((240, 320), 2000, dtype=np.uint16), 0.0, 0.0, 1.0)
     obstacle_map.predict((0.1, 0.0, 0.0), 0.1, 0.033, 0.5)
+    obstacle_map.recentre()
     obstacle_map.collision_probability()
+    ObstacleMap(camera=DepthCamera.xtion(640)).update(np.zeros((480, 640), dtype=np.uint16), 0.0, 0.0, 1.0)
     from occupancy.avoidance import Avoidance, OperatorCommand
     Avoidance(obstacle_map).step(OperatorCommand((0.3, 0.0, 0.0), 0.0), 0.033)

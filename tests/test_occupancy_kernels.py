@@ -10,7 +10,7 @@ import pytest
 from occupancy import _kernels as k
 from occupancy.geometry import DepthCamera, Region
 from occupancy.map import BofSettings, ObstacleMap, pooled_camera
-from tests import reference_occupancy as ref
+from occupancy import reference as ref
 
 REGION = Region()
 
@@ -50,8 +50,10 @@ def test_measurement_matches_the_reference(seed):
     geo = np.array([REGION.rho_max_m, REGION.d_rho_m, REGION.n_rho, REGION.n_psi, REGION.d_psi_rad, REGION.z_min_m,
                     REGION.d_z_m, REGION.n_z])
     meas = np.array([grid.fx, grid.fy, grid.cx, grid.cy, 0.5, 3.5, 0.8, -math.inf, 4])
-    k.measure(depth, grid.rays_c(), R_hc, t_h, geo, meas, hits, block_min, block_valid,
-              np.empty(depth.shape, np.int32))
+    rays = grid.rays_c()
+    k.measure(depth, np.ascontiguousarray(rays[..., 0]).ravel(), np.ascontiguousarray(rays[..., 1]).ravel(), R_hc, t_h,
+              geo, meas, hits, block_min, block_valid, np.empty((3, depth.size), np.float32),
+              np.empty(depth.size, np.int32))
     expected = ref.measure(depth, grid.rays_c(), R_hc, t_h, REGION, 0.5, 3.5, 0.8, -math.inf)
     # float32 in the kernel, float64 here: a point exactly on a bin boundary may land next door
     assert np.abs(hits - expected).sum() <= 0.002 * expected.sum()
@@ -158,4 +160,5 @@ def test_wrappers_refuse_bad_input():
 def test_state_stays_well_under_one_megabyte():
     obstacle_map = ObstacleMap()
     assert obstacle_map.prob.nbytes <= 256 * 1024  # the obstacle state itself: 54,000 float32
-    assert obstacle_map.nbytes < 1024 * 1024  # with the double buffer and the per-frame scratch
+    assert obstacle_map.nbytes < 1024 * 1024  # with the double buffer and the per-bin scratch
+    assert obstacle_map.frame_scratch_nbytes < 512 * 1024

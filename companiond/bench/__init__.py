@@ -15,6 +15,7 @@ from collections.abc import Sequence
 GROUPS: dict[str, str] = {
     "fc": "companiond.bench.fc",
     "estimator": "companiond.bench.estimator",
+    "occupancy": "companiond.bench.occupancy",
 }
 
 

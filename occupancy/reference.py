@@ -1,4 +1,8 @@
-"""Plain-NumPy references of the occupancy kernels, vectorised and written for clarity."""
+"""Plain-NumPy references of the occupancy kernels, vectorised and written for clarity.
+
+Used by the tests (kernel vs reference on seeded input) and by `companiond bench` (bof_numpy_ms_qvga);
+never by the daemon.
+"""
 
 from __future__ import annotations
 
