@@ -7,14 +7,19 @@ TOML, or that fails validation raises ConfigError with one line per problem, nam
 
 from __future__ import annotations
 
+import math
 import tomllib
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
+import numpy as np
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from drivers.fc.messages import PARAM_BOUNDS, Param
 from filters.estimator import EstimatorSettings
+from occupancy.avoidance import AvoidanceSettings
+from occupancy.geometry import DepthCamera, Region
+from occupancy.map import BofSettings
 
 EX_CONFIG = 78
 """sysexits.h: configuration error. systemd is told not to restart on it (RestartPreventExitStatus)."""
@@ -89,6 +94,120 @@ class FcParamsConfig(Section):
 
     def as_params(self) -> dict[Param, float]:
         return {Param[name.upper()]: value for name, value in self if value is not None}
+
+
+_CAM = DepthCamera()
+_REGION = Region()
+_BOF = BofSettings()
+_AVOID = AvoidanceSettings()
+Position3 = _vector3(-1.0, 1.0)
+
+
+class CameraConfig(Section):
+    """The depth camera (Asus Xtion, OpenNI2): intrinsics, mounting in Q and usable range."""
+
+    width: Literal[320, 640] = setting(_CAM.width, "Depth image width (QVGA or VGA).", "px")
+    height: Literal[240, 480] = setting(_CAM.height, "Depth image height.", "px")
+    fx: float = setting(_CAM.fx, "Focal length along x.", "px", gt=10.0, le=5000.0)
+    fy: float = setting(_CAM.fy, "Focal length along y.", "px", gt=10.0, le=5000.0)
+    cx: float = setting(_CAM.cx, "Principal point x.", "px", ge=0.0, le=4096.0)
+    cy: float = setting(_CAM.cy, "Principal point y.", "px", ge=0.0, le=4096.0)
+    position_q_m: Position3 = setting(_CAM.p_q_c_m, "Camera position in Q (x forward, y right, z down).", "m")
+    mount_roll_deg: float = setting(0.0, "Mounting roll about the optical axis's forward direction.", "deg",
+                                    ge=-180.0, le=180.0)
+    mount_pitch_deg: float = setting(0.0, "Mounting pitch, positive looking up.", "deg", ge=-90.0, le=90.0)
+    mount_yaw_deg: float = setting(0.0, "Mounting yaw, positive looking right.", "deg", ge=-180.0, le=180.0)
+    range_min_m: float = setting(_CAM.range_min_m, "Nearest depth trusted.", "m", ge=0.1, le=5.0)
+    range_max_m: float = setting(_CAM.range_max_m, "Farthest depth trusted.", "m", ge=0.5, le=10.0)
+
+    @model_validator(mode="after")
+    def _consistent(self) -> CameraConfig:
+        if self.height * 4 != self.width * 3:
+            raise ValueError(f"{self.width}x{self.height} is not a 4:3 Xtion mode (320x240 or 640x480)")
+        if self.range_min_m >= self.range_max_m:
+            raise ValueError("range_min_m must be below range_max_m")
+        return self
+
+    def to_camera(self) -> DepthCamera:
+        from filters.frames import rot_x, rot_y, rot_z
+
+        mount = rot_z(math.radians(self.mount_yaw_deg)) @ rot_y(math.radians(self.mount_pitch_deg)) @ rot_x(
+            math.radians(self.mount_roll_deg))
+        R_q_c = mount @ np.asarray(_CAM.R_q_c)
+        return DepthCamera(self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.position_q_m),
+                           tuple(tuple(float(v) for v in row) for row in R_q_c), self.range_min_m, self.range_max_m)
+
+
+class OccupancyConfig(Section):
+    """The surveillance region S, the restricted area S_R and the bin-occupancy filter (section V-A)."""
+
+    rho_max_m: float = setting(_REGION.rho_max_m, "Radius of S.", "m", gt=0.5, le=10.0)
+    d_rho_m: float = setting(_REGION.d_rho_m, "Radial bin size.", "m", ge=0.02, le=1.0)
+    n_psi: int = setting(_REGION.n_psi, "Azimuth sectors (pi/30 rad each by default).", "-", ge=8, le=360)
+    z_min_m: float = setting(_REGION.z_min_m, "Top of S (H is z-down: negative is above).", "m", ge=-10.0, le=0.0)
+    z_max_m: float = setting(_REGION.z_max_m, "Bottom of S.", "m", ge=0.0, le=10.0)
+    d_z_m: float = setting(_REGION.d_z_m, "Vertical bin size.", "m", ge=0.02, le=1.0)
+    restricted_rho_m: float = setting(_REGION.restricted_rho_m, "Radius of S_R (the vehicle).", "m", gt=0.05, le=3.0)
+    restricted_z_min_m: float = setting(_REGION.restricted_z_min_m, "Top of S_R.", "m", ge=-3.0, le=0.0)
+    restricted_z_max_m: float = setting(_REGION.restricted_z_max_m, "Bottom of S_R.", "m", ge=0.0, le=3.0)
+    boundary_width_m: float = setting(_REGION.boundary_width_m, "Width of S_Rb, the outer ring of S_R.", "m",
+                                      gt=0.0, le=1.0)
+    p_detect: float = setting(_BOF.p_detect, "P_D of the bin-occupancy filter.", "-", gt=0.5, lt=1.0)
+    p_false_alarm: float = setting(_BOF.p_false_alarm, "P_FA of the bin-occupancy filter.", "-", gt=0.0, lt=0.5)
+    eps: float = setting(_BOF.eps, "Probabilities are kept in [eps, 1 - eps].", "-", gt=0.0, le=0.01)
+    prior: float = setting(_BOF.prior, "Occupancy of bins entering S.", "-", gt=0.0, le=0.01)
+    survival_per_s: float = setting(_BOF.survival_per_s, "Occupancy kept per second where the camera does not "
+                                    "look: the length of the memory.", "1/s", gt=0.0, le=1.0)
+    birth_per_s: float = setting(_BOF.birth_per_s, "Birth probability per second.", "1/s", ge=0.0, le=0.01)
+    hit_fraction: float = setting(_BOF.hit_fraction, "Detection: this fraction of the pixels a bin's face covers.",
+                                  "-", gt=0.0, le=1.0)
+    min_hits: int = setting(_BOF.min_hits, "Detection: at least this many points in the bin.", "-", ge=1, le=10000)
+    grid_width_px: Literal[80, 160, 320, 640] = setting(_BOF.grid_width_px, "Width the depth frame is min-pooled "
+                                                        "to before binning.", "px")
+    block_px: int = setting(_BOF.block_px, "Side of the free-space blocks, in pooled pixels.", "px", ge=1, le=64)
+    min_valid_fraction: float = setting(_BOF.min_valid_fraction, "A block with fewer valid pixels observes "
+                                        "nothing.", "-", ge=0.0, le=1.0)
+    free_margin_m: float = setting(_BOF.free_margin_m, "A bin is free only this far in front of the nearest "
+                                   "surface.", "m", ge=0.0, le=1.0)
+    floor_margin_m: float = setting(_BOF.floor_margin_m, "Points this close to the floor are not obstacles.", "m",
+                                    ge=0.0, le=1.0)
+    ceiling_height_m: float | None = setting(_BOF.ceiling_height_m, "If set, points this far above the floor "
+                                             "are not obstacles either.", "m", ge=0.5, le=20.0)
+    recentre_m: float = setting(_BOF.recentre_m, "Distance from the grid's centre at which it is resampled "
+                                "around the vehicle.", "m", gt=0.0, le=2.0)
+
+    def to_region(self) -> Region:
+        return Region(self.rho_max_m, self.d_rho_m, self.n_psi, self.z_min_m, self.z_max_m, self.d_z_m,
+                      self.restricted_rho_m, self.restricted_z_min_m, self.restricted_z_max_m, self.boundary_width_m)
+
+    def to_settings(self) -> BofSettings:
+        fields = {name for name in BofSettings.__dataclass_fields__}
+        return BofSettings(**{name: value for name, value in self if name in fields})
+
+
+class AvoidanceConfig(Section):
+    """Passive avoidance (21), active repulsion (22), output limits (docs/occupancy.md)."""
+
+    w_t: float = setting(_AVOID.w_t, "Weight of the collision probability at each step of (21).", "-", ge=0.0, le=1000.0)
+    w_psi: float = setting(_AVOID.w_psi, "Weight of a change of direction in (21).", "1/rad", ge=0.0, le=1000.0)
+    w_z: float = setting(_AVOID.w_z, "Weight of a change of vertical speed in (21).", "s/m", ge=0.0, le=1000.0)
+    w_rho: float = setting(_AVOID.w_rho, "Weight of slowing down (1 - speed scale).", "-", ge=0.0, le=1000.0)
+    w_switch: float = setting(_AVOID.w_switch, "Weight of changing the chosen direction from the last step "
+                              "(no ping-pong).", "1/rad", ge=0.0, le=1000.0)
+    horizon_s: float = setting(_AVOID.horizon_s, "Prediction horizon of (21).", "s", gt=0.0, le=10.0)
+    steps: int = setting(_AVOID.steps, "N of (21).", "-", ge=1, le=50)
+    p_min: float = setting(_AVOID.p_min, "Bins below this occupancy are ignored by (21).", "-", ge=0.0, lt=1.0)
+    active_gain_mps: float = setting(_AVOID.active_gain_mps, "a of (22).", "m/s", ge=0.0, le=2.0)
+    active_p_min: float = setting(_AVOID.active_p_min, "S_O of (22): bins of S_Rb above this occupancy.", "-",
+                                  ge=0.0, lt=1.0)
+    active_max_mps: float = setting(_AVOID.active_max_mps, "Cap on the repulsion.", "m/s", ge=0.0, le=2.0)
+    max_speed_xy_mps: float = setting(_AVOID.max_speed_xy_mps, "Hard limit on the horizontal output.", "m/s",
+                                      gt=0.0, le=5.0)
+    max_speed_z_mps: float = setting(_AVOID.max_speed_z_mps, "Hard limit on the vertical output.", "m/s", gt=0.0, le=3.0)
+    max_accel_mps2: float = setting(_AVOID.max_accel_mps2, "Rate limit of the output.", "m/s^2", gt=0.0, le=20.0)
+
+    def to_settings(self) -> AvoidanceSettings:
+        return AvoidanceSettings(**dict(self))
 
 
 class EmulatorConfig(Section):
@@ -262,12 +381,25 @@ class EstimatorConfig(Section):
 class Config(Section):
     """The whole configuration of companiond."""
 
+    @model_validator(mode="after")
+    def _grid_fits_the_camera(self) -> Config:
+        pooled = self.camera.width // self.occupancy.grid_width_px if self.occupancy.grid_width_px <= self.camera.width else 0
+        if not pooled or self.camera.width % self.occupancy.grid_width_px or \
+                (self.occupancy.grid_width_px % self.occupancy.block_px) or \
+                ((self.camera.height // pooled) % self.occupancy.block_px):
+            raise ValueError(f"occupancy.grid_width_px ({self.occupancy.grid_width_px}) and block_px "
+                             f"({self.occupancy.block_px}) must divide the camera's {self.camera.width}x{self.camera.height}")
+        return self
+
     daemon: DaemonConfig = Field(default_factory=DaemonConfig, description="Process-wide settings.")
     supervisor: SupervisorConfig = Field(default_factory=SupervisorConfig,
                                          description="Restart policy of restartable tasks.")
     fc: FcConfig = Field(default_factory=FcConfig, description="Flight-controller link.")
     px4flow: Px4FlowConfig = Field(default_factory=Px4FlowConfig, description="Optical flow and sonar.")
     estimator: EstimatorConfig = Field(default_factory=EstimatorConfig, description="State estimation.")
+    camera: CameraConfig = Field(default_factory=CameraConfig, description="Depth camera.")
+    occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig, description="Obstacle state.")
+    avoidance: AvoidanceConfig = Field(default_factory=AvoidanceConfig, description="Avoidance.")
     emulator: EmulatorConfig = Field(default_factory=EmulatorConfig, description="Emulated devices.")
 
 

@@ -34,3 +34,15 @@ def test_estimator_group_reports_accuracy_and_speed_keys():
     for key in ("attitude_error_rms_deg", "estimator_step_us", "filterpy_step_us", "estimator_vs_filterpy"):
         assert figures[key] > 0
     assert abs(figures["estimator_vs_filterpy"] - figures["filterpy_step_us"] / figures["estimator_step_us"]) < 1e-9
+
+
+def test_occupancy_group_reports_its_keys():
+    result = subprocess.run([sys.executable, "-m", "companiond", "bench", "--json", "--only", "occupancy"],
+                            capture_output=True, text=True, timeout=600)
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    for key in ("bof_frame_ms_qvga", "bof_frame_ms_vga", "bof_numpy_ms_qvga", "octomap_insert_ms_qvga", "avoid_ms",
+                "bof_vs_numpy", "bof_vs_octomap"):
+        assert figures[key] > 0, key
+    assert figures["bof_vs_numpy"] == figures["bof_numpy_ms_qvga"] / figures["bof_frame_ms_qvga"]
+    assert figures["bof_state_kib"] < 1024

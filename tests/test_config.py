@@ -40,13 +40,18 @@ def test_check_config_prints_the_effective_configuration(capsys):
     ("[fc]\nimu_rate_hz = 5000\n", "fc.imu_rate_hz: Input should be less than or equal to 2000"),
     ("[fc.params]\nroll_kp = -1.0\n", "fc.params.roll_kp: Input should be greater than or equal to 0"),
     ("[fc]\nbaudrate = 921600\n", "fc.baudrate: unknown key"),
-    ("[camera]\nfps = 30\n", "camera: unknown key"),
+    ("[lidar]\nfps = 30\n", "lidar: unknown key"),
+    ("[camera]\nfps = 30\n", "camera.fps: unknown key"),
     ("[daemon]\nlog_level = 'loud'\n", "daemon.log_level: "),
     ("[supervisor]\nbackoff_initial_s = 5.0\nbackoff_max_s = 1.0\n", "supervisor: backoff_max_s (1) is below"),
     ("[estimator.calibration]\naccel_scale = [1.0, 1.0]\n", "estimator.calibration.accel_scale.2: required"),
     ("[estimator.calibration]\naccel_scale = [1.0, 1.5, 1.0]\n", "estimator.calibration.accel_scale.1: "),
     ("[estimator.velocity]\nsonar_min_m = 3.0\n", "estimator.velocity: sonar_min_m (3) must be below"),
     ("[px4flow]\nmount_yaw_deg = 45\n", "px4flow.mount_yaw_deg: "),
+    ("[camera]\nwidth = 640\n", "camera: 640x240 is not a 4:3 Xtion mode"),
+    ("[occupancy]\nblock_px = 7\n", "(top level): occupancy.grid_width_px (160) and block_px (7) must divide"),
+    ("[occupancy]\np_detect = 1.5\n", "occupancy.p_detect: "),
+    ("[avoidance]\nsteps = 0\n", "avoidance.steps: "),
 ])
 
 def test_invalid_values_exit_78_with_the_dotted_path(tmp_path, capsys, text, expected):
@@ -136,3 +141,20 @@ def test_to_toml_round_trips_the_defaults():
 def test_estimator_section_maps_onto_the_filter_settings():
     from filters.estimator import EstimatorSettings
     assert Config().estimator.to_settings(500) == EstimatorSettings()
+
+
+def test_obstacle_sections_map_onto_the_kernel_settings():
+    from occupancy.avoidance import AvoidanceSettings
+    from occupancy.geometry import DepthCamera, Region
+    from occupancy.map import BofSettings
+    config = Config()
+    assert config.camera.to_camera() == DepthCamera()
+    assert config.occupancy.to_region() == Region() and config.occupancy.to_settings() == BofSettings()
+    assert config.avoidance.to_settings() == AvoidanceSettings()
+
+
+def test_camera_mounting_angles_rotate_the_optical_axis():
+    import numpy as np
+    tilted = parse_config({"camera": {"mount_pitch_deg": -20.0}}).camera.to_camera()
+    optical_axis_q = np.asarray(tilted.R_q_c) @ [0.0, 0.0, 1.0]
+    assert optical_axis_q[2] > 0.3  # looking down: the axis has a positive (down) z in Q
