@@ -369,12 +369,13 @@ def _to_h(pose, x, y, z):
 def collision_probability(prob, pose, restricted_rho, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z):
     """(20): 1 - prod over S_R of (1 - p), as a sum of logs; S_R around the vehicle's pose in the grid."""
     n_rho, n_psi, n_z = prob.shape
+    # A ring at grid radius rho is at least rho - |offset| from the vehicle: beyond that, nothing is in S_R.
     reach = restricted_rho + math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
     r2 = restricted_rho * restricted_rho
     log_free = 0.0
     for i in range(n_rho):
         rho = ring_rho[i]
-        if rho > reach + 0.1:
+        if rho >= reach:
             break
         for j in range(n_psi):
             hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
@@ -395,7 +396,7 @@ def near_obstacles(prob, pose, p_min, reach_rho, z_lo, z_hi, ring_rho, sector_co
     count = 0
     for i in range(n_rho):
         rho = ring_rho[i]
-        if rho > limit + 0.1:
+        if rho > limit:
             break
         for j in range(n_psi):
             hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
@@ -452,7 +453,7 @@ def repulsion(prob, pose, restricted_rho, width, z_lo, z_hi, p_min, gain, ring_r
     sx, sy = 0.0, 0.0
     for i in range(n_rho):
         rho = ring_rho[i]
-        if rho > reach + 0.1:
+        if rho >= reach:
             break
         for j in range(n_psi):
             hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
