@@ -254,3 +254,25 @@ def test_attitude_commands_are_dropped_not_queued_when_the_port_backs_up():
     assert tx.attitude_dropped > 0
     assert tx.attitude_sent + tx.attitude_dropped == 20_000
     assert buffered <= 64 + 24
+
+
+def test_a_failing_listener_fails_the_link_instead_of_vanishing():
+    from drivers.fc.link import FcListenerError
+
+    fc = ScriptedFc()
+
+    def broken(sample):
+        raise RuntimeError("estimator bug")
+
+    async def main():
+        async with FcLink(settings(fc.port.path), time.monotonic) as link:
+            link.add_imu_listener(broken)
+            watcher = asyncio.create_task(link.run())
+            fc.port.write(fc.encoder.imu(0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
+            with pytest.raises(FcListenerError, match="estimator bug"):
+                await asyncio.wait_for(watcher, 2.0)
+
+    try:
+        asyncio.run(main())
+    finally:
+        fc.close()
