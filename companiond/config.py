@@ -173,6 +173,11 @@ class OccupancyConfig(Section):
                                     ge=0.0, le=1.0)
     ceiling_height_m: float | None = setting(_BOF.ceiling_height_m, "If set, points this far above the floor "
                                              "are not obstacles either.", "m", ge=0.5, le=20.0)
+    blind_margin_m: float = setting(_BOF.blind_margin_m, "Bins closer to the vehicle than the camera's minimum "
+                                    "range plus its offset plus this never decay (they cannot be seen).", "m",
+                                    ge=0.0, le=2.0)
+    recentre_nearest: bool = setting(_BOF.recentre_nearest, "Re-centre by nearest bin (true) rather than "
+                                     "trilinear interpolation.", "-")
     recentre_m: float = setting(_BOF.recentre_m, "Distance from the grid's centre at which it is resampled "
                                 "around the vehicle.", "m", gt=0.0, le=2.0)
 

@@ -270,13 +270,16 @@ def _column_weights(geo, n_rho, n_psi, x, y):
 
 
 @kernel
-def _accumulate_column(prob, column, weight, geo, layer_z, z_offset, prior):
-    """column[k] += weight * (map interpolated at (the source column, z_k + z_offset)), prior outside.
+def _accumulate_column(prob, column, weight, geo, layer_z, z_offset, prior, nearest):
+    """column[k] += weight * (map at (the source column, z_k + z_offset)), prior outside.
 
-    Same interpolation as sample(), with the horizontal weights computed once for the column.
+    Same interpolation as sample(), with the horizontal weights computed once for the column;
+    `nearest` snaps every weight to 0 or 1, which turns it into nearest-neighbour sampling.
     """
     n_rho, n_psi, n_z = prob.shape
     inside, i0, i1, wr, j0, j1, wp = _column_weights(geo, n_rho, n_psi, column[n_z], column[n_z + 1])
+    if nearest:
+        wr, wp = (1.0 if wr >= 0.5 else 0.0), (1.0 if wp >= 0.5 else 0.0)
     z_min, d_z = geo[G_Z_MIN], geo[G_D_Z]
     z_max = z_min + n_z * d_z
     for k in range(n_z):
@@ -288,6 +291,8 @@ def _accumulate_column(prob, column, weight, geo, layer_z, z_offset, prior):
         ka = min(int(fz), n_z - 2) if n_z > 1 else 0
         kb = min(ka + 1, n_z - 1)
         wz = fz - ka
+        if nearest:
+            wz = 1.0 if wz >= 0.5 else 0.0
         c0 = (prob[i0, j0, ka] * (1 - wp) + prob[i0, j1, ka] * wp) * (1 - wr) + \
              (prob[i1, j0, ka] * (1 - wp) + prob[i1, j1, ka] * wp) * wr
         c1 = (prob[i0, j0, kb] * (1 - wp) + prob[i0, j1, kb] * wp) * (1 - wr) + \
@@ -297,12 +302,12 @@ def _accumulate_column(prob, column, weight, geo, layer_z, z_offset, prior):
 
 @kernel
 def predict(prob, out, geo, vx_dt, vy_dt, vz_dt, yaw_dt, spread_m, survival, birth, prior, eps, ring_rho,
-            sector_cos, sector_sin, layer_z):
+            sector_cos, sector_sin, layer_z, nearest):
     """Move the obstacle state with the vehicle: each bin takes the value at its source position.
 
     A static point at p (old H) is at R_z(-yaw_dt) (p - v dt) in the new H, so the new bin centre c
-    comes from p = R_z(yaw_dt) c + v dt, interpolated (trilinear, psi wrapping); sources outside S
-    take the prior. The horizontal source position depends only on the bin's column (ring, sector),
+    comes from p = R_z(yaw_dt) c + v dt, interpolated (trilinear, psi wrapping; or the nearest bin
+    when `nearest`); sources outside S take the prior. The horizontal source position depends only on the bin's column (ring, sector),
     so its square root and arctangent are computed once per column, not per bin. With spread_m > 0
     the value is averaged with four samples displaced by +-spread_m in x and y (the uncertainty of
     v dt). Then survival and birth: p = survival p + birth (1 - p).
@@ -338,21 +343,31 @@ def predict(prob, out, geo, vx_dt, vy_dt, vz_dt, yaw_dt, spread_m, survival, bir
                 for dx, dy, w in ((0.0, 0.0, 2.0 / 6.0), (spread_m, 0.0, 1.0 / 6.0), (-spread_m, 0.0, 1.0 / 6.0),
                                   (0.0, spread_m, 1.0 / 6.0), (0.0, -spread_m, 1.0 / 6.0)):
                     column[n_z], column[n_z + 1] = sx + dx, sy + dy
-                    _accumulate_column(prob, column, w, geo, layer_z, vz_dt, prior)
+                    _accumulate_column(prob, column, w, geo, layer_z, vz_dt, prior, nearest)
             else:
                 column[n_z], column[n_z + 1] = sx, sy
-                _accumulate_column(prob, column, 1.0, geo, layer_z, vz_dt, prior)
+                _accumulate_column(prob, column, 1.0, geo, layer_z, vz_dt, prior, nearest)
             for k in range(n_z):
                 p = survival * column[k] + birth * (1.0 - column[k])
                 out[i, j, k] = min(max(p, eps), 1.0 - eps)
 
 
 @kernel
-def decay(prob, survival, birth, eps):
-    """The BOF's Markov prediction without motion: p = survival p + birth (1 - p), clipped."""
+def decay(prob, survival, birth, eps, pose, blind_rho, ring_rho, sector_cos, sector_sin):
+    """The BOF's Markov prediction without motion: p = survival p + birth (1 - p), clipped.
+
+    Bins within `blind_rho` of the vehicle are left alone: the camera cannot see that close, so
+    nothing there can ever be confirmed or cleared, and forgetting an obstacle the vehicle stopped
+    in front of would let it fly into it.
+    """
     n_rho, n_psi, n_z = prob.shape
+    blind2 = blind_rho * blind_rho
     for i in range(n_rho):
+        rho = ring_rho[i]
         for j in range(n_psi):
+            ex, ey = rho * sector_cos[j] - pose[0], rho * sector_sin[j] - pose[1]
+            if ex * ex + ey * ey < blind2:
+                continue
             for k in range(n_z):
                 p = survival * prob[i, j, k] + birth * (1.0 - prob[i, j, k])
                 prob[i, j, k] = min(max(p, eps), 1.0 - eps)

@@ -9,8 +9,8 @@ the vehicle would make after each of `steps` steps over `horizon_s` (equivalentl
 moved through the map) and the collision probability (20) of S_R summed with weight w_t. The costs
 of changing the operator's input follow: w_psi |d psi| (rad) + w_z |d u_z| (m/s), as in (21), plus
 two terms the paper leaves implicit: w_rho (1 - scale), so that slowing down is not free, and
-w_switch |d psi - previous d psi|, so that the choice does not ping-pong between two equally good
-sides (a wall straight ahead, a corner). Why these numbers: the horizon (1.25 s, 5 steps) covers
+w_switch |d psi - previous d psi| when d psi is on the other side than last time, so that the choice
+does not ping-pong between two equally good sides (a wall straight ahead, a corner). Why these numbers: the horizon (1.25 s, 5 steps) covers
 the stopping distance at the 1 m/s speed limit plus the 0.5 m of S_R; 11 directions x 4 speeds x 5
 climbs + 5 stops = 225 candidates keep one optimisation within a millisecond; w_rho = 5 makes
 stopping dearer than turning up to 95 degrees, so the vehicle slides along a wall at an angle
@@ -51,9 +51,10 @@ class AvoidanceSettings:
     speed_scales: tuple[float, ...] = (1.0, 0.7, 0.4, 0.15)
     climb_offsets_mps: tuple[float, ...] = (0.0, -0.25, 0.25, -0.5, 0.5)
     """Added to the operator's vertical speed (H z-down: negative climbs)."""
-    p_min: float = 0.05
-    """Bins below this occupancy are ignored by (21): the faint tails that interpolating the state
-    leaves around surfaces (and single false alarms) would otherwise add up over S_R."""
+    p_min: float = 0.25
+    """Bins below this occupancy are ignored by (21): the tails that interpolating the state at a
+    re-centring leaves around surfaces (and single false alarms) would otherwise add up over S_R
+    and forbid every motion next to a wall. An obstacle seen a few times is near 1."""
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -127,8 +128,10 @@ class Avoidance:
         count = k.near_obstacles(m.prob, m.pose, s.p_min, reach, region.restricted_z_min_m - z_reach,
                                  region.restricted_z_max_m + z_reach, m.ring_rho, m.sector_cos, m.sector_sin,
                                  m.layer_z, self._obstacles)
+        # Hysteresis against ping-pong: only turning to the other side than last time costs extra.
+        other_side = offsets * self._previous_offset < 0.0
         self._costs[:] = (s.w_psi * np.abs(offsets) + s.w_z * np.abs(climbs) + s.w_rho * (1.0 - scales)
-                          + s.w_switch * np.abs(offsets - self._previous_offset))
+                          + s.w_switch * np.abs(offsets - self._previous_offset) * other_side)
         collision = np.zeros(len(self._costs))
         k.candidate_costs(self._obstacles, count, self._displacements, region.restricted_rho_m,
                           region.restricted_z_min_m, region.restricted_z_max_m, s.w_t, collision)

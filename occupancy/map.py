@@ -23,7 +23,8 @@ class BofSettings:
     prior: float = 1e-6
     """Bins entering S from outside; small, because (20) multiplies over every bin of S_R."""
     survival_per_s: float = 0.85
-    """Fraction of an occupancy kept per second where the camera does not look (memory)."""
+    """Fraction of an occupancy kept per second where the camera does not look (memory); not applied
+    within the camera's blind range of the vehicle (see blind_margin_m)."""
     birth_per_s: float = 1e-7
     """Kept small enough that the equilibrium of empty bins, birth / (1 - survival), stays below eps."""
     hit_fraction: float = 0.03
@@ -44,10 +45,16 @@ class BofSettings:
     """If set, points this far above the floor (minus the margin) are not obstacles either."""
     min_spread_m: float = 0.005
     """Below this accumulated displacement uncertainty, re-centring skips the spreading stencil."""
+    blind_margin_m: float = 0.2
+    """Bins closer to the vehicle than the camera's minimum range plus its offset plus this never decay."""
     recentre_m: float = 0.3
     """The grid stays put in the world while the vehicle moves in it (exact, no resampling); once the
     vehicle is this far from the grid's centre, horizontally or vertically, the grid is resampled
-    around it (one interpolation). Resampling every frame would smear the memory."""
+    around it. Resampling every frame would smear the memory."""
+    recentre_nearest: bool = True
+    """Re-centre by nearest bin (moves each value by at most half a bin, never invents intermediate
+    values) rather than trilinear interpolation (whose tails, next to a wall the vehicle stopped at,
+    land in the blind range where nothing clears them)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -99,6 +106,7 @@ class ObstacleMap:
         self._upd = np.array([settings.p_detect, settings.p_false_alarm, settings.eps, settings.min_valid_fraction,
                               settings.free_margin_m], dtype=np.float64)
         self.pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
+        self._blind_rho = camera.range_min_m + float(np.linalg.norm(camera.p_q_c_m)) + settings.blind_margin_m
         self._heading = 0.0
         self._spread_var = 0.0
         self.recentres = 0
@@ -157,17 +165,19 @@ class ObstacleMap:
         self._spread_var += (velocity_sigma_mps * dt_s) ** 2
         survival = s.survival_per_s ** dt_s
         birth = 1.0 - (1.0 - s.birth_per_s) ** dt_s
-        k.decay(self.prob, survival, birth, s.eps)
+        k.decay(self.prob, survival, birth, s.eps, self.pose, self._blind_rho, self.ring_rho, self.sector_cos,
+                self.sector_sin)
         if math.hypot(self.pose[0], self.pose[1]) > s.recentre_m or abs(self.pose[2]) > s.recentre_m:
             self.recentre()
 
     def recentre(self) -> None:
-        """Resample the grid around the vehicle, aligned with H (one trilinear interpolation)."""
+        """Resample the grid around the vehicle, aligned with H (nearest bin, or trilinear)."""
         s = self.settings
         spread = math.sqrt(self._spread_var)
         dx, dy, dz = self.pose[:3]
         k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading, spread if spread >= s.min_spread_m else 0.0,
-                  1.0, 0.0, s.prior, s.eps, self.ring_rho, self.sector_cos, self.sector_sin, self.layer_z)
+                  1.0, 0.0, s.prior, s.eps, self.ring_rho, self.sector_cos, self.sector_sin, self.layer_z,
+                  s.recentre_nearest)
         self.prob, self._next = self._next, self.prob
         self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
         self._heading = 0.0

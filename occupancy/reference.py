@@ -68,8 +68,8 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, region, fx, fy, cx
     return np.where(detected | free, np.clip(out, eps, 1 - eps), p), detected, free
 
 
-def sample(prob, region: Region, x, y, z, outside):
-    """Trilinear interpolation with psi wrapping (vectorised over points)."""
+def sample(prob, region: Region, x, y, z, outside, nearest=False):
+    """Trilinear interpolation with psi wrapping (vectorised over points); nearest bin if `nearest`."""
     n_rho, n_psi, n_z = prob.shape
     rho = np.hypot(x, y)
     out_of_s = (rho >= region.rho_max_m) | (z < region.z_min_m) | (z >= region.z_min_m + n_z * region.d_z_m)
@@ -80,6 +80,8 @@ def sample(prob, region: Region, x, y, z, outside):
     k0 = np.minimum(fz.astype(int), n_z - 2)
     jf = np.floor(fp)
     wr, wz, wp = fr - i0, fz - k0, fp - jf
+    if nearest:
+        wr, wz, wp = (wr >= 0.5) * 1.0, (wz >= 0.5) * 1.0, (wp >= 0.5) * 1.0
     j0 = jf.astype(int) % n_psi
     j1 = (j0 + 1) % n_psi
     i1, k1 = np.minimum(i0 + 1, n_rho - 1), np.minimum(k0 + 1, n_z - 1)
@@ -92,12 +94,12 @@ def sample(prob, region: Region, x, y, z, outside):
     return np.where(out_of_s, outside, value)
 
 
-def recentre(prob, region, dx, dy, dz, yaw, prior, eps):
+def recentre(prob, region, dx, dy, dz, yaw, prior, eps, nearest=False):
     c = region.centres_h()
     cy_, sy_ = math.cos(yaw), math.sin(yaw)
     sx = cy_ * c[..., 0] - sy_ * c[..., 1] + dx
     sy = sy_ * c[..., 0] + cy_ * c[..., 1] + dy
-    return np.clip(sample(prob, region, sx, sy, c[..., 2] + dz, prior), eps, 1 - eps)
+    return np.clip(sample(prob, region, sx, sy, c[..., 2] + dz, prior, nearest), eps, 1 - eps)
 
 
 def to_h(region, pose):

@@ -15,7 +15,8 @@ RESTRICTED_RHO_M = 0.5
 
 
 def test_a_wall_ahead_stops_the_vehicle_before_it_enters_s_r():
-    flight = fly(World((wall_ahead(2.0),)), constant((0.5, 0.0, 0.0)), 10.0)
+    # 30 s: long after the wall, too close for the camera to see, would have faded from memory
+    flight = fly(World((wall_ahead(2.0),)), constant((0.5, 0.0, 0.0)), 30.0)
     assert flight.clearance_m.min() >= RESTRICTED_RHO_M
     assert abs(flight.velocity_h_mps[-1][0]) < 0.02  # however long the operator pushes
     assert flight.position_ned_m[-1][0] > 0.8  # it did fly towards the wall first
@@ -81,12 +82,15 @@ def test_noise_only_frames_leave_no_phantom_obstacle_once_the_scene_is_seen():
     assert flight.obstacle_map.collision_probability() < 0.01
 
 
-def test_false_alarms_nobody_can_clear_still_decay():
-    # Nothing in range returns depth, so the phantoms are never seen free: the survival
-    # probability alone must let them fade.
+def test_false_alarms_nobody_can_clear_still_decay_beyond_the_blind_range():
+    # Nothing in range returns depth, so the phantoms are never seen free: the survival probability
+    # alone must let them fade. Within the camera's blind range of the vehicle nothing decays, by
+    # design (an obstacle the vehicle stopped at must not be forgotten): those are kept.
     flight = fly(World((), floor_z_m=None), constant((0.0, 0.0, 0.0)), 12.0,
                  frame_override=speckle(np.random.default_rng(4)))
-    assert len(flight.obstacle_map.occupancy_h(0.5)) == 0
+    occupied = flight.obstacle_map.occupancy_h(0.5)
+    blind = flight.obstacle_map._blind_rho  # noqa: SLF001
+    assert not np.any(np.hypot(occupied[:, 0], occupied[:, 1]) > blind + 0.1)
 
 
 def test_drift_into_an_obstacle_is_pushed_back_by_the_active_term():

@@ -90,16 +90,17 @@ def test_pooling_keeps_the_nearest_valid_depth():
     assert out.tolist() == [[900, 0]]
 
 
+@pytest.mark.parametrize("nearest", [False, True])
 @pytest.mark.parametrize("seed", range(4))
-def test_recentring_matches_the_reference(seed):
+def test_recentring_matches_the_reference(seed, nearest):
     rng = np.random.default_rng(20 + seed)
     prob = random_map(rng, 0.2)
     obstacle_map = ObstacleMap(settings=BofSettings())
     out = np.empty_like(prob)
     dx, dy, dz, yaw = rng.uniform(-0.3, 0.3, 3).tolist() + [float(rng.uniform(-0.5, 0.5))]
     k.predict(prob, out, obstacle_map._geo, dx, dy, dz, yaw, 0.0, 1.0, 0.0, 1e-6, 1e-6,  # noqa: SLF001
-              obstacle_map.ring_rho, obstacle_map.sector_cos, obstacle_map.sector_sin, obstacle_map.layer_z)
-    expected = ref.recentre(prob, REGION, dx, dy, dz, yaw, 1e-6, 1e-6)
+              obstacle_map.ring_rho, obstacle_map.sector_cos, obstacle_map.sector_sin, obstacle_map.layer_z, nearest)
+    expected = ref.recentre(prob, REGION, dx, dy, dz, yaw, 1e-6, 1e-6, nearest)
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-7)
 
 
@@ -111,8 +112,9 @@ def test_a_pure_rotation_and_small_moves_do_not_resample():
     for _ in range(60):
         obstacle_map.predict((0.0, 0.0, 0.0), 0.8, 1 / 30)  # a 90 degree turn in place
     assert obstacle_map.recentres == 0
-    # only survival acted: ratios are uniform where p was well above eps
-    big = before > 0.1
+    # only survival acted: ratios are uniform where p was well above eps (and outside the blind range)
+    rho = np.hypot(*np.moveaxis(REGION.centres_h()[..., :2], -1, 0))
+    big = (before > 0.1) & (rho > 1.0)
     ratio = obstacle_map.prob[big] / before[big]
     assert np.allclose(ratio, ratio[0], rtol=1e-3)
     obstacle_map.predict((12.0, 0.0, 0.0), 0.0, 1 / 30)  # 0.4 m: re-centre
@@ -155,6 +157,17 @@ def test_wrappers_refuse_bad_input():
     from occupancy.avoidance import Avoidance, OperatorCommand
     with pytest.raises(ValueError, match="finite"):
         Avoidance(obstacle_map).step(OperatorCommand((math.nan, 0.0, 0.0), 0.0), 0.03)
+
+
+def test_memory_next_to_the_vehicle_does_not_fade():
+    obstacle_map = ObstacleMap()
+    near = obstacle_map.region.index_of(np.array([0.55, 0.0, 0.0]))  # closer than the camera can see
+    far = obstacle_map.region.index_of(np.array([2.0, 0.0, 0.0]))
+    obstacle_map.prob[near] = obstacle_map.prob[far] = 0.99
+    for _ in range(300):  # 10 s
+        obstacle_map.predict((0.0, 0.0, 0.0), 0.0, 1 / 30)
+    assert obstacle_map.prob[near] == pytest.approx(0.99)
+    assert obstacle_map.prob[far] < 0.3
 
 
 def test_state_stays_well_under_one_megabyte():
