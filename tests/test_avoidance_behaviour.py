@@ -17,8 +17,9 @@ RESTRICTED_RHO_M = 0.5
 def test_a_wall_ahead_stops_the_vehicle_before_it_enters_s_r():
     # 30 s: long after the wall, too close for the camera to see, would have faded from memory
     flight = fly(World((wall_ahead(2.0),)), constant((0.5, 0.0, 0.0)), 30.0)
-    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
-    assert abs(flight.velocity_h_mps[-1][0]) < 0.02  # however long the operator pushes
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M  # however long the operator pushes
+    last = flight.position_ned_m[flight.t_s > 10.0, 0]
+    assert last.max() - last.min() < 0.15  # it stopped: no creeping towards the wall
     assert flight.position_ned_m[-1][0] > 0.8  # it did fly towards the wall first
 
 
