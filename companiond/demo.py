@@ -1,11 +1,16 @@
-"""`make demo`: the daemon, unmodified, on emulated devices replaying a teleoperated flight.
+"""`make demo`: the daemon, unmodified, on emulated devices replaying a teleoperated flight, then
+an obstacle-avoidance flight; a report and plots.
 
     python -m companiond.demo --config config.toml --motion teleoperated --duration-s 34
 
-The emulator (started by the daemon, fc and px4flow backends "emulated") replays the paper's
-Fig. 7-like profile: 3 s on the ground, lift-off, a zig-zag at up to 0.5 m/s, a u-turn, landing. The
-demo prints the live estimate next to the ground truth of the replayed trajectory, then a report:
-estimation errors over the flight, estimator health and the link statistics.
+1. The emulator (started by the daemon, fc and px4flow backends "emulated") replays the paper's
+   Fig. 7-like profile: 3 s on the ground, lift-off, a zig-zag at up to 0.5 m/s, a u-turn, landing.
+   The demo prints the live estimate next to the ground truth of the replayed trajectory, then the
+   estimation errors, the estimator's health and the link statistics.
+2. A closed-loop flight through rendered depth frames (sim/avoidance_run.py): the operator pushes
+   straight ahead past a pillar and into a wall at 45 degrees; the obstacle filter and the avoidance
+   bend the command. The minimum clearance to S_R is reported.
+Plots (SVG) go to demo-output/: estimated vs true velocity, and a top view of the avoidance flight.
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import asyncio
 import math
 import sys
 import time
+from pathlib import Path
 
 import numpy as np
 
@@ -102,11 +108,41 @@ async def _main(config: Config, duration_s: float, motion: str) -> tuple[RunRepo
     return report, daemon, observer
 
 
+def estimation_plot(observer: Observer) -> str:
+    from companiond.plots import time_series
+
+    rows = [(t, e, tr) for t, e, tr, _ in observer.rows if tr is not None]
+    t = np.array([r[0] for r in rows])
+    est = np.array([r[1] for r in rows])
+    truth = np.array([r[2] for r in rows])
+    return time_series("Teleoperated flight: velocity in H, estimate vs truth", "m/s",
+                       [("vx estimate", t, est[:, 0]), ("vx truth", t, truth[:, 0]),
+                        ("vy estimate", t, est[:, 1]), ("vy truth", t, truth[:, 1])])
+
+
+def avoidance_flight() -> tuple[str, str]:
+    """(summary, top-view SVG) of a closed-loop flight past a pillar into a wall at 45 degrees."""
+    from companiond.plots import top_view
+    from sim.avoidance_run import constant, fly
+    from sim.depth_camera import Box, World, staircase_wall
+
+    world = World((Box((1.8, 0.6, -3.0), (2.2, 1.0, 0.0)),) + staircase_wall((3.5, -2.0), math.radians(45), 7.0))
+    flight = fly(world, constant((0.5, 0.0, 0.0)), 16.0)
+    path = flight.position_ned_m[:, :2]
+    travelled = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
+    summary = (f"avoidance flight: operator pushes 0.5 m/s straight ahead for 16 s; travelled {travelled:.1f} m, "
+               f"ended at ({path[-1][0]:.2f}, {path[-1][1]:.2f}) m; minimum clearance {flight.clearance_m.min():.2f} m "
+               f"(S_R radius 0.50 m); {flight.obstacle_map.recentres} grid re-centrings")
+    boxes = [((b.min_ned_m[0], b.min_ned_m[1]), (b.max_ned_m[0], b.max_ned_m[1])) for b in world.boxes]
+    return summary, top_view("Avoidance: top view, S_R every second", boxes, path, 0.5)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="companiond-demo", description=__doc__.splitlines()[0])
     parser.add_argument("--config", default="config.toml")
     parser.add_argument("--motion", default="teleoperated", choices=("at-rest", "hover", "teleoperated"))
     parser.add_argument("--duration-s", type=float, default=34.0)
+    parser.add_argument("--output", default="demo-output", help="folder for the SVG plots")
     args = parser.parse_args(argv)
     config = load_or_report(args.config)
     if config is None:
@@ -121,6 +157,15 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(observer.report())
     print(format_report(report, daemon))
+    output = Path(args.output)
+    output.mkdir(parents=True, exist_ok=True)
+    if any(tr is not None for _, _, tr, _ in observer.rows):
+        (output / "estimation.svg").write_text(estimation_plot(observer))
+    print()
+    summary, svg = avoidance_flight()
+    (output / "avoidance.svg").write_text(svg)
+    print(summary)
+    print(f"plots: {output}/estimation.svg, {output}/avoidance.svg")
     return report.exit_code
 
 
