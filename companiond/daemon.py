@@ -1,8 +1,8 @@
 """The daemon: one event loop, one root TaskGroup, a staged shutdown.
 
-Start-up: open the FC link (starting the emulator first for emulated backends), handshake, wait
-for the first IMU sample, write the configured FC parameters and read them back, compile kernels,
-then READY=1. The estimator is fed from the FC link's IMU and status listeners. Critical tasks
+Start-up: compile the kernels (before any device is open, see _run_with), open the FC link
+(starting the emulator first for emulated backends), handshake, wait for the first IMU sample,
+write the configured FC parameters and read them back, then READY=1. The estimator is fed from the FC link's IMU and status listeners. Critical tasks
 (fc-link, emulator, watchdog) fail the process; restartable ones (px4flow, status) run under the
 supervisor. SIGTERM/SIGINT: stop taking commands, STOPPING=1, command the FC
 to its safe state (LAND: on the ground it disarms at once, in the air it descends on its own), log
@@ -195,6 +195,9 @@ class Daemon:
 
     async def _run_with(self, stack: contextlib.AsyncExitStack) -> RunReport:
         config = self.config
+        # Compile (or load) the kernels before any device is open: a cold numba compile holds the GIL
+        # for seconds, and with the link live that would starve the 500 Hz stream (and the estimator).
+        warm_up_kernels()
         self.emulator = emulator = await stack.enter_async_context(EmulatedDevices(config))
         fc_port = emulator.ports.get("fc", config.fc.port)
         flow_port = emulator.ports.get("px4flow", config.px4flow.port)
@@ -202,7 +205,6 @@ class Daemon:
         link.add_imu_listener(self.estimation.on_imu)
         link.add_status_listener(self.estimation.on_status)
         await self._connect(link)
-        await asyncio.to_thread(warm_up_kernels)
         self.accepting_commands = True
         self.notifier.ready(self.health_line())
         log.info("ready: %s", self.health_line())
