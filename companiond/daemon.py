@@ -71,6 +71,7 @@ class Daemon:
         self.estimation = EstimationService(config.estimator.to_settings(config.fc.imu_rate_hz))
         self._stop = asyncio.Event()
         self._stop_reason = ""
+        self._duration_s: float | None = None
 
     def request_stop(self, reason: str) -> None:
         if not self._stop.is_set():
@@ -174,8 +175,7 @@ class Daemon:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
-        if duration_s is not None:
-            loop.call_later(duration_s, self.request_stop, f"duration of {duration_s:g} s elapsed")
+        self._duration_s = duration_s
         try:
             async with contextlib.AsyncExitStack() as stack:
                 report = await self._run_with(stack)
@@ -206,6 +206,9 @@ class Daemon:
         link.add_status_listener(self.estimation.on_status)
         await self._connect(link)
         self.accepting_commands = True
+        if self._duration_s is not None:  # counted from READY, not from start-up (a cold compile takes seconds)
+            asyncio.get_running_loop().call_later(self._duration_s, self.request_stop,
+                                                  f"duration of {self._duration_s:g} s elapsed")
         self.notifier.ready(self.health_line())
         log.info("ready: %s", self.health_line())
         failure: BaseException | None = None
