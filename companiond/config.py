@@ -329,6 +329,8 @@ class VelocityConfig(Section):
                                      "-", ge=0.0, le=1000.0)
     max_dt_s: float = setting(_E.max_dt_s, "Longest IMU step integrated; longer gaps are counted.", "s",
                               gt=0.0, le=0.5)
+    gap_reset_s: float = setting(_E.gap_reset_s, "An IMU gap this long re-inflates the velocity and distance "
+                                 "covariances (the prediction across it is meaningless).", "s", gt=0.0, le=10.0)
 
     @model_validator(mode="after")
     def _sonar_window(self) -> VelocityConfig:

@@ -71,6 +71,10 @@ class EstimatorSettings:
     gyro_spread_radps: float = 0.05
     accel_spread_mps2: float = 1.5
     max_dt_s: float = 0.02
+    gap_reset_s: float = 0.25
+    """An IMU gap this long (the link stalled, the FC reset) leaves the prediction meaningless: the
+    velocity and distance covariances are re-inflated so that flow and sonar re-anchor the state
+    instead of being gated out."""
     initial_sigma_v_mps: float = 0.1
     initial_sigma_d_m: float = 0.05
     initial_sigma_offset_mps2: float = 0.2
@@ -132,6 +136,8 @@ class EstimatorHealth:
     gyro_window_restarts: int
     flow_reacquisitions: int
     """Times the velocity covariance was re-inflated after a run of gated-out flow."""
+    gap_resets: int
+    """Times an IMU gap longer than gap_reset_s re-inflated the velocity and distance covariances."""
     diverged: bool
     divergence_reason: str
 
@@ -179,7 +185,7 @@ class Estimator:
         self._last_range: tuple[float, float] | None = None  # (t_s, vertical distance)
         self._rx = {"flow": -math.inf, "range": -math.inf}
         self._counts = dict.fromkeys(("flow_accepted", "flow_rejected", "flow_invalid", "range_accepted",
-                                      "range_rejected", "range_invalid", "flow_reacquisitions"), 0)
+                                      "range_rejected", "range_invalid", "flow_reacquisitions", "gap_resets"), 0)
         self._flow_rejected_in_row = 0
         self._nis = {"flow": 0.0, "range": 0.0}
 
@@ -225,6 +231,9 @@ class Estimator:
         Steps outside (0, max_dt] (gaps, repeats) are clamped and counted, non-finite samples
         dropped and counted (EstimatorHealth.imu_gaps); everything runs in one kernel call.
         """
+        last = self._est[k.E_T]
+        if t_s - last > self.settings.gap_reset_s:  # NaN before the first sample: False
+            self._reset_after_gap()
         k.imu_sample(self._buf, t_s, t_rx_s, accel_q_mps2[0], accel_q_mps2[1], accel_q_mps2[2],
                      gyro_q_radps[0], gyro_q_radps[1], gyro_q_radps[2], motors_off)
 
@@ -242,6 +251,14 @@ class Estimator:
         if self._flow_rejected_in_row >= self.settings.flow_reacquire_after:
             self._reacquire_velocity()
         return accepted
+
+    def _reset_after_gap(self) -> None:
+        s, P = self.settings, self._P
+        for i, sigma in enumerate((10.0 * s.flow_sigma_mps,) * 3 + (s.sonar_sigma_m * 10.0,)):
+            P[i, :] = 0.0
+            P[:, i] = 0.0
+            P[i, i] = sigma ** 2
+        self._counts["gap_resets"] += 1
 
     def _reacquire_velocity(self) -> None:
         P, sigma2 = self._P, (10.0 * self.settings.flow_sigma_mps) ** 2

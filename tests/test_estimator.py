@@ -150,3 +150,17 @@ def test_a_filter_that_drifted_away_reacquires_the_flow():
     health = estimator.health(i * 0.002)
     assert health.flow_reacquisitions >= 1
     assert abs(estimator.state().velocity_h_mps[0]) < 0.05
+
+
+def test_a_long_imu_gap_lets_the_flow_re_anchor_the_velocity():
+    estimator = Estimator(IDEAL)
+    i = feed(estimator, 0, 1500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=True)
+    estimator.lift_off()
+    i = feed(estimator, i, 500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
+    from filters import _kernels as k
+    estimator._est[k.E_X] = estimator._est[k.E_V_PREV] = 0.8  # noqa: SLF001 - what a stalled link leaves behind
+    i += 1000  # 2 s without a sample
+    i = feed(estimator, i, 100, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
+    health = estimator.health(i * 0.002)
+    assert health.gap_resets == 1 and health.flow_rejected == 0
+    assert abs(estimator.state().velocity_h_mps[0]) < 0.05
