@@ -43,7 +43,8 @@ E_IMU_GAPS = 46  # steps outside (0, max_dt], and non-finite samples
 E_WIN_RESTARTS = 47
 E_GROUND_TIME = 48  # s spent in the on-ground form since entering it
 E_R = 49  # 9: R_h_from_q of the current roll and pitch, row-major (kept by store_rotation)
-EST_SIZE = 58
+E_GAP_RESETS = 58
+EST_SIZE = 59
 
 # ---- params: constants
 P_ACC_SCALE = 0  # 3
@@ -65,7 +66,10 @@ P_ZUPT_EVERY = 19  # IMU samples between zero-velocity pseudo-measurements on th
 P_ZUPT_SIGMA = 20  # m/s
 P_CLEARANCE = 21  # m, ground distance when landed
 P_CLEARANCE_SIGMA = 22  # m
-PARAMS_SIZE = 23
+P_GAP_RESET = 23  # s: an IMU gap this long re-inflates the velocity and distance covariances ...
+P_RESET_SIGMA_V = 24  # m/s ... to these
+P_RESET_SIGMA_D = 25  # m
+PARAMS_SIZE = 26
 
 # One buffer holds everything, so a per-sample call unboxes a single array; the scratch region
 # spares the per-sample kernel its temporary allocations.
@@ -486,6 +490,15 @@ def imu_sample(buf, t_s, t_rx_s, ax, ay, az, gx, gy, gz, motors_off):
         dt = t_s - last
         if not (0.0 < dt <= max_dt):
             est[E_IMU_GAPS] += 1.0
+            if dt > params[P_GAP_RESET]:
+                # The prediction across a stalled link is meaningless: let flow and sonar re-anchor it.
+                for i in range(4):
+                    sigma = params[P_RESET_SIGMA_V] if i < 3 else params[P_RESET_SIGMA_D]
+                    for j in range(7):
+                        buf[B_P + 7 * i + j] = 0.0
+                        buf[B_P + 7 * j + i] = 0.0
+                    buf[B_P + 8 * i] = sigma * sigma
+                est[E_GAP_RESETS] += 1.0
             dt = min(max(dt, 0.0), max_dt)
     est[E_T] = t_s
     est[E_T_RX] = t_rx_s

@@ -173,6 +173,9 @@ class Estimator:
         p[k.P_ZUPT_SIGMA] = s.zero_velocity_sigma_mps
         p[k.P_CLEARANCE] = s.ground_clearance_m
         p[k.P_CLEARANCE_SIGMA] = s.initial_sigma_d_m
+        p[k.P_GAP_RESET] = s.gap_reset_s
+        p[k.P_RESET_SIGMA_V] = 10.0 * s.flow_sigma_mps
+        p[k.P_RESET_SIGMA_D] = 10.0 * s.sonar_sigma_m
         self._est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3] = s.gyro_offset_radps
         self._est[k.E_T] = math.nan
         self._est[k.E_T_RX] = -math.inf
@@ -185,7 +188,7 @@ class Estimator:
         self._last_range: tuple[float, float] | None = None  # (t_s, vertical distance)
         self._rx = {"flow": -math.inf, "range": -math.inf}
         self._counts = dict.fromkeys(("flow_accepted", "flow_rejected", "flow_invalid", "range_accepted",
-                                      "range_rejected", "range_invalid", "flow_reacquisitions", "gap_resets"), 0)
+                                      "range_rejected", "range_invalid", "flow_reacquisitions"), 0)
         self._flow_rejected_in_row = 0
         self._nis = {"flow": 0.0, "range": 0.0}
 
@@ -231,9 +234,6 @@ class Estimator:
         Steps outside (0, max_dt] (gaps, repeats) are clamped and counted, non-finite samples
         dropped and counted (EstimatorHealth.imu_gaps); everything runs in one kernel call.
         """
-        last = self._est[k.E_T]
-        if t_s - last > self.settings.gap_reset_s:  # NaN before the first sample: False
-            self._reset_after_gap()
         k.imu_sample(self._buf, t_s, t_rx_s, accel_q_mps2[0], accel_q_mps2[1], accel_q_mps2[2],
                      gyro_q_radps[0], gyro_q_radps[1], gyro_q_radps[2], motors_off)
 
@@ -251,14 +251,6 @@ class Estimator:
         if self._flow_rejected_in_row >= self.settings.flow_reacquire_after:
             self._reacquire_velocity()
         return accepted
-
-    def _reset_after_gap(self) -> None:
-        s, P = self.settings, self._P
-        for i, sigma in enumerate((10.0 * s.flow_sigma_mps,) * 3 + (s.sonar_sigma_m * 10.0,)):
-            P[i, :] = 0.0
-            P[:, i] = 0.0
-            P[i, i] = sigma ** 2
-        self._counts["gap_resets"] += 1
 
     def _reacquire_velocity(self) -> None:
         P, sigma2 = self._P, (10.0 * self.settings.flow_sigma_mps) ** 2
@@ -343,6 +335,7 @@ class Estimator:
             flow_nis=self._nis["flow"], range_nis=self._nis["range"],
             diverged=diverged, divergence_reason=reason,
             imu_gaps=int(est[k.E_IMU_GAPS]), gyro_window_restarts=int(est[k.E_WIN_RESTARTS]),
+            gap_resets=int(est[k.E_GAP_RESETS]),
             **self._counts,
         )
 
