@@ -473,6 +473,15 @@ def predict_in_place(buf, params, dt):
 
 
 @kernel
+def reinflate(buf, state, sigma):
+    """Forget what the filter knows of one state: its covariance row and column zeroed, variance sigma^2."""
+    for j in range(7):
+        buf[B_P + 7 * state + j] = 0.0
+        buf[B_P + 7 * j + state] = 0.0
+    buf[B_P + 8 * state] = sigma * sigma
+
+
+@kernel
 def imu_sample(buf, t_s, t_rx_s, ax, ay, az, gx, gy, gz, motors_off):
     """One IMU sample: dt from the FC clock and validity, (5) bias correction, the gyro-offset
     window (on the ground, motors off), (7)-(11) attitude, (14) predict, and on the ground the
@@ -493,11 +502,7 @@ def imu_sample(buf, t_s, t_rx_s, ax, ay, az, gx, gy, gz, motors_off):
             if dt > params[P_GAP_RESET]:
                 # The prediction across a stalled link is meaningless: let flow and sonar re-anchor it.
                 for i in range(4):
-                    sigma = params[P_RESET_SIGMA_V] if i < 3 else params[P_RESET_SIGMA_D]
-                    for j in range(7):
-                        buf[B_P + 7 * i + j] = 0.0
-                        buf[B_P + 7 * j + i] = 0.0
-                    buf[B_P + 8 * i] = sigma * sigma
+                    reinflate(buf, i, params[P_RESET_SIGMA_V] if i < 3 else params[P_RESET_SIGMA_D])
                 est[E_GAP_RESETS] += 1.0
             dt = min(max(dt, 0.0), max_dt)
     est[E_T] = t_s

@@ -253,11 +253,8 @@ class Estimator:
         return accepted
 
     def _reacquire_velocity(self) -> None:
-        P, sigma2 = self._P, (10.0 * self.settings.flow_sigma_mps) ** 2
-        for i in range(2):
-            P[i, :] = 0.0
-            P[:, i] = 0.0
-            P[i, i] = sigma2
+        for state in (0, 1):
+            k.reinflate(self._buf, state, 10.0 * self.settings.flow_sigma_mps)
         self._flow_rejected_in_row = 0
         self._counts["flow_reacquisitions"] += 1
 

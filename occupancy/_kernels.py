@@ -229,32 +229,6 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
 
 
 @kernel
-def sample(prob, geo, x, y, z, outside):
-    """Trilinear interpolation of the map at H point (x, y, z), psi wrapping; `outside` beyond S."""
-    n_rho, n_psi, n_z = prob.shape
-    rho = math.sqrt(x * x + y * y)
-    if rho >= geo[G_RHO_MAX] or z < geo[G_Z_MIN] or z >= geo[G_Z_MIN] + n_z * geo[G_D_Z]:
-        return outside
-    fr = min(max(rho / geo[G_D_RHO] - 0.5, 0.0), n_rho - 1.0)
-    fp = (fast_atan2(y, x) + math.pi) / geo[G_D_PSI] - 0.5
-    fz = min(max((z - geo[G_Z_MIN]) / geo[G_D_Z] - 0.5, 0.0), n_z - 1.0)
-    i0 = min(int(fr), n_rho - 2) if n_rho > 1 else 0
-    k0 = min(int(fz), n_z - 2) if n_z > 1 else 0
-    j_floor = math.floor(fp)
-    wr, wz, wp = fr - i0, fz - k0, fp - j_floor
-    j0 = int(j_floor) % n_psi
-    j1 = (j0 + 1) % n_psi
-    i1, k1 = min(i0 + 1, n_rho - 1), min(k0 + 1, n_z - 1)
-    c00 = prob[i0, j0, k0] * (1 - wz) + prob[i0, j0, k1] * wz
-    c01 = prob[i0, j1, k0] * (1 - wz) + prob[i0, j1, k1] * wz
-    c10 = prob[i1, j0, k0] * (1 - wz) + prob[i1, j0, k1] * wz
-    c11 = prob[i1, j1, k0] * (1 - wz) + prob[i1, j1, k1] * wz
-    c0 = c00 * (1 - wp) + c01 * wp
-    c1 = c10 * (1 - wp) + c11 * wp
-    return c0 * (1 - wr) + c1 * wr
-
-
-@kernel
 def _column_weights(geo, n_rho, n_psi, x, y):
     """Horizontal interpolation weights at (x, y): (inside, i0, i1, wr, j0, j1, wp)."""
     rho = math.sqrt(x * x + y * y)
@@ -273,7 +247,8 @@ def _column_weights(geo, n_rho, n_psi, x, y):
 def _accumulate_column(prob, column, weight, geo, layer_z, z_offset, prior, nearest):
     """column[k] += weight * (map at (the source column, z_k + z_offset)), prior outside.
 
-    Same interpolation as sample(), with the horizontal weights computed once for the column;
+    Trilinear with psi wrapping (the same as occupancy/reference.py: sample), with the horizontal
+    weights computed once for the column;
     `nearest` snaps every weight to 0 or 1, which turns it into nearest-neighbour sampling.
     """
     n_rho, n_psi, n_z = prob.shape

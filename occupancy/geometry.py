@@ -71,16 +71,6 @@ class Region:
         rho, psi, z = np.meshgrid(self.rho_centres(), self.psi_centres(), self.z_centres(), indexing="ij")
         return np.stack([rho * np.cos(psi), rho * np.sin(psi), z], axis=-1)
 
-    def restricted_mask(self) -> np.ndarray:
-        """Bins of S_R (centre inside the restricted cylinder)."""
-        rho, _, z = np.meshgrid(self.rho_centres(), self.psi_centres(), self.z_centres(), indexing="ij")
-        return (rho < self.restricted_rho_m) & (z > self.restricted_z_min_m) & (z < self.restricted_z_max_m)
-
-    def boundary_mask(self) -> np.ndarray:
-        """Bins of S_Rb: the part of S_R within boundary_width_m of its cylindrical wall."""
-        rho, _, _ = np.meshgrid(self.rho_centres(), self.psi_centres(), self.z_centres(), indexing="ij")
-        return self.restricted_mask() & (rho >= self.restricted_rho_m - self.boundary_width_m)
-
     def index_of(self, p_h: np.ndarray) -> tuple[int, int, int] | None:
         """The bin holding point p_h (H), or None outside S."""
         rho = math.hypot(p_h[0], p_h[1])
