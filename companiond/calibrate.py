@@ -1,31 +1,44 @@
 """`companiond calibrate accel`: collect still orientations over the FC link, fit, write the config.
 
-    companiond calibrate accel --config config.toml --out samples.csv [--write config.toml]
-    companiond calibrate accel --fit samples.csv [--write config.toml]
+    companiond calibrate accel --config config.toml --out samples.csv [--write my-config.toml]
+    companiond calibrate accel --fit samples.csv [--write my-config.toml]
 
 Collection opens the flight controller as the daemon would (the emulated backend too) and
 captures the mean reading of each still, new orientation (filters/calibration.py), printing what to
 do next. The raw readings are used: the calibration being fitted must not be applied to them.
+
+Nobody can turn an emulated vehicle by hand, so with `fc.backend = "emulated"` the emulator runs
+the tumble motion for the collection (whatever `emulator.motion` says; the file is not changed):
+it turns the vehicle onto each face in turn and the collection finishes in about 30 s. A collection
+that stops advancing says why after STALL_S instead of waiting out the timeout in silence.
 """
 
 from __future__ import annotations
 
+import argparse
 import asyncio
 import csv
 import os
 import re
 import sys
-import time
 from pathlib import Path
+from typing import TextIO
 
 import numpy as np
 
-from companiond.config import EX_CONFIG, Config, ConfigError, load_config
+from companiond.config import EX_CONFIG, Config, ConfigError, check_runtime_dir, load_config
 from drivers.fc.messages import STANDARD_GRAVITY_MPS2
 from filters.calibration import AccelCalibration, CalibrationError, StillnessCollector, fit_accel_ellipsoid
 
 EXIT_FIT_REFUSED = 65  # EX_DATAERR
 FACES = ["level", "upside down", "nose up", "nose down", "on its right side", "on its left side"]
+STALL_S = 15.0
+"""No new orientation for this long: say why. Long enough for a person to turn the vehicle and hold it
+(the emulated tumble takes 4.5 s per face), short enough that nobody waits the 300 s timeout for nothing."""
+
+
+class CollectionStalled(Exception):
+    """The collection cannot finish: the emulated vehicle shows no further orientation (local, final)."""
 
 
 def read_samples(path: str | Path) -> np.ndarray:
@@ -69,58 +82,168 @@ def write_calibration(config_path: str | Path, calibration: AccelCalibration) ->
     os.replace(tmp, path)
 
 
-async def collect(config: Config, orientations: int, timeout_s: float, out=sys.stdout) -> list[tuple[float, float, float]]:
-    """Capture `orientations` still, distinct orientations from the live IMU stream."""
+def collection_config(config: Config, out: TextIO) -> Config:
+    """The configuration to collect with: an emulated FC runs the tumble motion (one line says so).
+
+    An emulated vehicle at rest (the shipped config) or flying a script never shows six faces, and
+    nobody can pick it up; the tumble is the emulator's calibration routine. Only this run changes:
+    the file keeps its motion. The emulated PX4Flow is not needed and not started.
+    """
+    if config.px4flow.backend == "emulated":
+        config = config.model_copy(update={"px4flow": config.px4flow.model_copy(update={"backend": "disabled"})})
+    if config.fc.backend != "emulated" or config.emulator.motion == "tumble":
+        return config
+    print(f'fc.backend is "emulated": the emulator runs motion "tumble" for this calibration (instead of '
+          f'"{config.emulator.motion}"), turning the vehicle onto each face by itself', file=out)
+    return config.model_copy(update={"emulator": config.emulator.model_copy(update={"motion": "tumble"})})
+
+
+class CollectionGuide:
+    """Feeds the StillnessCollector and tells the operator what to do, including why nothing advances.
+
+    Sans-IO: samples with their receive time in, lines to `out`. Without a new capture for `stall_s`
+    (and again every `stall_s`) it says why: the vehicle keeps moving, or it is held still where it
+    was captured already. With an emulated FC nobody can turn the vehicle, so a stall is final there
+    (`final_on_stall`): CollectionStalled instead of waiting out the timeout.
+    """
+
+    def __init__(self, collector: StillnessCollector, orientations: int, out: TextIO, start_s: float,
+                 still_s: float, stall_s: float = STALL_S, final_on_stall: bool = False):
+        self.collector = collector
+        self.orientations = orientations
+        self.out = out
+        self.still_s = still_s
+        self.stall_s = stall_s
+        self.final_on_stall = final_on_stall
+        self._progress_s = start_s
+        self._last_kind: str | None = None
+
+    def _next_hint(self) -> str:
+        captured = len(self.collector.captured)
+        return FACES[captured] if captured < len(FACES) else "an oblique orientation"
+
+    def start(self) -> None:
+        print(f"Hold the vehicle still {FACES[0]}; then turn it onto each face and hold it still "
+              f"({self.orientations} orientations, {self.still_s:g} s still each).", file=self.out)
+
+    def add(self, accel_g: tuple[float, float, float], gyro_radps: tuple[float, float, float], now_s: float) -> bool:
+        """Feed one sample; True once every orientation is captured."""
+        event = self.collector.add(accel_g, gyro_radps)
+        if event is not None:
+            self._last_kind = event.kind
+            if event.kind == "captured":
+                self._progress_s = now_s
+                mean = ", ".join(f"{v:+.4f}" for v in event.mean_g or ())
+                print(f"  captured {event.captured}/{self.orientations}: ({mean}) g", file=self.out)
+                if event.captured >= self.orientations:
+                    return True
+                print(f"  next: {self._next_hint()}, then hold still", file=self.out)
+            elif event.kind == "repeated":
+                print("  this orientation is captured already: turn the vehicle to a new one", file=self.out)
+        if now_s - self._progress_s >= self.stall_s:
+            self._stalled(now_s)
+        return False
+
+    def _stalled(self, now_s: float) -> None:
+        captured = len(self.collector.captured)
+        if self.final_on_stall:
+            raise CollectionStalled(
+                f"the emulated vehicle showed no new orientation for {self.stall_s:g} s after {captured} of "
+                f"{self.orientations} (its tumble has ended): ask for at most {captured} with --orientations")
+        self._progress_s = now_s  # say it again after another stall_s, not on every sample
+        if self._last_kind == "moving":
+            why = (f"the vehicle is not still: put it down {self._next_hint()} and let go for {self.still_s:g} s "
+                   f"(every gyro axis within {self.collector.gyro_spread_radps:g} rad/s and every accelerometer "
+                   f"axis within {self.collector.accel_spread_g:g} g)")
+        else:
+            why = (f"the vehicle is held still in an orientation captured already: turn it {self._next_hint()} "
+                   f"(well away from every captured one) and hold it still for {self.still_s:g} s")
+        print(f"  no new orientation for {self.stall_s:g} s ({captured}/{self.orientations} captured): {why}",
+              file=self.out)
+
+
+async def collect(config: Config, orientations: int, timeout_s: float, out: TextIO | None = None,
+                  stall_s: float = STALL_S) -> list[tuple[float, float, float]]:
+    """Capture `orientations` still, distinct orientations from the live IMU stream.
+
+    TimeoutError after `timeout_s`; CollectionStalled when an emulated vehicle stops offering new ones.
+    """
+    from companiond.clock import SystemClock
     from companiond.daemon import link_settings
     from companiond.emulated import EmulatedDevices
     from drivers.fc.link import FcLink
 
-    collector = StillnessCollector(window=round(config.fc.imu_rate_hz))
+    out = out if out is not None else sys.stdout
+    clock = SystemClock()
+    config = collection_config(config, out)
+    rate_hz = config.fc.imu_rate_hz
+    collector = StillnessCollector(window=round(rate_hz))
     g = STANDARD_GRAVITY_MPS2
-    if config.px4flow.backend == "emulated":
-        config = config.model_copy(update={"px4flow": config.px4flow.model_copy(update={"backend": "disabled"})})
     async with EmulatedDevices(config) as devices:
         port = devices.ports.get("fc", config.fc.port)
-        async with FcLink(link_settings(config, port), time.monotonic) as link:
+        async with FcLink(link_settings(config, port), clock) as link:
             await link.handshake()
             subscription = link.subscribe_imu(maxlen=4096)
-            print(f"Hold the vehicle still {FACES[0]}; then turn it onto each face and hold it still "
-                  f"({orientations} orientations).", file=out)
+            guide = CollectionGuide(collector, orientations, out, clock.monotonic_s(), collector.window / rate_hz,
+                                    stall_s, final_on_stall=config.fc.backend == "emulated")
+            guide.start()
             deadline = asyncio.get_running_loop().time() + timeout_s
             async with asyncio.timeout_at(deadline):
                 async for sample in subscription:
-                    event = collector.add(tuple(a / g for a in sample.accel_q_mps2), sample.gyro_q_radps)
-                    if event is None:
-                        continue
-                    if event.kind == "captured":
-                        mean = ", ".join(f"{v:+.4f}" for v in event.mean_g)
-                        print(f"  captured {event.captured}/{orientations}: ({mean}) g", file=out)
-                        if event.captured >= orientations:
-                            break
-                        hint = FACES[event.captured] if event.captured < len(FACES) else "an oblique orientation"
-                        print(f"  next: {hint}, then hold still", file=out)
-                    elif event.kind == "repeated":
-                        print("  this orientation is captured already: turn the vehicle to a new one", file=out)
+                    accel_g = (sample.accel_q_mps2[0] / g, sample.accel_q_mps2[1] / g, sample.accel_q_mps2[2] / g)
+                    if guide.add(accel_g, sample.gyro_q_radps, sample.t_rx_s):
+                        break
     return collector.captured
 
 
-def main(args) -> int:
+def _report_config_error(exc: ConfigError) -> None:
+    for problem in exc.problems:
+        print(f"companiond: config error: {problem}", file=sys.stderr)
+
+
+def _collect_live(args: argparse.Namespace) -> list[tuple[float, float, float]] | int:
+    """The captured samples, or the exit code after saying in one line why there are none."""
+    from companiond.emulated import EmulatorError
+    from drivers.fc.link import FcLinkError
+
+    try:
+        config = load_config(args.config)
+    except ConfigError as exc:
+        _report_config_error(exc)
+        return EX_CONFIG
+    if config.fc.backend == "emulated":  # the emulator puts its ptys there
+        problems = check_runtime_dir(config)
+        for problem in problems:
+            print(f"companiond: config error: {problem}", file=sys.stderr)
+        if problems:
+            return EX_CONFIG
+    try:
+        return asyncio.run(collect(config, args.orientations, args.timeout_s))
+    except TimeoutError:
+        print(f"companiond calibrate: not all orientations captured within {args.timeout_s:g} s", file=sys.stderr)
+    except CollectionStalled as exc:
+        print(f"companiond calibrate: cannot finish: {exc}", file=sys.stderr)
+    except (FcLinkError, EmulatorError) as exc:
+        print(f"companiond calibrate: flight controller: {exc}", file=sys.stderr)
+    return 1
+
+
+def main(args: argparse.Namespace) -> int:
+    """Collect (or read) samples, fit, print or write.
+
+    Exit codes: 0 done, 2 --write names no file, 65 fit refused, 78 configuration error, 1 otherwise.
+    """
+    if args.write and not Path(args.write).is_file():  # say so before a collection, not after it
+        print(f"companiond calibrate: --write {args.write}: no such file; it must be an existing configuration "
+              "to update (e.g. cp config.toml my-config.toml)", file=sys.stderr)
+        return 2
     try:
         if args.fit:
             samples = read_samples(args.fit)
         else:
-            try:
-                config = load_config(args.config)
-            except ConfigError as exc:
-                for problem in exc.problems:
-                    print(f"companiond: config error: {problem}", file=sys.stderr)
-                return EX_CONFIG
-            try:
-                captured = asyncio.run(collect(config, args.orientations, args.timeout_s))
-            except TimeoutError:
-                print(f"companiond calibrate: not all orientations captured within {args.timeout_s:g} s",
-                      file=sys.stderr)
-                return 1
+            captured = _collect_live(args)
+            if isinstance(captured, int):
+                return captured
             samples = np.array(captured)
             if args.out:
                 write_samples(args.out, captured)
@@ -141,6 +264,9 @@ def main(args) -> int:
             print(f"companiond calibrate: not written, the result would make {args.write} invalid: {exc}",
                   file=sys.stderr)
             return EX_CONFIG
+        except OSError as exc:
+            print(f"companiond calibrate: not written: {exc}", file=sys.stderr)
+            return 1
         print(f"written to [estimator.calibration] of {args.write}")
     else:
         print(calibration.toml(), end="")

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import signal
 import sys
 from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
-from companiond.config import EX_CONFIG, Config, ConfigError, load_config, to_toml
+from companiond.bench import GROUPS as BENCH_GROUPS  # a dict of names only: the groups load on demand
+from companiond.config import EX_CONFIG, Config, ConfigError, check_runtime_dir, load_config, to_toml
 
 if TYPE_CHECKING:
     from companiond.daemon import RunReport
@@ -40,8 +42,14 @@ def load_or_report(path: str) -> Config | None:
 
 
 def _cmd_check_config(args: argparse.Namespace) -> int:
+    """Validate the file, then this machine's side of it (daemon.runtime_dir), as `run` would."""
     config = load_or_report(args.path)
     if config is None:
+        return EX_CONFIG
+    problems = check_runtime_dir(config)
+    for problem in problems:
+        print(f"companiond: config error: {problem}", file=sys.stderr)
+    if problems:
         return EX_CONFIG
     sys.stdout.write(f"# {args.path}: valid; effective configuration:\n")
     sys.stdout.write(to_toml(config))
@@ -62,7 +70,21 @@ def _cmd_run(args: argparse.Namespace) -> int:
     config = load_or_report(args.config)
     if config is None:
         return EX_CONFIG
+    problems = check_runtime_dir(config)
+    for problem in problems:
+        print(f"companiond: config error: {problem}", file=sys.stderr)
+    if problems:
+        return EX_CONFIG
     return run_daemon(config, args.duration_s).exit_code
+
+
+class _StopBeforeTheLoop(SystemExit):
+    """SIGTERM/SIGINT while the daemon's modules load (before the event loop owns the signals)."""
+
+
+def _stop_before_the_loop(signum: int, _frame: object) -> None:
+    # Nothing is open yet: leaving at once is the whole staged shutdown. Exit 0, as a stop is not a failure.
+    raise _StopBeforeTheLoop(0)
 
 
 def _cmd_bench(args: argparse.Namespace) -> int:
@@ -89,26 +111,41 @@ def main(argv: Sequence[str] | None = None) -> int:
     run.add_argument("--duration-s", type=float, help="stop (as on SIGTERM) after this many seconds")
     run.set_defaults(func=_cmd_run)
 
-    check = sub.add_parser("check-config", help="validate a configuration file and print it")
-    check.add_argument("path", nargs="?", default="config.toml")
+    check = sub.add_parser(
+        "check-config", help="validate a configuration file and print it",
+        description="Validate a configuration file and print the effective configuration (defaults filled "
+                    "in). Exit 78 with one line per problem, naming the dotted key. daemon.runtime_dir is also "
+                    "checked on this machine, as the user running the check.")
+    check.add_argument("path", nargs="?", default="config.toml",
+                       help="TOML configuration file to check (default: config.toml in the current directory)")
     check.set_defaults(func=_cmd_check_config)
 
     bench = sub.add_parser("bench", help="measure speed against baselines in the same run")
     bench.add_argument("--json", action="store_true", help="print one JSON object on stdout")
-    bench.add_argument("--only", action="append", help="run only this group (repeatable)")
+    bench.add_argument("--only", action="append", choices=list(BENCH_GROUPS), metavar="GROUP",
+                       help=f"run only this group (repeatable); groups: {', '.join(BENCH_GROUPS)}")
     bench.set_defaults(func=_cmd_bench)
 
     calibrate = sub.add_parser("calibrate", help="IMU calibration")
     calibrate_sub = calibrate.add_subparsers(dest="sensor", required=True)
     accel = calibrate_sub.add_parser("accel", help="accelerometer: collect >= 6 still orientations and fit (3)")
     source = accel.add_mutually_exclusive_group(required=True)
-    source.add_argument("--config", help="collect live over the FC link of this configuration")
+    source.add_argument("--config", help="collect live over the FC link of this configuration (with an "
+                        'emulated FC, the emulator turns the vehicle: motion "tumble")')
     source.add_argument("--fit", metavar="CSV", help="fit samples saved earlier (columns ax_g, ay_g, az_g)")
     accel.add_argument("--out", metavar="CSV", help="save the collected samples here")
-    accel.add_argument("--write", metavar="CONFIG", help="write the result into this config file")
-    accel.add_argument("--orientations", type=int, default=7, help="how many to collect (>= 6)")
-    accel.add_argument("--timeout-s", type=float, default=300.0)
+    accel.add_argument("--write", metavar="CONFIG", help="update [estimator.calibration] of this existing "
+                       "config file in place (comments kept; only if the result validates)")
+    accel.add_argument("--orientations", type=int, default=7, help="how many to collect (>= 6; default 7)")
+    accel.add_argument("--timeout-s", type=float, default=300.0,
+                       help="give up collecting after this many seconds (default 300)")
     accel.set_defaults(func=_cmd_calibrate)
 
     args = parser.parse_args(argv)
-    return args.func(args)
+    if args.command == "run":
+        # From here until Daemon.run installs its handlers on the loop, a stop request must not be a
+        # traceback (SIGINT's KeyboardInterrupt) or an exit by signal.
+        for sig in (signal.SIGTERM, signal.SIGINT):
+            signal.signal(sig, _stop_before_the_loop)
+    code: int = args.func(args)
+    return code

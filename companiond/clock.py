@@ -1,4 +1,4 @@
-"""The one clock of the process. Only companiond reads time; it hands `monotonic_s` to the rest."""
+"""The one clock of the process. Only companiond reads time; it hands this Clock to the drivers."""
 
 from __future__ import annotations
 
@@ -6,19 +6,10 @@ import asyncio
 import heapq
 import itertools
 import time
-from typing import Protocol
 
+from drivers.timing import Clock, within
 
-class Clock(Protocol):
-    """Monotonic time and sleeping on it."""
-
-    def monotonic_s(self) -> float:
-        """Seconds on a monotonic clock with an arbitrary origin."""
-        ...
-
-    async def sleep(self, seconds: float) -> None:
-        """Suspend the calling task for `seconds` of this clock's time."""
-        ...
+__all__ = ["Clock", "FakeClock", "SystemClock", "within"]
 
 
 class SystemClock:

@@ -1,19 +1,39 @@
 """The configuration tree: one frozen pydantic model, loaded from TOML, never silently defaulted.
 
 Every field carries a description, a unit ("-" when dimensionless) and bounds; docs/config.md is
-generated from these models (`python -m companiond.config_docs`). A file that is missing, not valid
-TOML, or that fails validation raises ConfigError with one line per problem, naming the dotted path.
+generated from these models (`python -m companiond.config_docs`). A file that is missing, unreadable,
+not UTF-8, larger than MAX_CONFIG_BYTES, not valid TOML, or that fails validation raises ConfigError
+with one line per problem, naming the dotted path.
+
+Types are taken at TOML's word (strict validation): a TOML string is never read as a number
+(`imu_rate_hz = "500"`), an integer never as a boolean (`sensor_compensates = 1`), a float never as
+an integer (`imu_rate_hz = 500.0`: integer fields count things, and a fraction there is a typo or a
+misunderstanding), and a choice of numbers accepts only that number as an integer (`baud = "921600"`,
+`baud = 921600.0` and `mount_yaw_deg = false` are refused). The one widening kept is an integer for
+a float field (`request_timeout_s = 1`), which is how TOML is normally written. inf and nan are refused
+everywhere. TOML arrays arrive as lists and become the tuples of the vector fields.
+
+`check_runtime_dir(config)` is the filesystem half of validating `daemon.runtime_dir`: the model
+checks what can be decided from the string alone; whether the directory can be used depends on the
+machine and the user, so check-config and the daemon's start-up ask separately.
 """
 
 from __future__ import annotations
 
 import math
+import os
+import posixpath
+import reprlib
+import stat
 import tomllib
+import typing
 from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
+                      model_validator)
+from pydantic_core import PydanticCustomError
 
 from drivers.fc.messages import PARAM_BOUNDS, Param
 from filters.estimator import EstimatorSettings
@@ -24,24 +44,86 @@ from occupancy.map import BofSettings
 EX_CONFIG = 78
 """sysexits.h: configuration error. systemd is told not to restart on it (RestartPreventExitStatus)."""
 
+MAX_CONFIG_BYTES = 64 * 1024
+"""Largest configuration file read. Every key written out is about 3 KB (config.toml, with comments,
+2.5 KB); a larger file is not a configuration (a wrong path, a log, /dev/zero), and tomllib's time grows
+with the square of a dotted key's depth, so the cap keeps a hostile file to about a second, not minutes."""
 
-def setting(default: Any, description: str, unit: str, **bounds: float) -> Any:
+
+def setting(default: Any, description: str, unit: str, *, ge: float | None = None, gt: float | None = None,
+            le: float | None = None, lt: float | None = None) -> Any:
     """A config field: default, description, unit and bounds (ge/gt/le/lt) in one place."""
-    return Field(default, description=description, json_schema_extra={"unit": unit}, **bounds)
+    return Field(default, description=description, json_schema_extra={"unit": unit}, ge=ge, gt=gt, le=le, lt=lt)
 
 
-def _vector3(low: float, high: float) -> Any:
-    element = Annotated[float, Field(ge=low, le=high)]
-    return tuple[element, element, element]
+# Vectors are spelled out (not built by a function) so that mypy sees real types.
+_ScaleElement = Annotated[float, Field(ge=0.9, le=1.1)]
+_OffsetGElement = Annotated[float, Field(ge=-0.2, le=0.2)]
+_RateElement = Annotated[float, Field(ge=-0.5, le=0.5)]
+_PositionElement = Annotated[float, Field(ge=-1.0, le=1.0)]
+Scale3 = tuple[_ScaleElement, _ScaleElement, _ScaleElement]
+OffsetG3 = tuple[_OffsetGElement, _OffsetGElement, _OffsetGElement]
+Rate3 = tuple[_RateElement, _RateElement, _RateElement]
+Position3 = tuple[_PositionElement, _PositionElement, _PositionElement]
 
 
-Scale3 = _vector3(0.9, 1.1)
-OffsetG3 = _vector3(-0.2, 0.2)
-Rate3 = _vector3(-0.5, 0.5)
+def _literal_expected(choices: tuple[Any, ...]) -> str:
+    """The choices as pydantic's own literal_error spells them ("1, 2 or 3"), so both refusals read alike."""
+    shown = [repr(choice) for choice in choices]
+    return shown[0] if len(shown) == 1 else ", ".join(shown[:-1]) + " or " + shown[-1]
 
 
 class Section(BaseModel):
-    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True)
+    """Base of every section: frozen, no unknown keys, and TOML's types taken at their word.
+
+    strict=True refuses str -> number, int -> bool and float -> int (and still widens int -> float).
+    Two gaps of strict mode are closed by `_toml_types`: strict tuples refuse lists, which is what
+    every TOML array is, and Literal matches by equality, so 921600.0 and False (== 0) would pass for
+    integer choices.
+    """
+
+    model_config = ConfigDict(frozen=True, extra="forbid", validate_default=True, strict=True, allow_inf_nan=False)
+
+    @field_validator("*", mode="before")
+    @classmethod
+    def _toml_types(cls, value: Any, info: ValidationInfo) -> Any:
+        """Lists become tuples for vector fields; a Literal choice must have the exact type of the choices."""
+        if info.field_name is None:
+            return value
+        annotation = cls.model_fields[info.field_name].annotation
+        origin = typing.get_origin(annotation)
+        if origin is tuple and isinstance(value, list):
+            return tuple(value)
+        if origin is Literal:
+            choices = typing.get_args(annotation)
+            if type(value) not in {type(choice) for choice in choices}:
+                expected = _literal_expected(choices)
+                raise PydanticCustomError("literal_error", "Input should be {expected}", {"expected": expected})
+        return value
+
+
+_FORBIDDEN_RUNTIME_ROOTS = ("/proc", "/sys", "/dev")
+
+
+def _runtime_dir_static_problem(value: str) -> str | None:
+    """What is wrong with `value` as a runtime directory, judged from the string alone; None if nothing.
+
+    Pure (no filesystem access) so it can live in the model validator: the same string is refused
+    on every machine. Whether it can be created or written is check_runtime_dir's business.
+    """
+    if not value:
+        return "is empty: give an absolute path such as /run/companiond"
+    if "\0" in value:
+        return "contains a NUL character"
+    if not posixpath.isabs(value):
+        return (f"{value!r} is a relative path: give an absolute one (a relative path would depend on the "
+                "directory the daemon happens to be started from)")
+    normalised = "/" + posixpath.normpath(value).lstrip("/")
+    for root in _FORBIDDEN_RUNTIME_ROOTS:
+        if normalised == root or normalised.startswith(root + "/"):
+            return (f"{value} is under {root}, a kernel-managed filesystem, not a place for run-time files: "
+                    "use e.g. /run/companiond or /tmp/companiond")
+    return None
 
 
 class DaemonConfig(Section):
@@ -53,7 +135,18 @@ class DaemonConfig(Section):
         1.5, "Budget for the staged shutdown after SIGTERM/SIGINT before transports are closed regardless.",
         "s", ge=0.1, le=10.0)
     runtime_dir: str = setting(
-        "/tmp/companiond", "Directory for run-time files (links to emulated devices).", "path")
+        "/tmp/companiond", "Directory for run-time files (links to emulated devices): an absolute path, not "
+        "under /proc, /sys or /dev; created if missing, so it or its nearest existing parent must be a "
+        "writable directory (check-config and the daemon's start-up check).", "path")
+
+    @field_validator("runtime_dir")
+    @classmethod
+    def _runtime_dir_static(cls, value: str) -> str:
+        """Refuse what no machine could use; check_runtime_dir looks at this machine's filesystem."""
+        problem = _runtime_dir_static_problem(value)
+        if problem is not None:
+            raise ValueError(problem)
+        return value
 
 
 class SupervisorConfig(Section):
@@ -100,7 +193,6 @@ _CAM = DepthCamera()
 _REGION = Region()
 _BOF = BofSettings()
 _AVOID = AvoidanceSettings()
-Position3 = _vector3(-1.0, 1.0)
 
 
 class CameraConfig(Section):
@@ -134,8 +226,9 @@ class CameraConfig(Section):
         mount = rot_z(math.radians(self.mount_yaw_deg)) @ rot_y(math.radians(self.mount_pitch_deg)) @ rot_x(
             math.radians(self.mount_roll_deg))
         R_q_c = mount @ np.asarray(_CAM.R_q_c)
-        return DepthCamera(self.width, self.height, self.fx, self.fy, self.cx, self.cy, tuple(self.position_q_m),
-                           tuple(tuple(float(v) for v in row) for row in R_q_c), self.range_min_m, self.range_max_m)
+        rows = tuple((float(row[0]), float(row[1]), float(row[2])) for row in R_q_c)
+        return DepthCamera(self.width, self.height, self.fx, self.fy, self.cx, self.cy, self.position_q_m,
+                           rows, self.range_min_m, self.range_max_m)
 
 
 class OccupancyConfig(Section):
@@ -419,38 +512,153 @@ class ConfigError(Exception):
         self.problems = problems
 
 
-def _describe(error: dict[str, Any]) -> str:
-    path = ".".join(str(part) for part in error["loc"]) or "(top level)"
+_INPUT_REPR = reprlib.Repr()
+_INPUT_REPR.maxstring = 60
+_INPUT_REPR.maxother = 60
+_INPUT_REPR.maxlevel = 3
+_INPUT_REPR.maxlong = 40
+"""The offending value in an error line: short and bounded, so a 60 KB string or an array nested
+900 deep still gives one readable line (a plain repr of the latter would itself recurse too deep)."""
+
+
+def _clip(text: str, limit: int = 60) -> str:
+    return text if len(text) <= limit else text[:limit - 3] + "..."
+
+
+def _describe(error: Any) -> str:
+    """One line for one pydantic error: `dotted.path: what is wrong (got value)`."""
+    path = ".".join(_clip(str(part)) for part in error["loc"]) or "(top level)"
     if error["type"] == "extra_forbidden":
         return f"{path}: unknown key"
     if error["type"] == "missing":
         return f"{path}: required"
     if error["type"] == "value_error":
         return f"{path}: {error['msg'].removeprefix('Value error, ')}"
-    return f"{path}: {error['msg']} (got {error['input']!r})"
+    value = error["input"]
+    if isinstance(value, tuple):  # only _toml_types makes tuples: the file had an array
+        value = list(value)
+    return f"{path}: {error['msg']} (got {_INPUT_REPR.repr(value)})"
 
 
 def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
+    """Validate parsed TOML (or an equivalent dict); ConfigError with one line per problem."""
     try:
         return Config.model_validate(data)
     except ValidationError as exc:
         raise ConfigError(source, [_describe(e) for e in exc.errors()]) from None
 
 
-def load_config(path: str | Path) -> Config:
-    """Read and validate a TOML file; ConfigError on any problem (never a silent default)."""
-    path = Path(path)
+def _read_config_text(path: Path) -> str:
+    """The file's text, or ConfigError saying in one line why it cannot be a configuration.
+
+    Reads at most MAX_CONFIG_BYTES + 1 bytes, so /dev/zero or a huge file is refused at once.
+    """
+    source = str(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        with path.open("rb") as handle:
+            data = handle.read(MAX_CONFIG_BYTES + 1)
     except FileNotFoundError:
-        raise ConfigError(str(path), [f"{path}: no such file"]) from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ConfigError(str(path), [f"{path}: cannot read: {exc}"]) from None
+        raise ConfigError(source, [f"{path}: no such file"]) from None
+    except IsADirectoryError:
+        raise ConfigError(source, [f"{path}: is a directory, not a configuration file"]) from None
+    except PermissionError:
+        raise ConfigError(source, [f"{path}: cannot read: permission denied (running as uid {os.getuid()})"]) \
+            from None
+    except OSError as exc:
+        raise ConfigError(source, [f"{path}: cannot read: {exc.strerror or exc}"]) from None
+    if len(data) > MAX_CONFIG_BYTES:
+        raise ConfigError(source, [f"{path}: larger than {MAX_CONFIG_BYTES // 1024} KiB: not a configuration file "
+                                   "(every key written out is about 3 KB)"])
+    try:
+        return data.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        line = data.count(b"\n", 0, exc.start) + 1
+        raise ConfigError(source, [f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line}): "
+                                   "a configuration is a TOML file, which is UTF-8"]) from None
+
+
+def load_config(path: str | Path) -> Config:
+    """Read and validate a TOML file; ConfigError on any problem (never a silent default, never a traceback)."""
+    path = Path(path)
+    text = _read_config_text(path)
     try:
         data = tomllib.loads(text)
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(str(path), [f"{path}: TOML syntax error: {exc}"]) from None
+    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
+        raise ConfigError(str(path), [f"{path}: TOML nested too deeply (arrays or inline tables inside each other "
+                                      "hundreds of levels deep); no configuration key nests more than one array"]) \
+            from None
     return parse_config(data, str(path))
+
+
+def _file_kind(mode: int) -> str:
+    """What a non-directory is, for messages: "a regular file", "a character device", ..."""
+    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISCHR, "a character device"),
+                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a named pipe"),
+                       (stat.S_ISSOCK, "a socket")):
+        if test(mode):
+            return kind
+    return "not a directory"
+
+
+def check_runtime_dir(config: Config) -> list[str]:
+    """Problems that would stop `daemon.runtime_dir` from being created or used here; empty when usable.
+
+    The filesystem half of the check (the model validator did the part decidable from the string):
+    the path exists and is not a directory; a missing directory whose nearest existing ancestor is a
+    file, a dangling symbolic link or not writable (so it cannot be created); an existing directory
+    not writable; a symbolic link that leads under /proc, /sys or /dev. Each problem starts with
+    "daemon.runtime_dir: ". The answer holds for this machine and this user only, so check-config
+    calls it and the daemon calls it again at start-up, before creating the directory (exit 78 on
+    problems, rather than a traceback from mkdir). Nothing is created or changed.
+    """
+    key = "daemon.runtime_dir"
+    value = config.daemon.runtime_dir
+    static = _runtime_dir_static_problem(value)
+    if static is not None:  # only for a Config built without validation (model_construct)
+        return [f"{key}: {static}"]
+    path = Path(value)
+    problems: list[str] = []
+    resolved = os.path.realpath(path)
+    resolved_problem = _runtime_dir_static_problem(resolved)
+    if resolved != posixpath.normpath(value) and resolved_problem is not None:
+        problems.append(f"{key}: {value} leads through a symbolic link to {resolved}, which "
+                        + resolved_problem.removeprefix(f"{resolved} "))
+    uid = os.getuid()
+    for candidate in (path, *path.parents):
+        try:
+            status = os.stat(candidate)
+        except FileNotFoundError:
+            if os.path.islink(candidate):
+                problems.append(f"{key}: {path} cannot be created: {candidate} is a symbolic link to a missing "
+                                f"target ({os.readlink(candidate)})")
+                break
+            continue
+        except NotADirectoryError:  # a file further up: reported when the loop reaches it
+            continue
+        except PermissionError:
+            problems.append(f"{key}: cannot look at {candidate}: permission denied on a parent directory "
+                            f"(running as uid {uid})")
+            break
+        except OSError as exc:
+            problems.append(f"{key}: cannot use {candidate}: {exc.strerror or exc}")
+            break
+        is_target = candidate == path
+        if not stat.S_ISDIR(status.st_mode):
+            if is_target:
+                problems.append(f"{key}: {path} exists and is {_file_kind(status.st_mode)}, not a directory")
+            else:
+                problems.append(f"{key}: {path} cannot be created: {candidate} is {_file_kind(status.st_mode)}, "
+                                "not a directory")
+        elif not os.access(candidate, os.W_OK | os.X_OK):
+            if is_target:
+                problems.append(f"{key}: {path} is not writable (running as uid {uid})")
+            else:
+                problems.append(f"{key}: {path} cannot be created: {candidate} is not writable "
+                                f"(running as uid {uid})")
+        break
+    return problems
 
 
 def _toml_value(value: Any) -> str:

@@ -1,12 +1,14 @@
-"""The daemon: one event loop, one root TaskGroup, a staged shutdown.
+"""The daemon: one event loop, one root TaskGroup, an interruptible start-up, a staged shutdown.
 
-Start-up: compile the kernels (before any device is open, see _run_with), open the FC link
-(starting the emulator first for emulated backends), handshake, wait for the first IMU sample,
-write the configured FC parameters and read them back, then READY=1. The estimator is fed from the FC link's IMU and status listeners. Critical tasks
-(fc-link, emulator, watchdog) fail the process; restartable ones (px4flow, status) run under the
-supervisor. SIGTERM/SIGINT: stop taking commands, STOPPING=1, command the FC
-to its safe state (LAND: on the ground it disarms at once, in the air it descends on its own), log
-the final statistics, close.
+Start-up (docs/architecture.md): take the runtime directory's lock, compile the kernels in a worker
+thread (before any device is open), start the emulator for emulated backends, open the FC link,
+handshake, wait for the first IMU sample, write the configured FC parameters and read them back,
+then READY=1. A SIGTERM/SIGINT during start-up ends it at once: whatever was opened is closed, exit 0.
+
+Running: critical tasks (fc-link, emulator, control, watchdog) fail the process; restartable ones
+(px4flow, status) run under the supervisor. Stop: stop taking commands and reporting, STOPPING=1,
+command the FC to its safe state (LAND: on the ground it disarms at once, in the air it descends on
+its own) and wait for its status to say disarmed, then close.
 """
 
 from __future__ import annotations
@@ -14,25 +16,35 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import os
 import signal
+import threading
+from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 from companiond.clock import Clock, SystemClock
-from companiond.config import Config
+from companiond.config import EX_CONFIG, Config
+from companiond.control import CommandLoop, ControlSettings, VelocityReference
 from companiond.emulated import EmulatedDevices, EmulatorError
 from companiond.estimation import EstimationService
+from companiond.instance import InstanceBusy, InstanceLock, RuntimeDirError
 from companiond.kernels import warm_up_kernels
 from companiond.sdnotify import Notifier
 from companiond.supervisor import RestartPolicy, Supervisor
-from drivers.fc.link import FcLink, FcLinkError, FcLinkSettings
-from drivers.fc.messages import ArmAction
+from drivers.fc.link import FcLink, FcLinkError, FcLinkSettings, FcPortBusy
+from drivers.fc.messages import ArmAction, Status
 from drivers.px4flow.link import Px4FlowLink, Px4FlowLinkSettings
 
 log = logging.getLogger(__name__)
 
 EXIT_OK = 0
 EXIT_FAILURE = 1
+EXIT_BUSY = 75
+"""sysexits.h EX_TEMPFAIL: another instance holds the runtime directory or a serial port. Nothing was
+touched; systemd may retry later (the other instance may have gone by then)."""
+
+T = TypeVar("T")
 
 
 @dataclass
@@ -55,6 +67,38 @@ def link_settings(config: Config, port: str) -> FcLinkSettings:
     )
 
 
+def in_daemon_thread(function: Callable[[], T]) -> asyncio.Future[T]:
+    """Run `function` in a daemon thread; its result as a future of the running loop.
+
+    A daemon thread, not the loop's executor: a stop during a cold numba compile must not wait for
+    the compile to finish (the executor would be joined at shutdown; a daemon thread is abandoned).
+    """
+    loop = asyncio.get_running_loop()
+    future: asyncio.Future[T] = loop.create_future()
+
+    def settle(outcome: Callable[[], None]) -> None:
+        if not future.done():
+            outcome()
+
+    def target() -> None:
+        try:
+            result = function()
+        except BaseException as exc:  # noqa: BLE001 - handed to the awaiting task
+            error = exc
+            with contextlib.suppress(RuntimeError):  # the loop may be closed: nobody waits any more
+                loop.call_soon_threadsafe(settle, lambda: future.set_exception(error))
+        else:
+            with contextlib.suppress(RuntimeError):
+                loop.call_soon_threadsafe(settle, lambda: future.set_result(result))
+
+    threading.Thread(target=target, name="kernel-warm-up", daemon=True).start()
+    return future
+
+
+def _named(group: asyncio.TaskGroup, name: str, work: Coroutine[Any, Any, None]) -> asyncio.Task[None]:
+    return group.create_task(work, name=name)
+
+
 class Daemon:
     def __init__(self, config: Config, clock: Clock | None = None, notifier: Notifier | None = None):
         self.config = config
@@ -68,10 +112,12 @@ class Daemon:
         self.link: FcLink | None = None
         self.emulator: EmulatedDevices | None = None
         self.px4flow: Px4FlowLink | None = None
+        self.commands: CommandLoop | None = None
         self.estimation = EstimationService(config.estimator.to_settings(config.fc.imu_rate_hz))
+        self.reference = VelocityReference()
+        """The reference velocity the command loop flies (zero: hold, until operator input exists)."""
         self._stop = asyncio.Event()
         self._stop_reason = ""
-        self._duration_s: float | None = None
 
     def request_stop(self, reason: str) -> None:
         if not self._stop.is_set():
@@ -89,8 +135,9 @@ class Daemon:
         armed = "?" if status is None else ("yes" if status.armed else "no")
         battery = "?" if status is None else f"{status.battery_v:.2f}V"
         failsafe = "" if status is None or not status.failsafe_flags else f" failsafe={status.failsafe_flags!r}"
+        sent = 0 if self.commands is None else self.commands.stats.sent
         return (f"fc={fc} imu={imu.rate_hz:.1f}Hz gaps={imu.gaps} lost={rx['frames_lost']} "
-                f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} "
+                f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} cmd={sent} "
                 f"{self.estimation.summary(self.clock.monotonic_s())} "
                 f"tasks: {self.supervisor.summary() or '-'}")
 
@@ -113,7 +160,7 @@ class Daemon:
         settings = Px4FlowLinkSettings(port=port, baud=flow.baud, expected_rate_hz=flow.expected_rate_hz,
                                        stale_timeout_s=flow.stale_timeout_s, mount_yaw_deg=flow.mount_yaw_deg,
                                        sensor_compensates=flow.sensor_compensates, rad_timeout_s=flow.rad_timeout_s)
-        async with Px4FlowLink(settings, self.clock.monotonic_s) as link:
+        async with Px4FlowLink(settings, self.clock) as link:
             self.px4flow = link
             link.add_listener(self.estimation.on_flow)
             await link.run()
@@ -126,6 +173,10 @@ class Daemon:
             else:
                 self.watchdog_withheld += 1
             await self.clock.sleep(interval_s)
+
+    async def _stop_after(self, duration_s: float) -> None:
+        await self.clock.sleep(duration_s)
+        self.request_stop(f"duration of {duration_s:g} s elapsed")
 
     # ------------------------------------------------------------------ start-up and shutdown
 
@@ -146,22 +197,55 @@ class Daemon:
                 raise FcLinkError(f"FC parameter {param.name}: wrote {value:g}, reads back {in_force:g}")
             log.info("FC parameter %s = %g", param.name, in_force)
 
-    async def _command_safe_state(self, link: FcLink, budget_s: float) -> None:
-        """LAND and wait (within the budget) for the FC to report itself disarmed."""
-        loop = asyncio.get_running_loop()
-        deadline = loop.time() + budget_s
-        sent_s = self.clock.monotonic_s()
-        await asyncio.wait_for(link.arm(ArmAction.LAND), budget_s)
-        while loop.time() < deadline:
-            status = link.latest_status
-            if status is not None and not status.armed and status.t_rx_s >= sent_s:
-                log.info("flight controller disarmed")
-                return
-            await asyncio.sleep(0.02)
-        log.warning("flight controller still armed after %.2f s: it continues its own descent", budget_s)
+    async def _start(self, stack: contextlib.AsyncExitStack) -> FcLink:
+        """Everything up to READY; each resource is entered into `stack` as soon as it exists."""
+        config = self.config
+        lock = stack.enter_context(InstanceLock(config.daemon.runtime_dir))
+        if lock.removed_links:
+            log.info("removed stale device links in %s: %s", config.daemon.runtime_dir, ", ".join(lock.removed_links))
+        # Compile (or load) the kernels before any device is open: a cold numba compile holds the GIL
+        # for long stretches, and with the link live that would starve the 500 Hz stream.
+        await in_daemon_thread(warm_up_kernels)
+        self.emulator = emulator = await stack.enter_async_context(EmulatedDevices(config))
+        fc_port = emulator.ports.get("fc", config.fc.port)
+        self.link = link = await stack.enter_async_context(FcLink(link_settings(config, fc_port), self.clock))
+        link.add_imu_listener(self.estimation.on_imu)
+        link.add_status_listener(self.estimation.on_status)
+        await self._connect(link)
+        return link
 
-    async def _shutdown(self, link: FcLink) -> None:
+    async def _start_unless_stopped(self, stack: contextlib.AsyncExitStack) -> FcLink | None:
+        """The started link, or None when a stop was requested first (start-up abandoned at once)."""
+        start = asyncio.create_task(self._start(stack), name="start-up")
+        stopped = asyncio.create_task(self._stop.wait(), name="stop-request")
+        await asyncio.wait((start, stopped), return_when=asyncio.FIRST_COMPLETED)
+        stopped.cancel()
+        if start.done():
+            return start.result()
+        start.cancel()
+        with contextlib.suppress(asyncio.CancelledError):
+            await start
+        return None
+
+    async def _command_safe_state(self, link: FcLink, budget_s: float) -> None:
+        """LAND, then wait (within the budget) for a status frame that says disarmed."""
+        deadline = self.clock.monotonic_s() + budget_s
+        await asyncio.wait_for(link.arm(ArmAction.LAND), budget_s)
+
+        def disarmed(status: Status) -> bool:
+            return not status.armed
+
+        try:
+            await link.wait_for_status(disarmed, max(0.0, deadline - self.clock.monotonic_s()))
+            log.info("flight controller disarmed")
+        except TimeoutError:
+            log.warning("flight controller still armed after %.2f s: it continues its own descent", budget_s)
+
+    async def _shutdown(self, link: FcLink, reporting: list[asyncio.Task[None]]) -> None:
         self.accepting_commands = False
+        self.reference = VelocityReference()
+        for task in reporting:  # nothing is reported as running once we say we are stopping
+            task.cancel()
         self.notifier.stopping(f"stopping: {self._stop_reason}")
         log.info("stopping (%s)", self._stop_reason)
         try:
@@ -175,10 +259,18 @@ class Daemon:
         loop = asyncio.get_running_loop()
         for sig in (signal.SIGTERM, signal.SIGINT):
             loop.add_signal_handler(sig, self.request_stop, signal.Signals(sig).name)
-        self._duration_s = duration_s
+        log.info("starting (pid %d, runtime_dir %s)", os.getpid(), self.config.daemon.runtime_dir)
         try:
             async with contextlib.AsyncExitStack() as stack:
-                report = await self._run_with(stack)
+                link = await self._start_unless_stopped(stack)
+                if link is None:
+                    report = RunReport(EXIT_OK, f"stopped during start-up: {self._stop_reason}")
+                else:
+                    report = await self._serve(link, duration_s)
+        except (InstanceBusy, FcPortBusy) as exc:
+            report = RunReport(EXIT_BUSY, str(exc))
+        except RuntimeDirError as exc:
+            report = RunReport(EX_CONFIG, str(exc))
         except (FcLinkError, EmulatorError) as exc:
             report = RunReport(EXIT_FAILURE, str(exc))
         finally:
@@ -193,39 +285,34 @@ class Daemon:
         self.notifier.close()
         return report
 
-    async def _run_with(self, stack: contextlib.AsyncExitStack) -> RunReport:
+    async def _serve(self, link: FcLink, duration_s: float | None) -> RunReport:
         config = self.config
-        # Compile (or load) the kernels before any device is open: a cold numba compile holds the GIL
-        # for seconds, and with the link live that would starve the 500 Hz stream (and the estimator).
-        warm_up_kernels()
-        self.emulator = emulator = await stack.enter_async_context(EmulatedDevices(config))
-        fc_port = emulator.ports.get("fc", config.fc.port)
+        emulator = self.emulator
+        assert emulator is not None
         flow_port = emulator.ports.get("px4flow", config.px4flow.port)
-        self.link = link = await stack.enter_async_context(FcLink(link_settings(config, fc_port), self.clock.monotonic_s))
-        link.add_imu_listener(self.estimation.on_imu)
-        link.add_status_listener(self.estimation.on_status)
-        await self._connect(link)
+        self.commands = CommandLoop(ControlSettings(), link, self.clock, self.estimation.state, lambda: self.reference)
         self.accepting_commands = True
-        if self._duration_s is not None:  # counted from READY, not from start-up (a cold compile takes seconds)
-            asyncio.get_running_loop().call_later(self._duration_s, self.request_stop,
-                                                  f"duration of {self._duration_s:g} s elapsed")
         self.notifier.ready(self.health_line())
         log.info("ready: %s", self.health_line())
         failure: BaseException | None = None
         try:
             async with asyncio.TaskGroup() as group:
-                critical = [group.create_task(link.run(), name="fc-link")]
+                critical = [_named(group, "fc-link", link.run()),
+                            _named(group, "control", self.commands.run())]
                 if emulator.needed:
-                    critical.append(group.create_task(emulator.run(), name="emulator"))
-                others = [group.create_task(self.supervisor.supervise("status", self._report_status), name="status")]
+                    critical.append(_named(group, "emulator", emulator.run()))
+                reporting = [_named(group, "status", self.supervisor.supervise("status", self._report_status))]
+                others: list[asyncio.Task[None]] = []
                 if config.px4flow.backend != "disabled":
-                    others.append(group.create_task(self.supervisor.supervise(
-                        "px4flow", lambda: self._run_px4flow(flow_port)), name="px4flow"))
+                    others.append(_named(group, "px4flow", self.supervisor.supervise(
+                        "px4flow", lambda: self._run_px4flow(flow_port))))
+                if duration_s is not None:  # counted from READY, not from start-up (a cold compile takes seconds)
+                    others.append(_named(group, "duration", self._stop_after(duration_s)))
                 if self.notifier.watchdog_interval_s is not None:
-                    critical.append(group.create_task(
-                        self._watchdog(self.notifier.watchdog_interval_s, list(critical)), name="watchdog"))
+                    critical.append(_named(group, "watchdog", self._watchdog(
+                        self.notifier.watchdog_interval_s, list(critical))))
                 await self._stop.wait()
-                await self._shutdown(link)
+                await self._shutdown(link, reporting)
                 for task in critical + others:
                     task.cancel()
         except* Exception as group_error:

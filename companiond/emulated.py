@@ -3,7 +3,10 @@
 One emulator process serves every device whose backend is "emulated", sharing one motion source,
 as the real devices share one vehicle. It is a separate process, as the flight controller is a
 separate computer: it keeps its own schedules and failsafes, and the daemon reaches it only
-through the wire protocols.
+through the wire protocols. It runs in its own session, so a Ctrl-C in the terminal (SIGINT to the
+whole foreground process group) reaches only the daemon, which lands the vehicle first and then
+stops the devices. Its stdin is a pipe from the daemon: when the daemon dies, however it dies, the
+pipe closes and the emulator stops and removes its links.
 """
 
 from __future__ import annotations
@@ -49,7 +52,7 @@ class EmulatedDevices:
         args = [sys.executable, "-m", "sim", "devices", "--seed", str(emulator.seed), "--motion", emulator.motion,
                 "--battery-v", str(emulator.battery_v), "--imu-rate-hz", str(config.fc.imu_rate_hz),
                 "--px4flow-rate-hz", str(config.px4flow.expected_rate_hz),
-                "--px4flow-messages", emulator.px4flow_messages]
+                "--px4flow-messages", emulator.px4flow_messages, "--control-stdin"]
         if "fc" in self.ports:
             args += ["--fc-link", self.ports["fc"]]
             if config.fc.params.command_timeout_ms is not None:
@@ -61,16 +64,21 @@ class EmulatedDevices:
     async def __aenter__(self) -> EmulatedDevices:
         if not self.needed:
             return self
-        self._process = await asyncio.create_subprocess_exec(*self._arguments(), stdout=asyncio.subprocess.PIPE)
+        self._process = await asyncio.create_subprocess_exec(
+            *self._arguments(), stdin=asyncio.subprocess.PIPE, stdout=asyncio.subprocess.PIPE, start_new_session=True)
         assert self._process.stdout is not None
         try:
             line = await asyncio.wait_for(self._process.stdout.readline(), self._config.emulator.start_timeout_s)
-            ready = json.loads(line)
-            if ready.get("event") != "ready":
-                raise ValueError(line)
+            ready = json.loads(line) if line else {}
+            if not isinstance(ready, dict) or ready.get("event") != "ready":
+                code = await asyncio.wait_for(self._process.wait(), 1.0) if not line else None
+                raise ValueError(f"exited with code {code}" if code is not None else line)
         except (TimeoutError, ValueError) as exc:
             await self._stop()
-            raise EmulatorError(f"device emulator did not start: {exc!r}") from None
+            raise EmulatorError(f"device emulator did not start: {exc}") from None
+        except BaseException:  # cancelled during start-up: nothing opened stays open
+            await self._stop()
+            raise
         self.t0_monotonic_s = ready.get("t0_monotonic_s")
         for name, port in ready["ports"].items():
             log.info("emulated %s on %s -> %s (motion: %s)", name, port["link"], port["pty"], ready["motion"])
@@ -88,10 +96,18 @@ class EmulatedDevices:
         raise EmulatorError(f"device emulator exited with code {code}")
 
     async def _stop(self) -> None:
+        """Close its stdin (it stops and removes its links), then terminate, then kill."""
         process = self._process
         if process is None or process.returncode is not None:
             return
-        process.terminate()
+        if process.stdin is not None:
+            process.stdin.close()
+        try:
+            await asyncio.wait_for(process.wait(), 1.0)
+            return
+        except TimeoutError:
+            with contextlib.suppress(ProcessLookupError):
+                process.terminate()
         try:
             await asyncio.wait_for(process.wait(), 1.0)
         except TimeoutError:

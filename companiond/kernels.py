@@ -12,7 +12,7 @@ import time
 
 log = logging.getLogger(__name__)
 
-KERNEL_MODULES: tuple[str, ...] = ("filters.estimator", "occupancy.map")
+KERNEL_MODULES: tuple[str, ...] = ("filters.estimator", "occupancy.map", "occupancy.avoidance")
 
 
 def warm_up_kernels(modules: tuple[str, ...] = KERNEL_MODULES) -> float:

@@ -380,7 +380,11 @@ def collision_probability(prob, pose, restricted_rho, z_lo, z_hi, ring_rho, sect
 
 @kernel
 def near_obstacles(prob, pose, p_min, reach_rho, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z, out):
-    """Bins with p > p_min within reach of the vehicle: rows (x, y, z in H, log(1 - p)); returns the count."""
+    """Bins with p > p_min within reach of the vehicle: rows (x, y, z in H, log(1 - p)).
+
+    Returns how many bins qualify, all of them, even when `out` has fewer rows (those beyond are not
+    written): the caller compares the count with its buffer, so an obstacle is never left out unnoticed.
+    """
     n_rho, n_psi, n_z = prob.shape
     limit = reach_rho + math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
     count = 0
@@ -395,11 +399,12 @@ def near_obstacles(prob, pose, p_min, reach_rho, z_lo, z_hi, ring_rho, sector_co
             for k in range(n_z):
                 p = prob[i, j, k]
                 hz = layer_z[k] - pose[2]
-                if p > p_min and z_lo <= hz <= z_hi and count < out.shape[0]:
-                    out[count, 0] = hx
-                    out[count, 1] = hy
-                    out[count, 2] = hz
-                    out[count, 3] = math.log1p(-p)
+                if p > p_min and z_lo <= hz <= z_hi:
+                    if count < out.shape[0]:
+                        out[count, 0] = hx
+                        out[count, 1] = hy
+                        out[count, 2] = hz
+                        out[count, 3] = math.log1p(-p)
                     count += 1
     return count
 

@@ -19,7 +19,9 @@ over or under a beam instead of waiting in front of it.
 
 Evaluating (21) only needs the bins that can reach S_R within the horizon and that are not
 negligible (p > p_min): they are gathered once per step, and each candidate sums their log(1 - p)
-over the bins that its displacement brings into S_R (occupancy/_kernels.py: candidate_costs).
+over the bins that its displacement brings into S_R (occupancy/_kernels.py: candidate_costs). The
+buffer they are gathered into has a row for every bin of S, so none can be left out, however dense
+the map and however fast the command (an obstacle left out would be flown into as free space).
 
 The active term (22) pushes away from occupied bins of S_Rb; the sum is then limited in speed and
 acceleration. With no operator command and nothing in S_Rb the output is zero.
@@ -65,7 +67,6 @@ class AvoidanceSettings:
     max_accel_mps2: float = 3.0
     min_command_mps: float = 1e-4
     """Below this speed the command counts as none (TeleKyb: |v_xy|^2 > 1e-8)."""
-    max_obstacles: int = 8192
 
 
 @dataclass(frozen=True, slots=True)
@@ -91,7 +92,9 @@ class AvoidanceResult:
 
 
 class Avoidance:
-    def __init__(self, obstacle_map: ObstacleMap, settings: AvoidanceSettings = AvoidanceSettings()):
+    """Chooses the reference velocity from the operator's command and the obstacle map, one step at a time."""
+
+    def __init__(self, obstacle_map: ObstacleMap, settings: AvoidanceSettings = AvoidanceSettings()) -> None:
         self.map = obstacle_map
         self.settings = s = settings
         offsets = sorted({0.0, *(math.radians(d) for d in s.direction_offsets_deg), *(-math.radians(d) for d in s.direction_offsets_deg)})
@@ -101,7 +104,11 @@ class Avoidance:
         n = len(grid)
         self._displacements = np.empty((n, s.steps, 3))
         self._costs = np.empty(n)
-        self._obstacles = np.empty((s.max_obstacles, 4))
+        # One row per bin of S: near_obstacles writes at most one row per bin, so this bound holds for
+        # every pose, command and map (a bound from the reach would depend on the command's speed,
+        # which is not limited before (21)). Default S: 54,000 bins x 4 float64 = 1.7 MB, touched
+        # only up to the count found. The map's shape never changes (re-centring swaps equal buffers).
+        self._obstacles = np.empty((obstacle_map.prob.size, 4))
         self._previous_offset = 0.0
         self._previous_output = np.zeros(3)
 
@@ -128,6 +135,9 @@ class Avoidance:
         count = k.near_obstacles(m.prob, m.pose, s.p_min, reach, region.restricted_z_min_m - z_reach,
                                  region.restricted_z_max_m + z_reach, m.ring_rho, m.sector_cos, m.sector_sin,
                                  m.layer_z, self._obstacles)
+        if count > len(self._obstacles):  # cannot happen with the buffer above; never fly past it silently
+            raise RuntimeError(f"avoidance bug: {count} obstacle bins within reach, buffer holds "
+                               f"{len(self._obstacles)}")
         # Hysteresis against ping-pong: only turning to the other side than last time costs extra.
         other_side = offsets * self._previous_offset < 0.0
         self._costs[:] = (s.w_psi * np.abs(offsets) + s.w_z * np.abs(climbs) + s.w_rho * (1.0 - scales)
@@ -176,3 +186,11 @@ class Avoidance:
                                (float(passive[0]), float(passive[1]), float(passive[2])),
                                (float(active[0]), float(active[1])), offset, scale, climb, collision,
                                len(self._costs))
+
+
+def warm_up() -> None:
+    """Compile (or load from numba's cache) the avoidance kernels before the daemon reports ready: one
+    step with a command (passive (21) and active (22)) over a map with an obstacle ahead."""
+    obstacle_map = ObstacleMap()
+    obstacle_map.prob[obstacle_map.region.index_of(np.array([0.8, 0.0, 0.0]))] = 0.9
+    Avoidance(obstacle_map).step(OperatorCommand((0.3, 0.0, 0.0), 0.0), 0.033)

@@ -210,11 +210,12 @@ class ObstacleMap:
 
 
 def warm_up() -> None:
+    """Compile (or load from numba's cache) the map's kernels, at QVGA and VGA, before the daemon reports
+    ready. The avoidance kernels are warmed up by occupancy.avoidance.warm_up: the map does not know the
+    avoidance (which imports the map), so that neither module needs the other to import."""
     obstacle_map = ObstacleMap()
     obstacle_map.update(np.full((240, 320), 2000, dtype=np.uint16), 0.0, 0.0, 1.0)
     obstacle_map.predict((0.1, 0.0, 0.0), 0.1, 0.033, 0.5)
     obstacle_map.recentre()
     obstacle_map.collision_probability()
     ObstacleMap(camera=DepthCamera.xtion(640)).update(np.zeros((480, 640), dtype=np.uint16), 0.0, 0.0, 1.0)
-    from occupancy.avoidance import Avoidance, OperatorCommand
-    Avoidance(obstacle_map).step(OperatorCommand((0.3, 0.0, 0.0), 0.0), 0.033)

@@ -8,6 +8,12 @@ trajectory replayed from start-up (`hover`, `teleoperated`, or `tumble`: the veh
 each face in turn, for `companiond calibrate accel`). stdout carries one JSON object per
 line: first {"event": "ready", "ports": {...}}, then what the devices do (armed, disarmed,
 failsafe, param_set), and {"event": "stopped", ...} on exit.
+
+With --control-stdin, stdin carries one JSON command per line, the emulator's fault-injection and
+RC-switch hooks: {"command": "arm"} / {"command": "disarm"} (as the pilot's switch would, bypassing
+the link), {"command": "battery", "volts": 10.2}, {"command": "stop"}. Each is answered with
+{"event": "control", "command": ..., "ok": true|false}. End of stdin stops the emulator: the
+daemon that started it holds the other end, so the devices go away when the daemon does.
 """
 
 from __future__ import annotations
@@ -42,6 +48,39 @@ def _motion(name: str, imu_rate_hz: int) -> MotionSource:
     return Playback(getattr(trajectory, name)(rate_hz=imu_rate_hz))
 
 
+def _control(fc: FcEmulator | None, line: bytes, stop: asyncio.Event) -> dict[str, object]:
+    """Apply one stdin command; the answer event."""
+    try:
+        request = json.loads(line)
+        command = request["command"]
+    except (ValueError, KeyError, TypeError) as exc:
+        return {"event": "control", "ok": False, "error": f"not a command: {exc}"}
+    answer: dict[str, object] = {"event": "control", "command": command, "ok": True}
+    if command == "stop":
+        stop.set()
+    elif fc is None:
+        answer.update(ok=False, error="no flight controller emulated")
+    elif command == "arm":
+        answer["ok"] = fc.pilot_arm()
+    elif command == "disarm":
+        fc.pilot_disarm()
+    elif command == "battery" and isinstance(request.get("volts"), (int, float)):
+        fc.set_battery_v(float(request["volts"]))
+    else:
+        answer.update(ok=False, error=f"unknown command or arguments: {request!r}")
+    return answer
+
+
+async def _read_control(fc: FcEmulator | None, stop: asyncio.Event) -> None:
+    loop = asyncio.get_running_loop()
+    reader = asyncio.StreamReader()
+    await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
+    while line := await reader.readline():
+        if line.strip():
+            _emit(_control(fc, line, stop))
+    stop.set()  # end of stdin: the daemon that started us is gone
+
+
 async def _run(args: argparse.Namespace) -> int:
     motion = _motion(args.motion, args.imu_rate_hz)
     stop = asyncio.Event()
@@ -50,9 +89,11 @@ async def _run(args: argparse.Namespace) -> int:
         loop.add_signal_handler(sig, stop.set)
     ports: dict[str, PtyPort] = {}
     served = []
+    fc: FcEmulator | None = None
     try:
         if args.fc_link:
-            settings = FcEmulatorSettings(imu_rate_hz=args.imu_rate_hz, battery_v=args.battery_v)
+            settings = FcEmulatorSettings(imu_rate_hz=args.imu_rate_hz, battery_v=args.battery_v,
+                                          battery_drain_v_per_s=args.battery_drain_v_per_min / 60.0)
             fc = FcEmulator(settings, motion, ImuErrorModel(ImuErrors(), settings.imu_rate_hz, args.seed),
                             on_event=_emit, start_armed=args.start_armed)
             fc.params[Param.COMMAND_TIMEOUT_MS] = float(args.command_timeout_ms)
@@ -74,9 +115,13 @@ async def _run(args: argparse.Namespace) -> int:
         async with asyncio.TaskGroup() as group:
             for device, port, period in served:
                 group.create_task(serve(device, port, stop, period, t0=t0), name=f"serve-{port.path}")
+            if args.control_stdin:
+                control = group.create_task(_read_control(fc, stop), name="control-stdin")
+                await stop.wait()
+                control.cancel()
         report: dict[str, object] = {"event": "stopped"}
-        if args.fc_link:
-            report.update(armed=fc.armed, rx=fc.rx_stats.as_dict())
+        if fc is not None:
+            report.update(armed=fc.armed, rx=fc.rx_stats.as_dict(), attitude_ignored=fc.attitude_ignored)
         report["tx_bytes_dropped"] = {name: port.bytes_dropped for name, port in ports.items()}
         _emit(report)
     finally:
@@ -89,7 +134,11 @@ def _common(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seed", type=int, default=1, help="noise seed")
     parser.add_argument("--motion", choices=MOTIONS, default="at-rest", help="what the vehicle does")
     parser.add_argument("--imu-rate-hz", type=int, default=500)
-    parser.add_argument("--battery-v", type=float, default=12.4)
+    parser.add_argument("--battery-v", type=float, default=12.4, help="battery voltage at boot")
+    parser.add_argument("--battery-drain-v-per-min", type=float, default=0.0,
+                        help="how fast the battery voltage falls while armed")
+    parser.add_argument("--control-stdin", action="store_true",
+                        help="read JSON commands from stdin (arm, disarm, battery, stop); end of stdin stops")
     parser.add_argument("--command-timeout-ms", type=int, default=500)
     parser.add_argument("--start-armed", action="store_true", help="FC boots armed, as after a companion restart")
     parser.add_argument("--px4flow-rate-hz", type=float, default=50.0, help="BFLOW_RATE")

@@ -21,7 +21,7 @@ def test_fc_group_prints_its_figures_as_json():
 def test_unknown_group_is_refused():
     result = subprocess.run([sys.executable, "-m", "companiond", "bench", "--only", "gpu"],
                             capture_output=True, text=True, timeout=60)
-    assert result.returncode == 2 and "unknown group" in result.stderr
+    assert result.returncode == 2 and "invalid choice: 'gpu'" in result.stderr and "px4flow" in result.stderr
 
 
 def test_estimator_group_reports_accuracy_and_speed_keys():
@@ -42,7 +42,17 @@ def test_occupancy_group_reports_its_keys():
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
     for key in ("bof_frame_ms_qvga", "bof_frame_ms_vga", "bof_numpy_ms_qvga", "octomap_insert_ms_qvga", "avoid_ms",
-                "bof_vs_numpy", "bof_vs_octomap"):
+                "bof_vs_numpy", "bof_vs_octomap", "render_ms_qvga_60_boxes", "render_vs_numpy"):
         assert figures[key] > 0, key
     assert figures["bof_vs_numpy"] == figures["bof_numpy_ms_qvga"] / figures["bof_frame_ms_qvga"]
     assert figures["bof_state_kib"] < 1024
+
+
+def test_px4flow_group_reports_its_keys_and_the_ratio_of_the_same_run():
+    result = subprocess.run([sys.executable, "-m", "companiond", "bench", "--json", "--only", "px4flow"],
+                            capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+    figures = json.loads(result.stdout)
+    assert figures["px4flow_decode_msgs_per_s"] > 0 and figures["pymavlink_parse_msgs_per_s"] > 0
+    ratio = figures["px4flow_decode_msgs_per_s"] / figures["pymavlink_parse_msgs_per_s"]
+    assert abs(figures["px4flow_decode_vs_pymavlink"] - ratio) < 1e-9 * ratio

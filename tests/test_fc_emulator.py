@@ -87,8 +87,9 @@ def test_command_timeout_levels_descends_and_disarms():
     assert "failsafe" in pair.names()
     status = [e for e in events if type(e) is Status][-1]
     assert status.failsafe_flags & FailsafeFlag.COMMAND_TIMEOUT and status.failsafe_flags & FailsafeFlag.LANDING
-    pair.run(2.0, command=hover)  # a landing FC ignores the companion's set-points
-    assert pair.fc.failsafe & FailsafeFlag.LANDING
+    pair.run(1.7, command=hover)  # a landing FC ignores the companion's set-points
+    assert pair.fc.failsafe & FailsafeFlag.LANDING and pair.fc.attitude_ignored >= 10
+    assert pair.motion.last_thrust_n < hover.thrust_n
     pair.run(6.0)
     assert not pair.fc.armed and pair.events[-1] == {"event": "disarmed", "t_s": pytest.approx(pair.events[-1]["t_s"]), "reason": "failsafe"}
     statuses = [e for e in pair.run(6.3) if type(e) is Status]

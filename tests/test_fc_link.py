@@ -3,10 +3,10 @@
 from __future__ import annotations
 
 import asyncio
-import time
 
 import pytest
 
+from companiond.clock import FakeClock, SystemClock
 from drivers.fc.link import (
     FcHandshakeError,
     FcLink,
@@ -30,7 +30,7 @@ def test_imu_stream_at_500_hz_for_5_s_arrives_complete_and_in_order(start_emulat
     emulator = start_emulator("--seed", "5")
 
     async def main():
-        async with FcLink(settings(emulator.port), time.monotonic) as link:
+        async with FcLink(settings(emulator.port), SystemClock()) as link:
             await link.handshake()
             subscription = link.subscribe_imu(maxlen=100_000)
             samples = []
@@ -57,7 +57,7 @@ def test_params_are_set_and_read_back_and_bounds_enforced(start_emulator):
     emulator = start_emulator()
 
     async def main():
-        async with FcLink(settings(emulator.port), time.monotonic) as link:
+        async with FcLink(settings(emulator.port), SystemClock()) as link:
             await link.handshake()
             assert await link.set_param(Param.ROLL_KP, 7.5) == 7.5
             assert await link.get_param(Param.ROLL_KP) == 7.5
@@ -113,7 +113,7 @@ def test_statistics_are_exact_under_injected_garbage():
     stream = b"".join(c for k, c in enumerate(chunks) if not (len(c) == 24 and _index(chunks, k) in dropped))
 
     async def main():
-        async with FcLink(settings(fc.port.path, imu_rate_hz=500), time.monotonic) as link:
+        async with FcLink(settings(fc.port.path, imu_rate_hz=500), SystemClock()) as link:
             for offset in range(0, len(stream), 500):
                 fc.port.write(stream[offset: offset + 500])
                 await asyncio.sleep(0.005)
@@ -145,7 +145,7 @@ def test_unanswered_handshake_retries_hello_then_fails():
 
     async def main():
         async with FcLink(settings(fc.port.path, request_timeout_s=0.05, handshake_timeout_s=0.3),
-                          time.monotonic) as link:
+                          SystemClock()) as link:
             with pytest.raises(FcHandshakeError, match="no HelloAck"):
                 await link.handshake()
             return link.tx.frames_sent
@@ -161,7 +161,7 @@ def test_request_timeout_after_every_retry():
     fc = ScriptedFc()
 
     async def main():
-        async with FcLink(settings(fc.port.path, request_timeout_s=0.05, request_retries=3), time.monotonic) as link:
+        async with FcLink(settings(fc.port.path, request_timeout_s=0.05, request_retries=3), SystemClock()) as link:
             fc.port.write(fc.encoder.hello_ack(1, 0, 500))
             await link.handshake()
             with pytest.raises(FcRequestTimeout, match="4 attempts"):
@@ -179,7 +179,7 @@ def test_incompatible_protocol_version_is_refused():
     fc = ScriptedFc()
 
     async def main():
-        async with FcLink(settings(fc.port.path), time.monotonic) as link:
+        async with FcLink(settings(fc.port.path), SystemClock()) as link:
             fc.port.write(fc.encoder.hello_ack(1, 0, 500, protocol_version=9))
             await link.handshake()
 
@@ -192,7 +192,7 @@ def test_incompatible_protocol_version_is_refused():
 
 def test_missing_port_is_a_clear_local_error(tmp_path):
     async def main():
-        async with FcLink(settings(str(tmp_path / "ttyUSB9")), time.monotonic):
+        async with FcLink(settings(str(tmp_path / "ttyUSB9")), SystemClock()):
             pass
 
     with pytest.raises(FcPortError, match="ttyUSB9"):
@@ -203,7 +203,7 @@ def test_emulator_death_is_link_loss(start_emulator):
     emulator = start_emulator()
 
     async def main():
-        async with FcLink(settings(emulator.port), time.monotonic) as link:
+        async with FcLink(settings(emulator.port), SystemClock()) as link:
             await link.handshake()
             watcher = asyncio.create_task(link.run())
             await asyncio.sleep(0.3)
@@ -219,7 +219,7 @@ def test_imu_silence_is_link_loss():
     fc = ScriptedFc()
 
     async def main():
-        async with FcLink(settings(fc.port.path, imu_timeout_s=0.1), time.monotonic) as link:
+        async with FcLink(settings(fc.port.path, imu_timeout_s=0.1), SystemClock()) as link:
             watcher = asyncio.create_task(link.run())
             for i in range(50):
                 fc.port.write(fc.encoder.imu(i * 2000, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
@@ -238,7 +238,7 @@ def test_attitude_commands_are_dropped_not_queued_when_the_port_backs_up():
     fc = ScriptedFc()  # never reads: the pty fills up, then the transport's buffer
 
     async def main():
-        async with FcLink(settings(fc.port.path, max_write_buffer_bytes=64), time.monotonic) as link:
+        async with FcLink(settings(fc.port.path, max_write_buffer_bytes=64), SystemClock()) as link:
             fc.port.write(fc.encoder.hello_ack(1, 0, 500))
             await link.handshake()
             for _ in range(20_000):
@@ -265,7 +265,7 @@ def test_a_failing_listener_fails_the_link_instead_of_vanishing():
         raise RuntimeError("estimator bug")
 
     async def main():
-        async with FcLink(settings(fc.port.path), time.monotonic) as link:
+        async with FcLink(settings(fc.port.path), SystemClock()) as link:
             link.add_imu_listener(broken)
             watcher = asyncio.create_task(link.run())
             fc.port.write(fc.encoder.imu(0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
@@ -276,3 +276,115 @@ def test_a_failing_listener_fails_the_link_instead_of_vanishing():
         asyncio.run(main())
     finally:
         fc.close()
+
+
+# ---------------------------------------------------------------- timeouts on the injected clock
+
+
+async def _settle() -> None:
+    """Let the serial transport move bytes (real I/O) and woken tasks run, without advancing the fake clock."""
+    for _ in range(3):
+        await asyncio.sleep(0.01)
+
+
+async def _advance_until(clock: FakeClock, task: asyncio.Task, step_s: float, limit_s: float) -> float:
+    """Advance fake time in steps until `task` is done; the fake time at which it was."""
+    while not task.done() and clock.monotonic_s() < limit_s:
+        await clock.advance(step_s)
+        await _settle()
+    return clock.monotonic_s()
+
+
+def _frames_written(fc: ScriptedFc) -> list[object]:
+    from drivers.fc.protocol import COMPANION_TO_FC, FrameDecoder
+
+    decoder = FrameDecoder(COMPANION_TO_FC)
+    decoder.receive_data(fc.port.read(), 0.0)
+    return decoder.events()
+
+
+def test_handshake_timeout_is_a_total_on_the_injected_clock():
+    fc = ScriptedFc()
+
+    async def main():
+        clock = FakeClock()
+        async with FcLink(settings(fc.port.path, request_timeout_s=0.1, handshake_timeout_s=1.0), clock) as link:
+            handshake = asyncio.create_task(link.handshake())
+            done_at = await _advance_until(clock, handshake, 0.02, 3.0)
+            with pytest.raises(FcHandshakeError, match="within 1 s"):
+                await handshake
+            return done_at, _frames_written(fc)
+
+    try:
+        done_at, frames = asyncio.run(main())
+    finally:
+        fc.close()
+    assert 1.0 <= done_at <= 1.06  # however long it really took: fake time decides
+    assert 10 <= len(frames) <= 11  # one Hello every request_timeout_s
+
+
+def test_request_retries_wait_on_the_injected_clock_and_a_late_answer_completes_it():
+    fc = ScriptedFc()
+
+    async def main():
+        clock = FakeClock()
+        async with FcLink(settings(fc.port.path, request_timeout_s=0.1, request_retries=3), clock) as link:
+            fc.port.write(fc.encoder.hello_ack(1, 0, 500))
+            await link.handshake()
+            request = asyncio.create_task(link.get_param(Param.ROLL_KP))
+            await _settle()
+            await _advance_until(clock, request, 0.02, 0.25)  # two attempts time out
+            assert not request.done() and link.tx.request_retries == 2
+            first = [f for f in _frames_written(fc) if type(f.message).__name__ == "ParamGet"][0]
+            fc.port.write(fc.encoder.param_value(first.seq, Param.ROLL_KP, AckResult.OK, 6.5))  # answers the 1st
+            await _settle()
+            return await request, link.tx
+
+    try:
+        value, tx = asyncio.run(main())
+    finally:
+        fc.close()
+    assert value == 6.5 and tx.request_timeouts == 0
+
+
+def test_request_gives_up_after_every_retry_on_the_injected_clock():
+    fc = ScriptedFc()
+
+    async def main():
+        clock = FakeClock()
+        async with FcLink(settings(fc.port.path, request_timeout_s=0.1, request_retries=3), clock) as link:
+            fc.port.write(fc.encoder.hello_ack(1, 0, 500))
+            await link.handshake()
+            request = asyncio.create_task(link.arm(ArmAction.ARM))
+            done_at = await _advance_until(clock, request, 0.02, 2.0)
+            with pytest.raises(FcRequestTimeout, match="4 attempts"):
+                await request
+            return done_at
+
+    try:
+        done_at = asyncio.run(main())
+    finally:
+        fc.close()
+    assert 0.4 <= done_at <= 0.46
+
+
+def test_imu_silence_is_detected_on_the_injected_clock():
+    fc = ScriptedFc()
+
+    async def main():
+        clock = FakeClock()
+        async with FcLink(settings(fc.port.path, imu_timeout_s=0.1, handshake_timeout_s=0.5), clock) as link:
+            fc.port.write(fc.encoder.imu(0, (0, 0, -9.8), (0, 0, 0)))
+            await _settle()
+            assert link.latest_imu is not None
+            watch = asyncio.create_task(link.run())
+            done_at = await _advance_until(clock, watch, 0.01, 1.0)
+            with pytest.raises(FcLinkLost, match="no IMU sample for"):
+                await watch
+            return done_at
+
+    try:
+        done_at = asyncio.run(main())
+    finally:
+        fc.close()
+    assert 0.1 <= done_at <= 0.16

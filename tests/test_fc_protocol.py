@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+import struct
 import random
 
 import pytest
@@ -43,9 +44,12 @@ from drivers.fc.protocol import (
 )
 
 
-def fc_frames() -> tuple[list[bytes], list[type]]:
-    """One frame of every FC -> companion message, and the event type each must decode to."""
-    enc = FcEncoder()
+def fc_frames(enc: FcEncoder | None = None) -> tuple[list[bytes], list[type]]:
+    """One frame of every FC -> companion message, and the event type each must decode to.
+
+    Pass one encoder to several calls for a stream whose sequence numbers continue.
+    """
+    enc = enc or FcEncoder()
     frames = [
         enc.imu(1000, (0.5, -0.25, -9.80665), (0.1, -0.2, 0.05)),
         enc.hello_ack(2, 7, 500),
@@ -104,8 +108,9 @@ class TestRoundTrip:
 
     @pytest.mark.parametrize("chunk", [1, 2, 7, 24, 1000])
     def test_any_chunking_gives_the_same_events(self, chunk):
-        frames, types = fc_frames()
-        data = b"".join(frames) * 20
+        enc = FcEncoder()
+        types = fc_frames()[1]
+        data = b"".join(b"".join(fc_frames(enc)[0]) for _ in range(20))
         events = decode_all(FrameDecoder(FC_TO_COMPANION), data, chunk)
         assert [type(e) for e in events] == types * 20
 
@@ -127,12 +132,13 @@ class TestRoundTrip:
 
 class TestCorruption:
     def test_garbage_between_frames_is_counted_exactly(self):
-        frames, _ = fc_frames()
+        enc = FcEncoder()
+        frames = [f for _ in range(9) for f in fc_frames(enc)[0]]
         rng = random.Random(4)
         data = bytearray()
         garbage_total = 0
         for i in range(50):
-            data += frames[i % len(frames)]
+            data += frames[i]
             junk = bytes(rng.choice(range(0x00, 0xA5)) for _ in range(rng.randint(1, 40)))  # no A5: no false sync
             garbage_total += len(junk)
             data += junk
@@ -172,8 +178,8 @@ class TestCorruption:
 
     def test_unknown_id_and_wrong_length_are_skipped_and_counted(self):
         framer = FrameEncoder()
-        frames, _ = fc_frames()
-        data = framer.frame(0x3E, b"future")[1] + framer.frame(MsgId.IMU, b"short")[1] + frames[0]
+        data = framer.frame(0x3E, b"future")[1] + framer.frame(MsgId.IMU, b"short")[1]
+        data += framer.frame(MsgId.IMU, bytes(16))[1]
         decoder = FrameDecoder(FC_TO_COMPANION)
         decoder.receive_data(data, 0.0)
         assert [type(e) for e in decoder.events()] == [ImuSample]
@@ -343,3 +349,84 @@ def test_need_data_on_partial_frame():
     assert decoder.next_event() is NEED_DATA
     decoder.receive_data(frames[0][-1:], 0.0)
     assert type(decoder.next_event()) is ImuSample
+
+
+# ---------------------------------------------------------------- sequence numbers
+
+
+def _imu_frame(seq: int, t_us: int) -> bytes:
+    framer = FrameEncoder()
+    framer._next_seq[0] = seq  # noqa: SLF001 - a frame with a chosen sequence number
+    return framer.frame(MsgId.IMU, struct.pack("<I6h", t_us, 0, 0, -4096, 0, 0, 0))[1]
+
+
+class TestSequence:
+    def test_sequences_of_unknown_ids_are_not_tracked(self):
+        framer = FrameEncoder()
+        data = b"".join(framer.frame(MsgId.IMU, bytes(16))[1] for _ in range(3))
+        data += _frame_with_seq(0x3E, 40_000, b"future")  # an id we do not know, far-off number
+        data += b"".join(framer.frame(MsgId.IMU, bytes(16))[1] for _ in range(3))
+        decoder = FrameDecoder(FC_TO_COMPANION)
+        decoder.receive_data(data, 0.0)
+        assert len(decoder.events()) == 6
+        assert decoder.stats.frames_lost == 0 and decoder.stats.seq_outliers == 0
+
+    def test_a_spurious_frame_is_dropped_and_real_losses_still_counted(self):
+        frames = [_imu_frame(i, i * 2000) for i in range(20)]
+        stream = frames[:5] + [_imu_frame(31_337, 123)] + frames[6:12] + frames[15:]  # 1 replaced, 3 lost
+        decoder = FrameDecoder(FC_TO_COMPANION)
+        decoder.receive_data(b"".join(stream), 0.0)
+        events = decoder.events()
+        assert [e.seq for e in events] == [*range(5), *range(6, 12), *range(15, 20)]
+        assert decoder.stats.seq_outliers == 1 and decoder.stats.seq_resyncs == 0
+        assert decoder.stats.frames_lost == 4 and decoder.stats.seq_gaps == 2  # the replaced one and 3
+        assert [e.t_fc_us for e in events] == sorted(e.t_fc_us for e in events)  # the clock never jumped
+
+    def test_a_peer_restart_is_a_resync_not_a_loss(self):
+        before = [_imu_frame(i, 10_000_000 + i * 2000) for i in range(40_000, 40_010)]
+        after = [_imu_frame(i, i * 2000) for i in range(10)]
+        decoder = FrameDecoder(FC_TO_COMPANION)
+        decoder.receive_data(b"".join(before + after), 0.0)
+        events = decoder.events()
+        assert len(events) == 20 and [e.seq for e in events[10:]] == list(range(10))
+        assert decoder.stats.seq_resyncs == 1 and decoder.stats.frames_lost == 0
+
+    def test_five_garbage_frames_move_frames_lost_by_the_frames_really_missing(self):
+        import random
+        rng = random.Random(7)
+        frames = [_imu_frame(i & 0xFFFF, i * 2000) for i in range(3000)]
+        missing = set(rng.sample(range(100, 2900), 9))
+        spurious_at = set(rng.sample(sorted(set(range(100, 2900)) - missing), 5))
+        stream = []
+        for i, frame in enumerate(frames):
+            if i in spurious_at:
+                stream.append(_imu_frame(rng.randrange(65536), rng.randrange(2**32)))
+            if i not in missing:
+                stream.append(frame)
+        decoder = FrameDecoder(FC_TO_COMPANION)
+        assert len(decode_all(decoder, b"".join(stream), 997)) == 3000 - 9
+        assert decoder.stats.frames_lost == 9 and decoder.stats.seq_outliers == 5
+
+    def test_without_holding_a_jump_is_a_resync(self):
+        decoder = FrameDecoder(FC_TO_COMPANION, hold_implausible=False)
+        decoder.receive_data(_imu_frame(5, 0) + _imu_frame(30_000, 2000), 0.0)
+        assert len(decoder.events()) == 2 and decoder.stats.seq_resyncs == 1 and decoder.stats.frames_lost == 0
+
+
+def _frame_with_seq(msg_id: int, seq: int, payload: bytes) -> bytes:
+    framer = FrameEncoder()
+    framer._next_seq[1 if msg_id >= 0x40 else 0] = seq  # noqa: SLF001
+    return framer.frame(msg_id, payload)[1]
+
+
+def test_a_stray_hello_ack_of_another_version_is_ignored_and_counted_once_connected():
+    conn = CompanionProtocol()
+    conn.send(Hello())
+    enc = FcEncoder()
+    conn.receive_data(enc.hello_ack(1, 0, 500), 0.0)
+    conn.events()
+    conn.receive_data(enc.hello_ack(1, 0, 500, protocol_version=9), 0.0)
+    conn.events()
+    assert conn.state is ConnectionState.CONNECTED and conn.stray_hello_acks == 1
+    assert conn.peer is not None and conn.peer.protocol_version == 1
+    conn.send(AttitudeCommand(0.0, 0.0, 0.0, 1.0))  # still allowed

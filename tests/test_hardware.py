@@ -4,10 +4,10 @@ from __future__ import annotations
 
 import asyncio
 import os
-import time
 
 import pytest
 
+from companiond.clock import SystemClock
 from drivers.fc.link import FcLink, FcLinkSettings
 from drivers.fc.messages import Param
 
@@ -18,7 +18,7 @@ pytestmark = [pytest.mark.hardware, pytest.mark.skipif(not PORT, reason="set COM
 def test_real_fc_handshakes_streams_500_hz_and_answers_parameters():
     async def main():
         async with FcLink(FcLinkSettings(port=PORT, baud=int(os.environ.get("COMPANIOND_FC_BAUD", "921600"))),
-                          time.monotonic) as link:
+                          SystemClock()) as link:
             ack = await link.handshake()
             subscription = link.subscribe_imu(maxlen=10_000)
             samples = []

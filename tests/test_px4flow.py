@@ -7,13 +7,13 @@ import json
 import math
 import subprocess
 import sys
-import time
 
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink
 
+from companiond.clock import SystemClock
 from drivers.px4flow.codec import PX4FLOW_COMPID, PX4FLOW_SYSID, Px4FlowDecoder
 from drivers.px4flow.flow import MOUNT_YAWS_DEG, body_flow_rates, sensor_flow_from_body
 from drivers.px4flow.link import Px4FlowLink, Px4FlowLinkSettings, Px4FlowLost, Px4FlowPortError
@@ -119,17 +119,42 @@ def test_garbage_between_messages_is_counted_and_every_message_survives():
     assert decoder.stats_dict()["parse_errors"] + decoder.stats_dict()["mavlink_receive_errors"] > 0
 
 
-def test_a_false_start_byte_costs_one_message_and_is_counted():
-    """pymavlink drops the whole frame a false 0xFE announces, swallowing the real message behind it.
+def test_a_false_start_byte_costs_nothing_and_is_counted():
+    """A false 0xFE announcing a length that covers the real frame behind it: that frame is recovered.
 
-    A known limitation of using pymavlink as the parser (ours resyncs byte by byte): it is counted,
-    and the stream recovers at the next message.
+    pymavlink's parser skipped the whole announced length on the bad CRC and lost the frame; the
+    framer drops one byte and hunts on (drivers/px4flow/mavlink_framing.py).
     """
     mav = encoder()
     decoder = Px4FlowDecoder()
     samples = decoder.receive_data(b"\xfe\x13" + rad(mav, t_us=20_000) + rad(mav, t_us=40_000) * 3, 0.0)
-    assert 2 <= len(samples) <= 3 and samples[-1].t_sensor_us == 40_000
-    assert decoder.stats_dict()["parse_errors"] + decoder.stats_dict()["mavlink_receive_errors"] >= 1
+    assert [s.t_sensor_us for s in samples] == [20_000, 40_000, 40_000, 40_000]
+    stats = decoder.stats_dict()
+    assert stats["crc_errors"] == 1 and stats["bytes_discarded"] == 2  # exactly the two false bytes
+    assert stats["parse_errors"] == 1 and stats["mavlink_receive_errors"] >= 1
+
+
+def test_v2_frames_signed_frames_and_truncated_payloads_decode_like_v1():
+    mav = encoder()
+    message = mavlink.MAVLink_optical_flow_rad_message(60_000, 0, 20_000, 0.0, 0.01, 0.0, 0.0, 0.0, 0, 0, 0, 1.5)
+    v1 = message.pack(mav, force_mavlink1=True)
+    v2 = message.pack(mav)
+    assert v2[1] == 40 < v1[1] == 44  # payload length: trailing zeros (temperature, sensor_id, quality) truncated
+    signer = encoder()
+    signer.signing.secret_key, signer.signing.sign_outgoing = bytes(range(32)), True
+    signed = message.pack(signer)
+    decoder = Px4FlowDecoder()
+    first, second, third = decoder.receive_data(v1 + v2 + signed, 0.0)
+    assert first.rate_q_per_s == second.rate_q_per_s == third.rate_q_per_s == pytest.approx((0.5, 0.0))
+    assert (first.quality, first.range_m) == (second.quality, second.range_m) == (third.quality, third.range_m)
+    assert decoder.stats_dict()["signed_frames"] == 1 and decoder.stats_dict()["frames_v2"] == 2
+
+
+def test_stats_dict_keeps_its_keys():
+    stats = Px4FlowDecoder().stats_dict()
+    for key in ("rad_messages", "flow_messages", "heartbeats", "foreign_messages", "parse_errors", "invalid_values",
+                "no_data_windows", "mavlink_receive_errors", "crc_errors", "resyncs", "bytes_discarded"):
+        assert stats[key] == 0, key
 
 
 @settings(max_examples=150, deadline=None)
@@ -179,7 +204,7 @@ def test_link_against_the_emulator_process(tmp_path):
 
         async def main():
             samples = []
-            async with Px4FlowLink(Px4FlowLinkSettings(port=link_path), time.monotonic) as link:
+            async with Px4FlowLink(Px4FlowLinkSettings(port=link_path), SystemClock()) as link:
                 link.add_listener(samples.append)
                 await asyncio.sleep(1.5)
                 return samples, link.stats()
@@ -199,12 +224,12 @@ def test_link_with_garbage_and_silence():
 
     async def main():
         samples = []
-        async with Px4FlowLink(Px4FlowLinkSettings(port=port.path, stale_timeout_s=0.3), time.monotonic) as link:
+        async with Px4FlowLink(Px4FlowLinkSettings(port=port.path, stale_timeout_s=0.3), SystemClock()) as link:
             link.add_listener(samples.append)
             watcher = asyncio.create_task(link.run())
             for i in range(10):
-                # garbage without a MAVLink start byte (0xFE/0xFD): see test_a_false_start_byte_costs_one_message
-                port.write(b"\x00\x13garbage" + rad(mav, t_us=(i + 1) * 20_000, distance=0.0 if i % 2 else 1.0))
+                # garbage with a false start byte: it costs no message (test_a_false_start_byte_costs_nothing)
+                port.write(b"\x00\xfe\x13garbage" + rad(mav, t_us=(i + 1) * 20_000, distance=0.0 if i % 2 else 1.0))
                 await asyncio.sleep(0.02)
             with pytest.raises(Px4FlowLost, match="no flow message"):
                 await asyncio.wait_for(watcher, 2.0)
@@ -221,7 +246,7 @@ def test_link_with_garbage_and_silence():
 
 def test_missing_port_is_a_local_error(tmp_path):
     async def main():
-        async with Px4FlowLink(Px4FlowLinkSettings(port=str(tmp_path / "ttyACM9")), time.monotonic):
+        async with Px4FlowLink(Px4FlowLinkSettings(port=str(tmp_path / "ttyACM9")), SystemClock()):
             pass
 
     with pytest.raises(Px4FlowPortError, match="ttyACM9"):

@@ -16,6 +16,7 @@ GROUPS: dict[str, str] = {
     "fc": "companiond.bench.fc",
     "estimator": "companiond.bench.estimator",
     "occupancy": "companiond.bench.occupancy",
+    "px4flow": "companiond.bench.px4flow",
 }
 
 

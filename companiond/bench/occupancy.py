@@ -7,6 +7,10 @@ sequence, `bof_frame_mean_ms_qvga` the mean (re-centrings included). The NumPy r
 (occupancy/reference.py) does the same work on the same frames. OctoMap (pyoctomap) inserts the
 same frame's valid points at 0.1 m into a persistent tree, the obstacle memory a user would pick
 instead. `avoid_ms` is one avoidance step (21)-(22) on the resulting map.
+
+`render_ms_qvga_60_boxes` is the simulator's depth camera itself (sim/depth_camera.py, numba
+kernels, with noise and dropped pixels) on a 60-box room at 24 poses; `render_numpy_ms_qvga_60_boxes`
+its plain-NumPy reference on every third of those poses, `render_vs_numpy` their ratio.
 """
 
 from __future__ import annotations
@@ -23,13 +27,64 @@ from occupancy.avoidance import Avoidance, OperatorCommand
 from occupancy.geometry import DepthCamera
 from occupancy.map import ObstacleMap, warm_up
 from sim.depth_camera import Box, DepthRenderer, World
+from sim.depth_camera import warm_up as warm_up_renderer
 
 TARGETS = {"bof_frame_ms_qvga": ("<=", 1.0), "bof_frame_ms_vga": ("<=", 3.0), "bof_vs_numpy": (">=", 20.0),
-           "bof_vs_octomap": (">=", 40.0), "avoid_ms": ("<=", 2.0)}
+           "bof_vs_octomap": (">=", 40.0), "avoid_ms": ("<=", 2.0), "render_ms_qvga_60_boxes": ("<=", 5.0)}
 FRAMES = 60
 RATE_HZ = 30.0
 ROOM = World((Box((2.5, -3.0, -3.0), (2.7, 3.0, 0.0)), Box((-3.0, 2.0, -3.0), (3.0, 2.2, 0.0)),
               Box((1.2, -0.8, -3.0), (1.5, -0.5, 0.0)), Box((1.6, 0.3, -1.2), (1.9, 1.0, -0.7))), floor_z_m=0.0)
+
+
+def _render_scene() -> World:
+    """60 boxes in a 12 m x 12 m room: 4 walls, 48 pillars and crates (8 of them turned), 8 beams; seeded."""
+    rng = np.random.default_rng(60)
+    boxes = [Box((6.0, -6.0, -3.0), (6.2, 6.0, 0.0)), Box((-6.2, -6.0, -3.0), (-6.0, 6.0, 0.0)),
+             Box((-6.0, 6.0, -3.0), (6.0, 6.2, 0.0)), Box((-6.0, -6.2, -3.0), (6.0, -6.0, 0.0))]
+    for i in range(48):
+        x, y = rng.uniform(-5.5, 5.5, 2)
+        if math.hypot(x, y) < 1.2:  # keep the camera's circle of poses clear
+            x, y = x + 2.0 * math.copysign(1.0, x), y
+        hx, hy, height = rng.uniform(0.1, 0.6), rng.uniform(0.1, 0.6), rng.uniform(0.5, 3.0)
+        yaw = float(rng.uniform(-1.0, 1.0)) if i < 8 else 0.0
+        boxes.append(Box((x - hx, y - hy, -height), (x + hx, y + hy, 0.0), yaw_rad=yaw))
+    for _ in range(8):
+        x, y, z = rng.uniform(-5.0, 5.0), rng.uniform(-5.0, 5.0), rng.uniform(-2.5, -1.5)
+        boxes.append(Box((x - 2.0, y - 0.1, z - 0.1), (x + 2.0, y + 0.1, z + 0.1)))
+    return World(tuple(boxes), floor_z_m=0.0)
+
+
+def _time_render(frames: int = 24) -> dict[str, float]:
+    """The simulator's depth camera (noise and dropped pixels as in sim/avoidance_run.py) at varying poses.
+
+    The kernels (DepthRenderer.render, compiled first) and the NumPy reference (render_reference)
+    render the same poses; the kernel figure without noise shows what the draws of noise cost.
+    """
+    warm_up_renderer()
+    camera, world = DepthCamera.xtion(320), _render_scene()
+    assert len(world.boxes) == 60
+    poses = [(np.array([1.0 * math.cos(0.3 * i), 1.0 * math.sin(0.3 * i), -1.0 - 0.3 * math.sin(0.7 * i)]),
+              0.45 * i, 0.1 * math.sin(0.5 * i), 0.1 * math.cos(0.4 * i)) for i in range(frames)]
+    noisy = DepthRenderer(camera, world, 0.002, 0.01, 1)
+    noiseless = DepthRenderer(camera, world)
+    kernel, clean, numpy_ms = [], [], []
+    for position, yaw, roll, pitch in poses:
+        started = time.perf_counter()
+        noisy.render(position, yaw, roll, pitch)
+        kernel.append((time.perf_counter() - started) * 1e3)
+        started = time.perf_counter()
+        noiseless.render(position, yaw, roll, pitch)
+        clean.append((time.perf_counter() - started) * 1e3)
+    for position, yaw, roll, pitch in poses[::3]:  # the reference is ~100x slower: every third pose
+        started = time.perf_counter()
+        noisy.render_reference(position, yaw, roll, pitch)
+        numpy_ms.append((time.perf_counter() - started) * 1e3)
+    out = {"render_ms_qvga_60_boxes": statistics.median(kernel),
+           "render_noiseless_ms_qvga_60_boxes": statistics.median(clean),
+           "render_numpy_ms_qvga_60_boxes": statistics.median(numpy_ms)}
+    out["render_vs_numpy"] = out["render_numpy_ms_qvga_60_boxes"] / out["render_ms_qvga_60_boxes"]
+    return out
 
 
 def _sequence(camera: DepthCamera):
@@ -135,4 +190,5 @@ def run() -> dict[str, float]:
     }
     out["bof_vs_numpy"] = out["bof_numpy_ms_qvga"] / out["bof_frame_ms_qvga"]
     out["bof_vs_octomap"] = out["octomap_insert_ms_qvga"] / out["bof_frame_ms_qvga"]
+    out.update(_time_render())
     return out

@@ -31,7 +31,8 @@ from drivers.fc.messages import (
     Status,
 )
 from drivers.fc.protocol import NEED_DATA, CompanionProtocol, ConnectionState, LocalProtocolError
-from drivers.serial_port import SerialPortError, open_serial
+from drivers.serial_port import SerialPortBusy, SerialPortError, open_serial
+from drivers.timing import Clock, within
 
 log = logging.getLogger(__name__)
 
@@ -42,6 +43,10 @@ class FcLinkError(Exception):
 
 class FcPortError(FcLinkError):
     """The port could not be opened (local: wrong path, permissions, device unplugged)."""
+
+
+class FcPortBusy(FcPortError):
+    """Another process holds the port (local: a second instance, a terminal program)."""
 
 
 class FcLinkLost(FcLinkError):
@@ -152,9 +157,10 @@ class ImuSubscription:
 class FcLink:
     """The companion's link to the flight controller. Use as `async with FcLink(...) as link`."""
 
-    def __init__(self, settings: FcLinkSettings, now_s: Callable[[], float]):
+    def __init__(self, settings: FcLinkSettings, clock: Clock):
         self.settings = settings
-        self._now_s = now_s
+        self._clock = clock
+        self._now_s = clock.monotonic_s
         self._protocol = CompanionProtocol(max_buffered_bytes=settings.max_buffered_rx_bytes)
         self._transport: asyncio.Transport | None = None
         self._lost: asyncio.Future[None] | None = None
@@ -162,6 +168,7 @@ class FcLink:
         self._hello_waiter: asyncio.Future[HelloAck] | None = None
         self._listeners: list[Callable[[ImuSample], None]] = []
         self._status_listeners: list[Callable[[Status], None]] = []
+        self._status_waiters: list[tuple[Callable[[Status], bool], asyncio.Future[Status]]] = []
         self._subscriptions: list[ImuSubscription] = []
         self.latest_imu: ImuSample | None = None
         self.latest_status: Status | None = None
@@ -181,6 +188,8 @@ class FcLink:
         try:
             self._transport = await open_serial(self.settings.port, self.settings.baud, self._on_data,
                                                 self._on_connection_lost, "flight-controller")
+        except SerialPortBusy as exc:
+            raise FcPortBusy(str(exc)) from exc
         except SerialPortError as exc:
             raise FcPortError(str(exc)) from exc
         return self
@@ -216,6 +225,9 @@ class FcLink:
         for future in self._pending.values():
             if not future.done():
                 future.set_exception(error)
+        for _, waiter in self._status_waiters:
+            if not waiter.done():
+                waiter.set_exception(error)
         for subscription in self._subscriptions:
             subscription._close(error)  # noqa: SLF001
 
@@ -236,6 +248,8 @@ class FcLink:
                 self.latest_status = event
                 for listener in self._status_listeners:
                     listener(event)
+                if self._status_waiters:
+                    self._wake_status_waiters(event)
             elif type(event) is Ack or type(event) is ParamValue:
                 future = self._pending.get(event.request_seq)
                 if future is not None and not future.done():
@@ -270,6 +284,21 @@ class FcLink:
         """Call `listener(status)` for every status frame (about 10 Hz)."""
         self._status_listeners.append(listener)
 
+    def _wake_status_waiters(self, status: Status) -> None:
+        for predicate, waiter in list(self._status_waiters):
+            if not waiter.done() and predicate(status):
+                waiter.set_result(status)
+
+    async def wait_for_status(self, predicate: Callable[[Status], bool], timeout_s: float) -> Status:
+        """The first status frame from now on for which `predicate` holds; TimeoutError after `timeout_s`."""
+        waiter: asyncio.Future[Status] = asyncio.get_running_loop().create_future()
+        entry = (predicate, waiter)
+        self._status_waiters.append(entry)
+        try:
+            return await within(self._clock, waiter, timeout_s)
+        finally:
+            self._status_waiters.remove(entry)
+
     def subscribe_imu(self, maxlen: int = 64) -> ImuSubscription:
         subscription = ImuSubscription(maxlen, self.imu, self._subscriptions.remove)
         self._subscriptions.append(subscription)
@@ -296,20 +325,24 @@ class FcLink:
         return True
 
     async def handshake(self) -> HelloAck:
-        """Exchange Hello/HelloAck; FcHandshakeError when unanswered or incompatible."""
+        """Exchange Hello/HelloAck; FcHandshakeError when unanswered or incompatible.
+
+        Hello is re-sent every max(request_timeout_s, 50 ms) until a HelloAck arrives; the whole
+        handshake has `handshake_timeout_s` (a total, not per attempt).
+        """
         loop = asyncio.get_running_loop()
-        deadline = loop.time() + self.settings.handshake_timeout_s
+        clock = self._clock
+        deadline = clock.monotonic_s() + self.settings.handshake_timeout_s
         attempt_timeout = max(self.settings.request_timeout_s, 0.05)
+        self._hello_waiter = loop.create_future()
         while True:
-            self._hello_waiter = loop.create_future()
             self._write(Hello())
             try:
-                ack = await asyncio.wait_for(
-                    asyncio.shield(self._hello_waiter), min(attempt_timeout, max(deadline - loop.time(), 0.001))
-                )
+                ack = await within(clock, self._hello_waiter,
+                                   min(attempt_timeout, max(deadline - clock.monotonic_s(), 0.001)))
                 break
             except TimeoutError:
-                if loop.time() >= deadline:
+                if clock.monotonic_s() >= deadline:
                     raise FcHandshakeError(
                         f"no HelloAck from the flight controller on {self.settings.port!r} "
                         f"within {self.settings.handshake_timeout_s:g} s"
@@ -321,8 +354,7 @@ class FcLink:
 
     async def _request(self, message: CompanionMessage, what: str) -> Ack | ParamValue:
         self.tx.requests += 1
-        loop = asyncio.get_running_loop()
-        future: asyncio.Future[Ack | ParamValue] = loop.create_future()
+        future: asyncio.Future[Ack | ParamValue] = asyncio.get_running_loop().create_future()
         seqs: list[int] = []
         try:
             for attempt in range(self.settings.request_retries + 1):
@@ -335,7 +367,7 @@ class FcLink:
                 seqs.append(seq)
                 self._pending[seq] = future
                 try:
-                    return await asyncio.wait_for(asyncio.shield(future), self.settings.request_timeout_s)
+                    return await within(self._clock, future, self.settings.request_timeout_s)
                 except TimeoutError:
                     continue
             self.tx.request_timeouts += 1
@@ -376,7 +408,7 @@ class FcLink:
         period = self.settings.imu_timeout_s / 2.0
         while True:
             try:
-                await asyncio.wait_for(asyncio.shield(self._lost), period)
+                await within(self._clock, self._lost, period)
             except TimeoutError:
                 pass
             now = self._now_s()
@@ -401,7 +433,7 @@ class FcLink:
     def stats(self) -> dict[str, dict[str, float | int]]:
         """A snapshot of every counter, grouped."""
         return {
-            "rx": self._protocol.stats.as_dict(),
+            "rx": {**self._protocol.stats.as_dict(), "stray_hello_acks": self._protocol.stray_hello_acks},
             "imu": asdict(self.imu),
             "tx": asdict(self.tx),
         }

@@ -25,24 +25,29 @@ class ArmAction(enum.IntEnum):
 
 
 class AckResult(enum.IntEnum):
-    """Outcome of a request, as reported by the flight controller."""
+    """Outcome of a request, as reported by the flight controller (docs/fc-protocol.md, "Behaviour")."""
 
     OK = 0
     REJECTED = 1
-    """Not allowed in the current state (e.g. arming while a failsafe is latched)."""
+    """Well formed but not allowed in the FC's current state: ARM or PARAM_SET before a HELLO of the
+    FC's version, ARM during a controlled descent, ARM while the battery is below LOW_BATTERY_V."""
     UNKNOWN_PARAM = 2
+    """PARAM_GET / PARAM_SET of a parameter id the FC does not have."""
     OUT_OF_RANGE = 3
+    """PARAM_SET outside the parameter's bounds, or not integral for an integer parameter."""
     MALFORMED = 4
-    """Payload carried NaN/inf or an unknown enum value."""
+    """The payload has the wrong length for its id, a NaN/inf value, or an unknown enum value."""
 
 
 class FailsafeFlag(enum.IntFlag):
-    """Bits of Status.failsafe_flags, latched until the next successful ARM request."""
+    """Bits of Status.failsafe_flags. COMMAND_TIMEOUT and LOW_BATTERY latch until the next successful
+    ARM; LANDING is set while a controlled descent runs and cleared when it ends (disarmed)."""
 
     NONE = 0
     COMMAND_TIMEOUT = 1
     """Armed and no attitude command for the FC's command timeout: levelling, descending, disarming."""
     LOW_BATTERY = 2
+    """The battery stayed below LOW_BATTERY_V for LOW_BATTERY_DELAY_S: descending (or disarmed on the ground)."""
     LANDING = 4
     """A controlled descent (LAND request or failsafe) is in progress."""
 
@@ -58,6 +63,8 @@ class Param(enum.IntEnum):
     YAW_RATE_KI = 6
     COMMAND_TIMEOUT_MS = 7
     THRUST_MAX_N = 8
+    LOW_BATTERY_V = 9
+    """Battery voltage below which the FC lands (0 disables the check)."""
 
 
 # Bounds the FC enforces on each parameter (inclusive); out of range -> AckResult.OUT_OF_RANGE.
@@ -70,7 +77,15 @@ PARAM_BOUNDS: dict[Param, tuple[float, float]] = {
     Param.YAW_RATE_KI: (0.0, 20.0),
     Param.COMMAND_TIMEOUT_MS: (100.0, 2000.0),
     Param.THRUST_MAX_N: (1.0, 60.0),
+    Param.LOW_BATTERY_V: (0.0, 60.0),
 }
+
+INTEGER_PARAMS: frozenset[Param] = frozenset({Param.COMMAND_TIMEOUT_MS})
+"""Parameters that take only integral values (a float32 on the wire, like every parameter)."""
+
+LOW_BATTERY_DELAY_S = 1.0
+"""How long the battery must stay below LOW_BATTERY_V before the FC acts: motor load sags the
+voltage for moments without the battery being empty."""
 
 
 # ---------------------------------------------------------------- flight controller -> companion
@@ -129,11 +144,12 @@ class Status:
     fc_rx_crc_errors: int
     """Frames the FC dropped for a bad CRC (its own counter, uint16, wraps)."""
     fc_rx_frames: int
-    """Frames the FC accepted from the companion (uint32, wraps)."""
+    """Frames with a valid CRC the FC received from the companion, whatever their content (uint32, wraps)."""
     fc_command_timeouts: int
     """How often the FC's command timeout fired since boot."""
     last_command_age_ms: int
-    """Milliseconds since the FC last accepted an attitude command, saturating at 65535."""
+    """Milliseconds since the FC last accepted (obeyed) an attitude command; 65535 before the first
+    one since boot, and saturating there. Commands it ignores (disarmed, descending) do not count."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -10,6 +10,7 @@ little-endian, CRC over length..payload. A bad CRC drops one byte and hunts for 
 
 from __future__ import annotations
 
+import collections
 import enum
 import math
 import struct
@@ -112,10 +113,15 @@ class DecoderStats:
     invalid_values: int = 0
     """Decoded, but a value was NaN, infinite or out of its enum: rejected."""
     seq_gaps: int = 0
+    """Plausible forward jumps of a channel's sequence number (frames of known ids only)."""
     frames_lost: int = 0
-    """Sum of the frames missing at sequence gaps."""
-    seq_reorders: int = 0
-    """Sequence went backwards (duplicate or peer restart)."""
+    """Sum of the frames missing at those gaps."""
+    seq_resyncs: int = 0
+    """Implausible jumps (backwards, or more than MAX_PLAUSIBLE_GAP forwards) that the next frame
+    confirmed: the peer restarted or the line was out for long. Nothing is counted as lost."""
+    seq_outliers: int = 0
+    """Frames whose sequence number fitted neither the stream before nor the frame after: spurious
+    (e.g. garbage that passed the CRC by chance). Dropped where the decoder holds suspects."""
     buffer_overflows: int = 0
     """Times unread bytes exceeded the cap and the oldest were dropped."""
 
@@ -146,7 +152,8 @@ class _Unwrap32:
 
 # A payload decoder turns (seq, t_rx_s, buffer, offset, clock unwrapper) into an event, or None when
 # a value is invalid (NaN, unknown enum): the frame is then counted as rejected.
-PayloadDecoder = Callable[[int, float, bytearray, int, _Unwrap32], object | None]
+Buffer = bytes | bytearray
+PayloadDecoder = Callable[[int, float, Buffer, int, _Unwrap32], object | None]
 
 
 @dataclass(frozen=True, slots=True)
@@ -173,19 +180,19 @@ _ARM_ACTIONS = frozenset(int(a) for a in ArmAction)
 _FAILSAFE_MASK = int(FailsafeFlag.COMMAND_TIMEOUT | FailsafeFlag.LOW_BATTERY | FailsafeFlag.LANDING)
 
 
-def _decode_imu(seq: int, t_rx_s: float, buf: bytearray, off: int, unwrap: _Unwrap32) -> ImuSample:
+def _decode_imu(seq: int, t_rx_s: float, buf: Buffer, off: int, unwrap: _Unwrap32) -> ImuSample:
     t, ax, ay, az, gx, gy, gz = _IMU.unpack_from(buf, off)
     a = ACCEL_MPS2_PER_LSB
     g = GYRO_RADPS_PER_LSB
     return ImuSample(seq, unwrap(t), t_rx_s, (ax * a, ay * a, az * a), (gx * g, gy * g, gz * g))
 
 
-def _decode_hello_ack(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> HelloAck:
+def _decode_hello_ack(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> HelloAck:
     version, major, minor, rate = _HELLO_ACK.unpack_from(buf, off)
     return HelloAck(seq, t_rx_s, version, major, minor, rate)
 
 
-def _decode_status(seq: int, t_rx_s: float, buf: bytearray, off: int, unwrap: _Unwrap32) -> Status | None:
+def _decode_status(seq: int, t_rx_s: float, buf: Buffer, off: int, unwrap: _Unwrap32) -> Status | None:
     t, mv, armed, flags, crc_err, rx_frames, timeouts, age = _STATUS.unpack_from(buf, off)
     if armed > 1 or flags & ~_FAILSAFE_MASK:
         return None
@@ -193,14 +200,14 @@ def _decode_status(seq: int, t_rx_s: float, buf: bytearray, off: int, unwrap: _U
                   rx_frames, timeouts, age)
 
 
-def _decode_ack(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> Ack | None:
+def _decode_ack(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> Ack | None:
     request_seq, request_id, result = _ACK.unpack_from(buf, off)
     if result not in _ACK_RESULTS:
         return None
     return Ack(seq, t_rx_s, request_seq, request_id, AckResult(result))
 
 
-def _decode_param_value(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> ParamValue | None:
+def _decode_param_value(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> ParamValue | None:
     request_seq, param, result, value = _PARAM_VALUE.unpack_from(buf, off)
     if result not in _ACK_RESULTS or (result == AckResult.OK and not math.isfinite(value)):
         return None
@@ -223,29 +230,29 @@ def _finite(*values: float) -> bool:
     return all(math.isfinite(v) for v in values)
 
 
-def _decode_hello(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> Request:
+def _decode_hello(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> Request:
     return Request(seq, t_rx_s, Hello(_HELLO.unpack_from(buf, off)[0]))
 
 
-def _decode_attitude(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> Request | None:
+def _decode_attitude(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> Request | None:
     roll, pitch, yaw_rate, thrust = _ATTITUDE.unpack_from(buf, off)
     if not _finite(roll, pitch, yaw_rate, thrust) or thrust < 0.0:
         return None
     return Request(seq, t_rx_s, AttitudeCommand(roll, pitch, yaw_rate, thrust))
 
 
-def _decode_arm(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> Request | None:
+def _decode_arm(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> Request | None:
     (action,) = _ARM.unpack_from(buf, off)
     if action not in _ARM_ACTIONS:
         return None
     return Request(seq, t_rx_s, ArmRequest(ArmAction(action)))
 
 
-def _decode_param_get(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> Request:
+def _decode_param_get(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> Request:
     return Request(seq, t_rx_s, ParamGet(_PARAM_GET.unpack_from(buf, off)[0]))
 
 
-def _decode_param_set(seq: int, t_rx_s: float, buf: bytearray, off: int, _u: _Unwrap32) -> Request | None:
+def _decode_param_set(seq: int, t_rx_s: float, buf: Buffer, off: int, _u: _Unwrap32) -> Request | None:
     param, value = _PARAM_SET.unpack_from(buf, off)
     if not math.isfinite(value):
         return None
@@ -269,19 +276,66 @@ COMPANION_TO_FC: Mapping[int, PayloadSpec] = {
 }
 
 
-class FrameDecoder:
-    """Reassembles frames from a byte stream and decodes those listed in `specs`."""
+@dataclass(frozen=True, slots=True)
+class Malformed:
+    """A frame of a known id whose payload has the wrong length or an invalid value.
 
-    def __init__(self, specs: Mapping[int, PayloadSpec], max_buffered_bytes: int = DEFAULT_MAX_BUFFERED_BYTES):
+    Only decoders built with `report_malformed=True` return it (the flight controller's side, which
+    answers MALFORMED to a request it cannot use); the companion's decoder counts and drops them.
+    """
+
+    seq: int
+    """Sequence number of the frame (echoed in an answer)."""
+    t_rx_s: float
+    """Receive time."""
+    msg_id: int
+    """Message id of the frame."""
+    payload: bytes
+    """The payload as received."""
+
+
+MAX_PLAUSIBLE_GAP = 1000
+"""A forward sequence jump above this many frames (2 s of IMU at 500 Hz, longer than any timeout of
+the link) is not believed from one frame: see FrameDecoder."""
+
+
+@dataclass
+class _Pending:
+    """A frame held back until the next frame of its channel says whether its sequence is believable."""
+
+    msg_id: int
+    seq: int
+    t_rx_s: float
+    payload: bytes
+
+
+class FrameDecoder:
+    """Reassembles frames from a byte stream and decodes those listed in `specs`.
+
+    Sequence numbers are tracked per channel for known message ids only. A frame whose number is
+    implausible (backwards, or more than MAX_PLAUSIBLE_GAP ahead) is held back when
+    `hold_implausible` is set: if the next frame of its channel continues from it, the peer really
+    jumped (restart, long outage: `seq_resyncs`) and both are delivered; if the next frame continues
+    the old stream, the held one was spurious (`seq_outliers`) and is dropped, so garbage that passed
+    the CRC by chance reaches neither the counters of lost frames nor the listeners. Without
+    `hold_implausible` (the FC's side: it does not check the companion's numbers) a jump is a resync.
+    """
+
+    def __init__(self, specs: Mapping[int, PayloadSpec], max_buffered_bytes: int = DEFAULT_MAX_BUFFERED_BYTES,
+                 *, hold_implausible: bool = True, report_malformed: bool = False):
         if max_buffered_bytes < MAX_FRAME:
             raise ValueError(f"max_buffered_bytes must be >= {MAX_FRAME}")
         self._specs = dict(specs)
         self._max_buffered = max_buffered_bytes
+        self._hold = hold_implausible
+        self._report_malformed = report_malformed
         self._buf = bytearray()
         self._pos = 0
         self._t_rx_s = 0.0
         self._in_sync = True
         self._last_seq: list[int | None] = [None, None]
+        self._held: list[_Pending | None] = [None, None]
+        self._ready: collections.deque[object] = collections.deque()
         self._unwrap = _Unwrap32()
         self.stats = DecoderStats()
 
@@ -312,6 +366,8 @@ class FrameDecoder:
 
     def next_event(self) -> object:
         """The next decoded event, or NEED_DATA."""
+        if self._ready:
+            return self._ready.popleft()
         buf = self._buf
         n = len(buf)
         stats = self.stats
@@ -349,34 +405,75 @@ class FrameDecoder:
             self._in_sync = True
             stats.frames += 1
             msg_id = buf[pos + 3]
-            seq = buf[pos + 4] | (buf[pos + 5] << 8)
-            self._track_seq(0 if msg_id < 0x40 else 1, seq)
             spec = self._specs.get(msg_id)
             if spec is None:
                 stats.unknown_ids += 1
                 continue
-            if length != spec.size:
-                stats.malformed_payloads += 1
+            seq = buf[pos + 4] | (buf[pos + 5] << 8)
+            channel = 0 if msg_id < 0x40 else 1
+            last = self._last_seq[channel]
+            gap = 0 if last is None else (seq - last - 1) & 0xFFFF
+            held = self._held[channel]
+            if held is None and gap == 0:
+                self._last_seq[channel] = seq
+            elif held is None and gap <= MAX_PLAUSIBLE_GAP:
+                stats.seq_gaps += 1
+                stats.frames_lost += gap
+                self._last_seq[channel] = seq
+            elif not self._hold:
+                stats.seq_resyncs += 1
+                self._last_seq[channel] = seq
+            elif not self._settle_held(channel, msg_id, seq, buf, pos, length):
                 continue
-            event = spec.decode(seq, self._t_rx_s, buf, pos + HEADER_SIZE, self._unwrap)
+            event = self._decode(spec, msg_id, seq, self._t_rx_s, buf, pos + HEADER_SIZE, length)
             if event is None:
-                stats.invalid_values += 1
                 continue
+            if self._ready:  # a held frame was confirmed just now: it goes first
+                self._ready.append(event)
+                return self._ready.popleft()
             return event
 
-    def _track_seq(self, channel: int, seq: int) -> None:
+    def _settle_held(self, channel: int, msg_id: int, seq: int, buf: bytearray, pos: int, length: int) -> bool:
+        """Sequence bookkeeping when a frame is implausible or a held one is waiting; True to deliver."""
+        stats = self.stats
+        held = self._held[channel]
         last = self._last_seq[channel]
-        self._last_seq[channel] = seq
-        if last is None:
-            return
-        gap = (seq - last - 1) & 0xFFFF
-        if gap == 0:
-            return
-        if gap >= 0x8000:
-            self.stats.seq_reorders += 1
+        assert last is not None
+        if held is not None:
+            self._held[channel] = None
+            if (seq - held.seq) & 0xFFFF == 1:  # the jump is real: deliver the held frame, then this one
+                stats.seq_resyncs += 1
+                self._last_seq[channel] = seq
+                spec = self._specs[held.msg_id]
+                event = self._decode(spec, held.msg_id, held.seq, held.t_rx_s, held.payload, 0, len(held.payload))
+                if event is not None:
+                    self._ready.append(event)
+                return True
+            stats.seq_outliers += 1  # the held frame fitted nothing: spurious, dropped
+            gap = (seq - last - 1) & 0xFFFF
+            if gap <= MAX_PLAUSIBLE_GAP:
+                if gap:
+                    stats.seq_gaps += 1
+                    stats.frames_lost += gap
+                self._last_seq[channel] = seq
+                return True
+        payload = bytes(buf[pos + HEADER_SIZE : pos + HEADER_SIZE + length])
+        self._held[channel] = _Pending(msg_id, seq, self._t_rx_s, payload)
+        return False
+
+    def _decode(self, spec: PayloadSpec, msg_id: int, seq: int, t_rx_s: float, buf: Buffer,
+                offset: int, length: int) -> object | None:
+        """The event of one frame, or None (counted) when its payload is unusable."""
+        if length != spec.size:
+            self.stats.malformed_payloads += 1
         else:
-            self.stats.seq_gaps += 1
-            self.stats.frames_lost += gap
+            event = spec.decode(seq, t_rx_s, buf, offset, self._unwrap)
+            if event is not None:
+                return event
+            self.stats.invalid_values += 1
+        if self._report_malformed:
+            return Malformed(seq, t_rx_s, msg_id, bytes(buf[offset : offset + length]))
+        return None
 
     def events(self) -> list[object]:
         """Every complete event now buffered."""
@@ -477,10 +574,16 @@ _SENDABLE: dict[ConnectionState, frozenset[type]] = {
     ConnectionState.CONNECTED: frozenset({Hello, AttitudeCommand, ArmRequest, ParamGet, ParamSet}),
     ConnectionState.INCOMPATIBLE: frozenset({Hello}),
 }
-# ... and where a HelloAck takes it, by whether the versions agree.
-_ON_HELLO_ACK: dict[bool, ConnectionState] = {
-    True: ConnectionState.CONNECTED,
-    False: ConnectionState.INCOMPATIBLE,
+# ... and where a HelloAck takes it, by state and by whether the versions agree. Once connected, a
+# HelloAck is a late duplicate answer to a resent Hello, or garbage: it changes nothing (counted as
+# `stray_hello_acks` when its version differs). A rebooted FC does not send HelloAck unasked.
+_ON_HELLO_ACK: dict[tuple[ConnectionState, bool], ConnectionState] = {
+    (ConnectionState.HANDSHAKING, True): ConnectionState.CONNECTED,
+    (ConnectionState.HANDSHAKING, False): ConnectionState.INCOMPATIBLE,
+    (ConnectionState.CONNECTED, True): ConnectionState.CONNECTED,
+    (ConnectionState.CONNECTED, False): ConnectionState.CONNECTED,
+    (ConnectionState.INCOMPATIBLE, True): ConnectionState.CONNECTED,
+    (ConnectionState.INCOMPATIBLE, False): ConnectionState.INCOMPATIBLE,
 }
 
 
@@ -495,6 +598,8 @@ class CompanionProtocol:
     max_buffered_bytes: int = DEFAULT_MAX_BUFFERED_BYTES
     state: ConnectionState = ConnectionState.HANDSHAKING
     peer: HelloAck | None = None
+    stray_hello_acks: int = 0
+    """HelloAcks with another protocol version received while connected: ignored."""
     _decoder: FrameDecoder = field(init=False)
     _encoder: FrameEncoder = field(init=False, default_factory=FrameEncoder)
 
@@ -511,8 +616,13 @@ class CompanionProtocol:
     def next_event(self) -> FcEvent | _NeedData:
         event = self._decoder.next_event()
         if isinstance(event, HelloAck):
-            self.peer = event
-            self.state = _ON_HELLO_ACK[event.protocol_version == PROTOCOL_VERSION]
+            agrees = event.protocol_version == PROTOCOL_VERSION
+            if self.state is ConnectionState.CONNECTED:
+                if not agrees:
+                    self.stray_hello_acks += 1
+            else:
+                self.peer = event
+            self.state = _ON_HELLO_ACK[self.state, agrees]
         return event  # type: ignore[return-value]
 
     def events(self) -> list[FcEvent]:

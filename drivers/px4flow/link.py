@@ -13,6 +13,7 @@ from dataclasses import dataclass
 
 from drivers.px4flow.codec import FlowSample, Px4FlowDecoder
 from drivers.serial_port import SerialPortError, open_serial
+from drivers.timing import Clock, within
 
 
 class Px4FlowError(Exception):
@@ -41,9 +42,10 @@ class Px4FlowLinkSettings:
 class Px4FlowLink:
     """`async with Px4FlowLink(...) as link`; listeners get every FlowSample in the event loop."""
 
-    def __init__(self, settings: Px4FlowLinkSettings, now_s: Callable[[], float]):
+    def __init__(self, settings: Px4FlowLinkSettings, clock: Clock):
         self.settings = settings
-        self._now_s = now_s
+        self._clock = clock
+        self._now_s = clock.monotonic_s
         self._decoder = Px4FlowDecoder(settings.mount_yaw_deg, settings.sensor_compensates, settings.rad_timeout_s)
         self._listeners: list[Callable[[FlowSample], None]] = []
         self._transport: asyncio.Transport | None = None
@@ -104,7 +106,7 @@ class Px4FlowLink:
         timeout = self.settings.stale_timeout_s
         while True:
             try:
-                await asyncio.wait_for(asyncio.shield(self._lost), timeout / 2.0)
+                await within(self._clock, self._lost, timeout / 2.0)
             except TimeoutError:
                 pass
             last_rx = self.latest.t_rx_s if self.latest is not None else self._opened_at_s
