@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $@
 
 demo: $(STAMP)
-	$(BIN)/python -m companiond.demo --config config.toml
+	$(BIN)/python -m sim.demo --config config.toml
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -35,6 +35,7 @@ from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationI
                       model_validator)
 from pydantic_core import PydanticCustomError
 
+from companiond.control import ControlSettings
 from drivers.fc.messages import PARAM_BOUNDS, Param
 from filters.estimator import EstimatorSettings
 from occupancy.avoidance import AvoidanceSettings
@@ -61,10 +62,12 @@ _ScaleElement = Annotated[float, Field(ge=0.9, le=1.1)]
 _OffsetGElement = Annotated[float, Field(ge=-0.2, le=0.2)]
 _RateElement = Annotated[float, Field(ge=-0.5, le=0.5)]
 _PositionElement = Annotated[float, Field(ge=-1.0, le=1.0)]
+_GainElement = Annotated[float, Field(gt=0.0, le=50.0)]
 Scale3 = tuple[_ScaleElement, _ScaleElement, _ScaleElement]
 OffsetG3 = tuple[_OffsetGElement, _OffsetGElement, _OffsetGElement]
 Rate3 = tuple[_RateElement, _RateElement, _RateElement]
 Position3 = tuple[_PositionElement, _PositionElement, _PositionElement]
+Gain3 = tuple[_GainElement, _GainElement, _GainElement]
 
 
 def _literal_expected(choices: tuple[Any, ...]) -> str:
@@ -181,12 +184,17 @@ class FcParamsConfig(Section):
     pitch_kd: float | None = _param_setting(Param.PITCH_KD, "Pitch attitude derivative gain.", "1/s")
     yaw_rate_kp: float | None = _param_setting(Param.YAW_RATE_KP, "Yaw-rate proportional gain.", "1/s")
     yaw_rate_ki: float | None = _param_setting(Param.YAW_RATE_KI, "Yaw-rate integral gain.", "1/s^2")
-    command_timeout_ms: float | None = _param_setting(
-        Param.COMMAND_TIMEOUT_MS, "The FC's own failsafe: armed and no attitude command this long -> land.", "ms")
-    thrust_max_n: float | None = _param_setting(Param.THRUST_MAX_N, "Thrust ceiling the FC enforces.", "N")
+    command_timeout_ms: int | None = _param_setting(
+        Param.COMMAND_TIMEOUT_MS, "The FC's own failsafe: armed and no attitude command this long -> land "
+        "(an integer: the FC refuses fractions).", "ms")
+    thrust_max_n: float | None = _param_setting(Param.THRUST_MAX_N, "Thrust ceiling the FC enforces (higher "
+                                                "commands are clamped).", "N")
+    low_battery_v: float | None = _param_setting(
+        Param.LOW_BATTERY_V, "The FC's low-battery failsafe: below this voltage for 1 s it lands (and refuses "
+        "to arm); 0 disables it. 3.5 V per cell is a common choice.", "V")
 
     def as_params(self) -> dict[Param, float]:
-        return {Param[name.upper()]: value for name, value in self if value is not None}
+        return {Param[name.upper()]: float(value) for name, value in self if value is not None}
 
 
 _CAM = DepthCamera()
@@ -306,6 +314,30 @@ class AvoidanceConfig(Section):
 
     def to_settings(self) -> AvoidanceSettings:
         return AvoidanceSettings(**dict(self))
+
+
+_CONTROL = ControlSettings()
+
+
+class ControlConfig(Section):
+    """The near-hovering velocity controller and the attitude command loop (companiond/control.py)."""
+
+    rate_hz: float = setting(_CONTROL.rate_hz, "Attitude commands per second while the FC is armed; must "
+                             "keep well inside fc.params.command_timeout_ms.", "Hz", ge=10.0, le=500.0)
+    mass_kg: float = setting(_CONTROL.mass_kg, "Vehicle mass.", "kg", gt=0.1, le=20.0)
+    velocity_gain_per_s: Gain3 = setting(_CONTROL.velocity_gain_per_s, "K_d of a = K_d (v_d - v) on x, y, z of H.",
+                                         "1/s")
+    max_tilt_deg: float = setting(_CONTROL.max_tilt_deg, "Saturation of the roll and pitch "
+                                  "set-points.", "deg", gt=1.0, le=45.0)
+    airborne_distance_m: float = setting(_CONTROL.airborne_distance_m, "Estimated ground distance above which "
+                                         "the vehicle counts as flying; below it the loop commands idle thrust.",
+                                         "m", ge=0.0, le=5.0)
+    idle_thrust_n: float = setting(_CONTROL.idle_thrust_n, "Thrust commanded while armed on the ground.", "N",
+                                   ge=0.0, le=20.0)
+
+    def to_settings(self) -> ControlSettings:
+        return ControlSettings(self.rate_hz, self.mass_kg, self.velocity_gain_per_s, self.max_tilt_deg,
+                               self.airborne_distance_m, self.idle_thrust_n)
 
 
 class EmulatorConfig(Section):
@@ -500,6 +532,7 @@ class Config(Section):
     camera: CameraConfig = Field(default_factory=CameraConfig, description="Depth camera.")
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig, description="Obstacle state.")
     avoidance: AvoidanceConfig = Field(default_factory=AvoidanceConfig, description="Avoidance.")
+    control: ControlConfig = Field(default_factory=ControlConfig, description="Velocity control.")
     emulator: EmulatorConfig = Field(default_factory=EmulatorConfig, description="Emulated devices.")
 
 

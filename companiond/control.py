@@ -16,11 +16,14 @@ import logging
 import math
 from collections.abc import Callable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
-from drivers.fc.link import FcLink
 from drivers.fc.messages import STANDARD_GRAVITY_MPS2, AttitudeCommand, FailsafeFlag
 from drivers.timing import Clock
-from filters.estimator import VehicleState
+
+if TYPE_CHECKING:  # the config imports ControlSettings: keep this module light
+    from drivers.fc.link import FcLink
+    from filters.estimator import VehicleState
 
 log = logging.getLogger(__name__)
 
@@ -37,7 +40,7 @@ class ControlSettings:
     """Vehicle mass (the paper's platform: about 1.3 kg)."""
     velocity_gain_per_s: Vector3 = (7.5, 7.5, 7.5)
     """K_d on x, y, z of H."""
-    max_tilt_rad: float = math.radians(30.0)
+    max_tilt_deg: float = 30.0
     """Saturation of the roll and pitch set-points."""
     airborne_distance_m: float = 0.25
     """Estimated ground distance above which the vehicle counts as flying: below it, and until the
@@ -64,7 +67,7 @@ def velocity_command(settings: ControlSettings, reference: VelocityReference, st
     ax, ay, az = kx * (vd[0] - v[0]), ky * (vd[1] - v[1]), kz * (vd[2] - v[2])
     tilt_cos = max(math.cos(state.roll_rad) * math.cos(state.pitch_rad), 0.5)
     thrust_n = max(0.0, m * (g - az) / tilt_cos)
-    limit = math.sin(settings.max_tilt_rad)
+    limit = math.sin(math.radians(settings.max_tilt_deg))
     if thrust_n <= 0.0:
         return AttitudeCommand(0.0, 0.0, reference.yaw_rate_radps, 0.0)
     roll = math.asin(_clip(m * ay / thrust_n, limit))

@@ -25,7 +25,7 @@ from typing import Any, TypeVar
 
 from companiond.clock import Clock, SystemClock
 from companiond.config import EX_CONFIG, Config
-from companiond.control import CommandLoop, ControlSettings, VelocityReference
+from companiond.control import CommandLoop, VelocityReference
 from companiond.emulated import EmulatedDevices, EmulatorError
 from companiond.estimation import EstimationService
 from companiond.instance import InstanceBusy, InstanceLock, RuntimeDirError
@@ -290,7 +290,7 @@ class Daemon:
         emulator = self.emulator
         assert emulator is not None
         flow_port = emulator.ports.get("px4flow", config.px4flow.port)
-        self.commands = CommandLoop(ControlSettings(), link, self.clock, self.estimation.state, lambda: self.reference)
+        self.commands = CommandLoop(config.control.to_settings(), link, self.clock, self.estimation.state, lambda: self.reference)
         self.accepting_commands = True
         self.notifier.ready(self.health_line())
         log.info("ready: %s", self.health_line())

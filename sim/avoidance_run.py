@@ -37,14 +37,12 @@ class Flight:
 
 
 def clearance(world: World, position: np.ndarray, z_band: tuple[float, float]) -> float:
+    """Horizontal distance from `position` to the nearest box overlapping the height band (rotated boxes too)."""
     best = math.inf
     for box in world.boxes:
-        lo, hi = np.asarray(box.min_ned_m), np.asarray(box.max_ned_m)
-        if hi[2] < position[2] + z_band[0] or lo[2] > position[2] + z_band[1]:
+        if box.max_ned_m[2] < position[2] + z_band[0] or box.min_ned_m[2] > position[2] + z_band[1]:
             continue
-        dx = max(lo[0] - position[0], 0.0, position[0] - hi[0])
-        dy = max(lo[1] - position[1], 0.0, position[1] - hi[1])
-        best = min(best, math.hypot(dx, dy))
+        best = min(best, box.horizontal_distance_m(float(position[0]), float(position[1])))
     return best
 
 

@@ -6,7 +6,7 @@ import xml.etree.ElementTree as ET
 
 import numpy as np
 
-from companiond.plots import time_series, top_view
+from sim.plots import time_series, top_view
 
 SVG = "{http://www.w3.org/2000/svg}"
 
@@ -23,7 +23,10 @@ def test_time_series_draws_one_line_per_series_and_skips_nan():
 
 def test_top_view_draws_boxes_path_and_circles():
     path = np.column_stack([np.linspace(0, 5, 100), np.zeros(100)])
-    root = ET.fromstring(top_view("t", [((2.0, -1.0), (2.2, 1.0))], path, 0.5, every=25))
+    square = np.array([[2.0, -1.0], [2.2, -1.0], [2.2, 1.0], [2.0, 1.0]])
+    turned = np.array([[3.0, 0.0], [3.5, 0.5], [3.0, 1.0], [2.5, 0.5]])
+    root = ET.fromstring(top_view("t", [square, turned], path, 0.5, every=25))
     assert len(root.findall(f"{SVG}polyline")) == 1
     assert len(root.findall(f"{SVG}circle")) == 4
-    assert len(root.findall(f"{SVG}rect")) == 3  # background, frame, the box
+    polygons = root.findall(f"{SVG}polygon")
+    assert len(polygons) == 2 and all(len(p.get("points").split()) == 4 for p in polygons)

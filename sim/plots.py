@@ -52,11 +52,12 @@ def time_series(title: str, y_label: str, series: Sequence[tuple[str, np.ndarray
     return "\n".join(out + ["</svg>"])
 
 
-def top_view(title: str, boxes: Sequence[tuple[tuple[float, float], tuple[float, float]]], path_xy: np.ndarray,
-             radius_m: float, every: int = 30) -> str:
-    """Boxes ((x0, y0), (x1, y1)) and a path, NED (x up the page, y to the right); circles of radius_m."""
-    xs = np.concatenate([path_xy[:, 0]] + [np.array([b[0][0], b[1][0]]) for b in boxes])
-    ys = np.concatenate([path_xy[:, 1]] + [np.array([b[0][1], b[1][1]]) for b in boxes])
+def top_view(title: str, footprints: Sequence[np.ndarray], path_xy: np.ndarray, radius_m: float,
+             every: int = 30) -> str:
+    """Obstacle footprints ((k, 2) polygons of (x, y)) and a path, NED (x up the page, y to the right);
+    circles of radius_m along the path."""
+    xs = np.concatenate([path_xy[:, 0]] + [np.asarray(f)[:, 0] for f in footprints])
+    ys = np.concatenate([path_xy[:, 1]] + [np.asarray(f)[:, 1] for f in footprints])
     x_range = (float(xs.min()) - 0.5, float(xs.max()) + 0.5)
     y_range = (float(ys.min()) - 0.5, float(ys.max()) + 0.5)
     plot_w, plot_h = WIDTH - 2 * MARGIN, HEIGHT - 1.5 * MARGIN - 4
@@ -69,10 +70,9 @@ def top_view(title: str, boxes: Sequence[tuple[tuple[float, float], tuple[float,
         return MARGIN + (y - y_range[0]) * scale, HEIGHT - MARGIN - (x - x_range[0]) * scale
 
     out = _frame(title, "y east (m)", "x north (m)", y_range, x_range)
-    for (x0, y0), (x1, y1) in boxes:
-        ax, ay = to_px(x1, y0)
-        out.append(f'<rect x="{ax:.1f}" y="{ay:.1f}" width="{(y1 - y0) * scale:.1f}" height="{(x1 - x0) * scale:.1f}" '
-                   'fill="#999"/>')
+    for footprint in footprints:
+        corners = " ".join("{:.1f},{:.1f}".format(*to_px(float(x), float(y))) for x, y in np.asarray(footprint))
+        out.append(f'<polygon points="{corners}" fill="#999"/>')
     points = " ".join("{:.1f},{:.1f}".format(*to_px(x, y)) for x, y in path_xy)
     out.append(f'<polyline fill="none" stroke="{COLOURS[0]}" stroke-width="1.5" points="{points}"/>')
     for x, y in path_xy[::every]:

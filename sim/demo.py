@@ -1,16 +1,21 @@
 """`make demo`: the daemon, unmodified, on emulated devices replaying a teleoperated flight, then
 an obstacle-avoidance flight; a report and plots.
 
-    python -m companiond.demo --config config.toml --motion teleoperated --duration-s 34
+    python -m sim.demo --config config.toml --motion teleoperated --duration-s 34
 
 1. The emulator (started by the daemon, fc and px4flow backends "emulated") replays the paper's
    Fig. 7-like profile: 3 s on the ground, lift-off, a zig-zag at up to 0.5 m/s, a u-turn, landing.
-   The demo prints the live estimate next to the ground truth of the replayed trajectory, then the
-   estimation errors, the estimator's health and the link statistics.
+   The daemon's command loop keeps the FC's command timeout fed throughout (the emulated FC would
+   otherwise land the vehicle, as the real one does). The demo prints the live estimate next to the
+   ground truth of the replayed trajectory, then the estimation errors, the estimator's health and
+   the link statistics.
 2. A closed-loop flight through rendered depth frames (sim/avoidance_run.py): the operator pushes
    straight ahead past a pillar and into a wall at 45 degrees; the obstacle filter and the avoidance
    bend the command. The minimum clearance to S_R is reported.
 Plots (SVG) go to demo-output/: estimated vs true velocity, and a top view of the avoidance flight.
+Every phase prints a line at least every few seconds, so a cold start (kernels compiling) is visible.
+
+The demo lives in sim/: it is simulator code that drives the product, never loaded by the daemon.
 """
 
 from __future__ import annotations
@@ -30,6 +35,12 @@ from companiond.daemon import Daemon, RunReport
 from companiond.logs import setup_logging
 from sim import trajectory
 
+PROGRESS_PERIOD_S = 2.0
+
+
+def progress(text: str) -> None:
+    print(f"[demo {time.strftime('%H:%M:%S')}] {text}", flush=True)
+
 
 def _with_motion(config: Config, motion: str) -> Config:
     emulator = config.emulator.model_copy(update={"motion": motion})
@@ -45,7 +56,17 @@ class Observer:
         self.period_s = period_s
         self.rows: list[tuple[float, np.ndarray, np.ndarray | None, bool]] = []
 
+    async def _wait_for_the_daemon(self) -> None:
+        started = time.monotonic()
+        while self.daemon.link is None or not self.daemon.link.connected:
+            await asyncio.sleep(PROGRESS_PERIOD_S)
+            waited = time.monotonic() - started
+            phase = "compiling or loading the numba kernels" if self.daemon.emulator is None else "connecting"
+            progress(f"phase 1/3, daemon start-up: {phase} ({waited:.0f} s)")
+
     async def run(self) -> None:
+        await self._wait_for_the_daemon()
+        progress("phase 2/3, teleoperated flight on emulated devices (estimate vs replayed truth)")
         printed_header = False
         while True:
             await asyncio.sleep(self.period_s)
@@ -83,8 +104,9 @@ class Observer:
 
 def format_report(report: RunReport, daemon: Daemon) -> str:
     health = daemon.estimation.health(time.monotonic())
+    sent = 0 if daemon.commands is None else daemon.commands.stats.sent
     lines = [f"companiond demo: exit {report.exit_code} ({report.reason})",
-             f"flight controller armed at exit: {report.fc_armed_at_exit}",
+             f"flight controller armed at exit: {report.fc_armed_at_exit}; attitude commands sent: {sent}",
              f"estimator: mode {health.mode}, gyro calibrated {health.gyro_calibrated}, flow "
              f"{health.flow_accepted} accepted / {health.flow_rejected} gated / {health.flow_invalid} invalid, sonar "
              f"{health.range_accepted} / {health.range_rejected} / {health.range_invalid}, diverged {health.diverged}"]
@@ -109,7 +131,7 @@ async def _main(config: Config, duration_s: float, motion: str) -> tuple[RunRepo
 
 
 def estimation_plot(observer: Observer) -> str:
-    from companiond.plots import time_series
+    from sim.plots import time_series
 
     rows = [(t, e, tr) for t, e, tr, _ in observer.rows if tr is not None]
     t = np.array([r[0] for r in rows])
@@ -122,23 +144,23 @@ def estimation_plot(observer: Observer) -> str:
 
 def avoidance_flight() -> tuple[str, str]:
     """(summary, top-view SVG) of a closed-loop flight past a pillar into a wall at 45 degrees."""
-    from companiond.plots import top_view
     from sim.avoidance_run import constant, fly
-    from sim.depth_camera import Box, World, staircase_wall
+    from sim.depth_camera import Box, World, rotated_wall
+    from sim.plots import top_view
 
-    world = World((Box((1.8, 0.6, -3.0), (2.2, 1.0, 0.0)),) + staircase_wall((3.5, -2.0), math.radians(45), 7.0))
+    world = World((Box((1.8, 0.6, -3.0), (2.2, 1.0, 0.0)), rotated_wall((3.5, -2.0), math.radians(45), 7.0)))
     flight = fly(world, constant((0.5, 0.0, 0.0)), 16.0)
     path = flight.position_ned_m[:, :2]
     travelled = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
     summary = (f"avoidance flight: operator pushes 0.5 m/s straight ahead for 16 s; travelled {travelled:.1f} m, "
                f"ended at ({path[-1][0]:.2f}, {path[-1][1]:.2f}) m; minimum clearance {flight.clearance_m.min():.2f} m "
                f"(S_R radius 0.50 m); {flight.obstacle_map.recentres} grid re-centrings")
-    boxes = [((b.min_ned_m[0], b.min_ned_m[1]), (b.max_ned_m[0], b.max_ned_m[1])) for b in world.boxes]
-    return summary, top_view("Avoidance: top view, S_R every second", boxes, path, 0.5)
+    footprints = [box.corners_ned_m()[:4, :2][[0, 1, 3, 2]] for box in world.boxes]  # the 4 bottom corners, in order
+    return summary, top_view("Avoidance: top view, S_R every second", footprints, path, 0.5)
 
 
 def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(prog="companiond-demo", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="companiond-demo", description=(__doc__ or "").splitlines()[0])
     parser.add_argument("--config", default="config.toml")
     parser.add_argument("--motion", default="teleoperated", choices=("at-rest", "hover", "teleoperated"))
     parser.add_argument("--duration-s", type=float, default=34.0)
@@ -152,6 +174,7 @@ def main(argv: list[str] | None = None) -> int:
         return EX_CONFIG
     config = _with_motion(config, args.motion)
     setup_logging("warning")
+    progress(f"phase 1/3, daemon start-up: {args.config}, motion {args.motion}, {args.duration_s:g} s of flight")
     with asyncio.Runner(loop_factory=_new_event_loop) as runner:
         report, daemon, observer = runner.run(_main(config, args.duration_s, args.motion))
     print()
@@ -162,6 +185,7 @@ def main(argv: list[str] | None = None) -> int:
     if any(tr is not None for _, _, tr, _ in observer.rows):
         (output / "estimation.svg").write_text(estimation_plot(observer))
     print()
+    progress("phase 3/3, closed-loop avoidance flight through rendered depth frames (16 s simulated)")
     summary, svg = avoidance_flight()
     (output / "avoidance.svg").write_text(svg)
     print(summary)
