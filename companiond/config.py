@@ -31,8 +31,7 @@ from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import (BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator,
-                      model_validator)
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from companiond.control import ControlSettings
@@ -294,7 +293,8 @@ class OccupancyConfig(Section):
 class AvoidanceConfig(Section):
     """Passive avoidance (21), active repulsion (22), output limits (docs/occupancy.md)."""
 
-    w_t: float = setting(_AVOID.w_t, "Weight of the collision probability at each step of (21).", "-", ge=0.0, le=1000.0)
+    w_t: float = setting(_AVOID.w_t, "Weight of the collision probability at each step of (21).", "-",
+                         ge=0.0, le=1000.0)
     w_psi: float = setting(_AVOID.w_psi, "Weight of a change of direction in (21).", "1/rad", ge=0.0, le=1000.0)
     w_z: float = setting(_AVOID.w_z, "Weight of a change of vertical speed in (21).", "s/m", ge=0.0, le=1000.0)
     w_rho: float = setting(_AVOID.w_rho, "Weight of slowing down (1 - speed scale).", "-", ge=0.0, le=1000.0)
@@ -309,7 +309,8 @@ class AvoidanceConfig(Section):
     active_max_mps: float = setting(_AVOID.active_max_mps, "Cap on the repulsion.", "m/s", ge=0.0, le=2.0)
     max_speed_xy_mps: float = setting(_AVOID.max_speed_xy_mps, "Hard limit on the horizontal output.", "m/s",
                                       gt=0.0, le=5.0)
-    max_speed_z_mps: float = setting(_AVOID.max_speed_z_mps, "Hard limit on the vertical output.", "m/s", gt=0.0, le=3.0)
+    max_speed_z_mps: float = setting(_AVOID.max_speed_z_mps, "Hard limit on the vertical output.", "m/s",
+                                     gt=0.0, le=3.0)
     max_accel_mps2: float = setting(_AVOID.max_accel_mps2, "Rate limit of the output.", "m/s^2", gt=0.0, le=20.0)
 
     def to_settings(self) -> AvoidanceSettings:
@@ -515,12 +516,14 @@ class Config(Section):
 
     @model_validator(mode="after")
     def _grid_fits_the_camera(self) -> Config:
-        pooled = self.camera.width // self.occupancy.grid_width_px if self.occupancy.grid_width_px <= self.camera.width else 0
+        pooled = (self.camera.width // self.occupancy.grid_width_px
+                  if self.occupancy.grid_width_px <= self.camera.width else 0)
         if not pooled or self.camera.width % self.occupancy.grid_width_px or \
                 (self.occupancy.grid_width_px % self.occupancy.block_px) or \
                 ((self.camera.height // pooled) % self.occupancy.block_px):
             raise ValueError(f"occupancy.grid_width_px ({self.occupancy.grid_width_px}) and block_px "
-                             f"({self.occupancy.block_px}) must divide the camera's {self.camera.width}x{self.camera.height}")
+                             f"({self.occupancy.block_px}) must divide the camera's "
+                             f"{self.camera.width}x{self.camera.height}")
         return self
 
     daemon: DaemonConfig = Field(default_factory=DaemonConfig, description="Process-wide settings.")

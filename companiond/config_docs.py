@@ -85,6 +85,8 @@ def render() -> str:
         "(a test fails when this file is stale). Every key is optional: a missing key takes the default",
         "shown, an unknown key or an out-of-range value stops the daemon with exit code 78.",
         "`companiond check-config PATH` validates a file and prints the effective configuration.",
+        "Types are TOML's own: no string to number, integer to boolean or float to integer; an integer",
+        "is accepted for a float key.",
         "",
     ]
     _section(Config, "", out)

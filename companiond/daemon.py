@@ -188,7 +188,8 @@ class Daemon:
         try:
             await asyncio.wait_for(anext(subscription), self.config.fc.handshake_timeout_s)
         except TimeoutError:
-            raise FcLinkError(f"no IMU sample within {self.config.fc.handshake_timeout_s:g} s of the handshake") from None
+            raise FcLinkError(f"no IMU sample within {self.config.fc.handshake_timeout_s:g} s "
+                              "of the handshake") from None
         finally:
             subscription.close()
         for param, value in self.config.fc.params.as_params().items():
@@ -290,7 +291,8 @@ class Daemon:
         emulator = self.emulator
         assert emulator is not None
         flow_port = emulator.ports.get("px4flow", config.px4flow.port)
-        self.commands = CommandLoop(config.control.to_settings(), link, self.clock, self.estimation.state, lambda: self.reference)
+        self.commands = CommandLoop(config.control.to_settings(), link, self.clock, self.estimation.state,
+                                    lambda: self.reference)
         self.accepting_commands = True
         self.notifier.ready(self.health_line())
         log.info("ready: %s", self.health_line())

@@ -31,7 +31,8 @@ class EstimationService:
         self._armed = status.armed
         if status.armed:
             self.estimator.lift_off()
-            log.info("FC armed: estimator in flight form, offsets kept %s", _fmt(self.estimator.state().accel_offset_q_mps2))
+            log.info("FC armed: estimator in flight form, offsets kept %s",
+                     _fmt(self.estimator.state().accel_offset_q_mps2))
         else:
             self.estimator.touch_down()
             log.info("FC disarmed: estimator in on-ground form")

@@ -86,8 +86,14 @@ def _linear_fit(samples: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     return centre, np.sqrt(gain / quad)
 
 
-def fit_accel_ellipsoid(samples_g: np.ndarray, min_orientations: int = 6, scale_bounds: tuple[float, float] = (0.9, 1.1),
-                        max_offset_g: float = 0.2, max_condition: float = 1e6) -> AccelCalibration:
+def _vector3(v: np.ndarray) -> tuple[float, float, float]:
+    """A length-3 array as a tuple of three Python floats."""
+    return float(v[0]), float(v[1]), float(v[2])
+
+
+def fit_accel_ellipsoid(samples_g: np.ndarray, min_orientations: int = 6,
+                        scale_bounds: tuple[float, float] = (0.9, 1.1), max_offset_g: float = 0.2,
+                        max_condition: float = 1e6) -> AccelCalibration:
     """Fit scale and offset per axis; CalibrationError for input that cannot be trusted."""
     samples = np.asarray(samples_g, dtype=float)
     if samples.ndim != 2 or samples.shape[1] != 3 or not np.all(np.isfinite(samples)):
@@ -97,7 +103,8 @@ def fit_accel_ellipsoid(samples_g: np.ndarray, min_orientations: int = 6, scale_
         raise CalibrationError(f"only {orientations} distinct orientations (at least {min_orientations} needed, "
                                "30 degrees apart): turn the vehicle onto each face")
     directions = samples / np.linalg.norm(samples, axis=1, keepdims=True)
-    if np.min(np.abs(directions).max(axis=0)) < 0.7 or np.min(directions.max(axis=0)) < 0.7 or np.max(directions.min(axis=0)) > -0.7:
+    if (np.min(np.abs(directions).max(axis=0)) < 0.7 or np.min(directions.max(axis=0)) < 0.7
+            or np.max(directions.min(axis=0)) > -0.7):
         raise CalibrationError("orientations are not widely spread: each axis must point both up and down once")
     centre, axes = _linear_fit(samples)
     params = np.concatenate([centre, axes])
@@ -136,8 +143,7 @@ def fit_accel_ellipsoid(samples_g: np.ndarray, min_orientations: int = 6, scale_
     if np.any(np.abs(offset) > max_offset_g):
         raise CalibrationError(f"fitted offset {np.round(offset, 4).tolist()} g exceeds {max_offset_g} g")
     rms = float(math.sqrt(cost / len(samples)))
-    return AccelCalibration(tuple(float(v) for v in scale), tuple(float(v) for v in offset), rms, orientations,
-                            condition)
+    return AccelCalibration(_vector3(scale), _vector3(offset), rms, orientations, condition)
 
 
 @dataclass(frozen=True, slots=True)
@@ -190,8 +196,8 @@ class StillnessCollector:
                 if self._reported_repeat:
                     return None
                 self._reported_repeat = True
-                return CollectorEvent("repeated", tuple(float(v) for v in mean), len(self.captured))
-        self.captured.append(tuple(float(v) for v in mean))
+                return CollectorEvent("repeated", _vector3(mean), len(self.captured))
+        self.captured.append(_vector3(mean))
         self._accel.clear()
         self._gyro.clear()
         self._reported_repeat = True  # still held where it was captured: no need to say so

@@ -270,9 +270,11 @@ class Estimator:
         self._last_range = (t_s, d_vertical)
         if self.on_ground:
             return False
-        use_rate = previous is not None and 0.0 < t_s - previous[0] <= s.sonar_rate_max_gap_s
-        rate = (d_vertical - previous[1]) / (t_s - previous[0]) if use_rate else 0.0
-        gap = (t_s - previous[0]) if use_rate else 1.0
+        if previous is not None and 0.0 < t_s - previous[0] <= s.sonar_rate_max_gap_s:
+            use_rate, gap = True, t_s - previous[0]
+            rate = (d_vertical - previous[1]) / gap
+        else:
+            use_rate, gap, rate = False, 1.0, 0.0
         sigma_rate = math.sqrt(2.0) * s.sonar_sigma_m / gap
         nis = k.range_update(self._est, self._P, range_m, rate, use_rate, s.sonar_sigma_m, sigma_rate,
                              s.sonar_gate_chi2)

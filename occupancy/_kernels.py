@@ -129,7 +129,8 @@ def pool_min(depth_mm, factor, out):
         for pv in range(n_v):
             for pu in range(n_u):
                 a = min(np.uint16(depth_mm[2 * pv, 2 * pu] - one), np.uint16(depth_mm[2 * pv, 2 * pu + 1] - one))
-                b = min(np.uint16(depth_mm[2 * pv + 1, 2 * pu] - one), np.uint16(depth_mm[2 * pv + 1, 2 * pu + 1] - one))
+                b = min(np.uint16(depth_mm[2 * pv + 1, 2 * pu] - one),
+                        np.uint16(depth_mm[2 * pv + 1, 2 * pu + 1] - one))
                 out[pv, pu] = np.uint16(min(a, b) + one)
         return
     for pv in range(n_v):
@@ -282,10 +283,11 @@ def predict(prob, out, geo, vx_dt, vy_dt, vz_dt, yaw_dt, spread_m, survival, bir
 
     A static point at p (old H) is at R_z(-yaw_dt) (p - v dt) in the new H, so the new bin centre c
     comes from p = R_z(yaw_dt) c + v dt, interpolated (trilinear, psi wrapping; or the nearest bin
-    when `nearest`); sources outside S take the prior. The horizontal source position depends only on the bin's column (ring, sector),
-    so its square root and arctangent are computed once per column, not per bin. With spread_m > 0
-    the value is averaged with four samples displaced by +-spread_m in x and y (the uncertainty of
-    v dt). Then survival and birth: p = survival p + birth (1 - p).
+    when `nearest`); sources outside S take the prior. The horizontal source position depends only
+    on the bin's column (ring, sector), so its square root and arctangent are computed once per
+    column, not per bin. With spread_m > 0 the value is averaged with four samples displaced by
+    +-spread_m in x and y (the uncertainty of v dt). Then survival and birth: p = survival p +
+    birth (1 - p).
     """
     n_rho, n_psi, n_z = prob.shape
     c, s = math.cos(yaw_dt), math.sin(yaw_dt)

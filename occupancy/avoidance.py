@@ -10,12 +10,12 @@ moved through the map) and the collision probability (20) of S_R summed with wei
 of changing the operator's input follow: w_psi |d psi| (rad) + w_z |d u_z| (m/s), as in (21), plus
 two terms the paper leaves implicit: w_rho (1 - scale), so that slowing down is not free, and
 w_switch |d psi - previous d psi| when d psi is on the other side than last time, so that the choice
-does not ping-pong between two equally good sides (a wall straight ahead, a corner). Why these numbers: the horizon (1.25 s, 5 steps) covers
-the stopping distance at the 1 m/s speed limit plus the 0.5 m of S_R; 11 directions x 4 speeds x 5
-climbs + 5 stops = 225 candidates keep one optimisation within a millisecond; w_rho = 5 makes
-stopping dearer than turning up to 95 degrees, so the vehicle slides along a wall at an angle
-instead of stopping at it, and dearer than slowing down while climbing 0.5 m/s, so that it goes
-over or under a beam instead of waiting in front of it.
+does not ping-pong between two equally good sides (a wall straight ahead, a corner). Why these
+numbers: the horizon (1.25 s, 5 steps) covers the stopping distance at the 1 m/s speed limit plus
+the 0.5 m of S_R; 11 directions x 4 speeds x 5 climbs + 5 stops = 225 candidates keep one
+optimisation within a millisecond; w_rho = 5 makes stopping dearer than turning up to 95 degrees,
+so the vehicle slides along a wall at an angle instead of stopping at it, and dearer than slowing
+down while climbing 0.5 m/s, so that it goes over or under a beam instead of waiting in front of it.
 
 Evaluating (21) only needs the bins that can reach S_R within the horizon and that are not
 negligible (p > p_min): they are gathered once per step, and each candidate sums their log(1 - p)
@@ -97,7 +97,8 @@ class Avoidance:
     def __init__(self, obstacle_map: ObstacleMap, settings: AvoidanceSettings = AvoidanceSettings()) -> None:
         self.map = obstacle_map
         self.settings = s = settings
-        offsets = sorted({0.0, *(math.radians(d) for d in s.direction_offsets_deg), *(-math.radians(d) for d in s.direction_offsets_deg)})
+        offsets = sorted({0.0, *(math.radians(d) for d in s.direction_offsets_deg),
+                          *(-math.radians(d) for d in s.direction_offsets_deg)})
         grid = [(d, sc, c) for d in offsets for sc in s.speed_scales for c in s.climb_offsets_mps]
         grid += [(0.0, 0.0, c) for c in s.climb_offsets_mps]  # stop (and only change height)
         self._candidates = np.array(grid, dtype=np.float64)
@@ -163,9 +164,9 @@ class Avoidance:
             passive, offset, scale, climb, collision = np.zeros(3), 0.0, 0.0, 0.0, 0.0
             self._previous_offset = 0.0
         region = m.region
-        ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m, region.restricted_z_min_m,
-                             region.restricted_z_max_m, s.active_p_min, s.active_gain_mps, m.ring_rho, m.sector_cos,
-                             m.sector_sin, m.layer_z)
+        ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m,
+                             region.restricted_z_min_m, region.restricted_z_max_m, s.active_p_min, s.active_gain_mps,
+                             m.ring_rho, m.sector_cos, m.sector_sin, m.layer_z)
         active = np.array([ax, ay])
         norm = math.hypot(ax, ay)
         if norm > s.active_max_mps:

@@ -147,16 +147,18 @@ class ObstacleMap:
             depth_mm = self._pooled
         k.measure(depth_mm, self._ray_x, self._ray_y, R_gc, t_g, self._geo, meas, self.hits, self._block_min,
                   self._block_valid, self._scratch, self._bin_of_pixel)
-        detections, free = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid, np.ascontiguousarray(R_gc.T),
-                                  t_g, self._geo, meas, self._upd, self.ring_rho, self._ring_threshold,
-                                  self.sector_cos, self.sector_sin, self.layer_z, self.observed)
+        detections, free = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid,
+                                        np.ascontiguousarray(R_gc.T), t_g, self._geo, meas, self._upd, self.ring_rho,
+                                        self._ring_threshold, self.sector_cos, self.sector_sin, self.layer_z,
+                                        self.observed)
         return UpdateStats(int(detections), int(free), int(self._block_valid.sum()))
 
     def predict(self, velocity_h_mps: tuple[float, float, float], yaw_rate_radps: float, dt_s: float,
                 velocity_sigma_mps: float = 0.0) -> None:
         """Move the vehicle through the grid over dt_s (velocity in H, yaw rate about Z_H), apply the
         BOF's survival and birth, and re-centre the grid on the vehicle when it has moved far enough."""
-        if not (dt_s >= 0.0 and math.isfinite(dt_s)) or not all(math.isfinite(v) for v in (*velocity_h_mps, yaw_rate_radps)):
+        if (not (dt_s >= 0.0 and math.isfinite(dt_s))
+                or not all(math.isfinite(v) for v in (*velocity_h_mps, yaw_rate_radps))):
             raise ValueError("predict needs finite velocity, yaw rate and dt >= 0")
         s = self.settings
         self.pose[:3] += self._grid_from_h() @ (np.asarray(velocity_h_mps, dtype=float) * dt_s)
@@ -175,9 +177,9 @@ class ObstacleMap:
         s = self.settings
         spread = math.sqrt(self._spread_var)
         dx, dy, dz = self.pose[:3]
-        k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading, spread if spread >= s.min_spread_m else 0.0,
-                  1.0, 0.0, s.prior, s.eps, self.ring_rho, self.sector_cos, self.sector_sin, self.layer_z,
-                  s.recentre_nearest)
+        k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading,
+                  spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, s.prior, s.eps, self.ring_rho,
+                  self.sector_cos, self.sector_sin, self.layer_z, s.recentre_nearest)
         self.prob, self._next = self._next, self.prob
         self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
         self._heading = 0.0

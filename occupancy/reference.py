@@ -90,7 +90,8 @@ def sample(prob, region: Region, x, y, z, outside, nearest=False):
     def lerp_z(i, j):
         return P[i, j, k0] * (1 - wz) + P[i, j, k1] * wz
 
-    value = (lerp_z(i0, j0) * (1 - wp) + lerp_z(i0, j1) * wp) * (1 - wr) + (lerp_z(i1, j0) * (1 - wp) + lerp_z(i1, j1) * wp) * wr
+    value = ((lerp_z(i0, j0) * (1 - wp) + lerp_z(i0, j1) * wp) * (1 - wr)
+             + (lerp_z(i1, j0) * (1 - wp) + lerp_z(i1, j1) * wp) * wr)
     return np.where(out_of_s, outside, value)
 
 

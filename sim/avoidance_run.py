@@ -47,9 +47,10 @@ def clearance(world: World, position: np.ndarray, z_band: tuple[float, float]) -
 
 
 def fly(world: World, command: CommandFn, duration_s: float, start_ned_m=(0.0, 0.0, -1.0), yaw_rad: float = 0.0,
-        camera: DepthCamera = DepthCamera.xtion(320), rate_hz: float = 30.0, velocity_bias_h_mps=(0.0, 0.0, 0.0),
-        velocity_noise_mps: float = 0.01, lag_s: float = 0.1, noise_m_per_m2: float = 0.002,
-        invalid_fraction: float = 0.01, bof: BofSettings = BofSettings(), avoid: AvoidanceSettings = AvoidanceSettings(),
+        camera: DepthCamera = DepthCamera.xtion(320), rate_hz: float = 30.0,
+        velocity_bias_h_mps=(0.0, 0.0, 0.0), velocity_noise_mps: float = 0.01, lag_s: float = 0.1,
+        noise_m_per_m2: float = 0.002, invalid_fraction: float = 0.01, bof: BofSettings = BofSettings(),
+        avoid: AvoidanceSettings = AvoidanceSettings(),
         frame_override: Callable[[int, np.ndarray], np.ndarray] | None = None, seed: int = 0) -> Flight:
     rng = np.random.default_rng(seed)
     renderer = DepthRenderer(camera, world, noise_m_per_m2, invalid_fraction, seed)

@@ -30,9 +30,9 @@ from sim import trajectory
 from sim.fc_emulator import FcEmulator, FcEmulatorSettings
 from sim.imu_model import ImuErrorModel, ImuErrors
 from sim.motion import AtRest, MotionSource, Playback
+from sim.pty_port import Device, PtyPort, serve
 from sim.px4flow_emulator import Px4FlowEmulator, Px4FlowEmulatorSettings
 from sim.px4flow_model import Px4FlowModel
-from sim.pty_port import PtyPort, serve
 
 MOTIONS = ("at-rest", "hover", "teleoperated", "tumble")
 
@@ -88,7 +88,7 @@ async def _run(args: argparse.Namespace) -> int:
     for sig in (signal.SIGTERM, signal.SIGINT):
         loop.add_signal_handler(sig, stop.set)
     ports: dict[str, PtyPort] = {}
-    served = []
+    served: list[tuple[Device, PtyPort, float]] = []
     fc: FcEmulator | None = None
     try:
         if args.fc_link:

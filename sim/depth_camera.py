@@ -49,7 +49,7 @@ class Box:
         values = (*self.min_ned_m, *self.max_ned_m, self.yaw_rad)
         if len(self.min_ned_m) != 3 or len(self.max_ned_m) != 3 or not all(math.isfinite(x) for x in values):
             raise ValueError(f"a box needs finite 3-D corners and yaw, got {self}")
-        if any(lo > hi for lo, hi in zip(self.min_ned_m, self.max_ned_m)):
+        if any(lo > hi for lo, hi in zip(self.min_ned_m, self.max_ned_m, strict=True)):
             raise ValueError(f"a box's min corner must not exceed its max corner on any axis, got {self}")
 
     @property

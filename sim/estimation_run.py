@@ -16,13 +16,19 @@ from drivers.fc.protocol import ACCEL_MPS2_PER_LSB, GYRO_RADPS_PER_LSB
 from drivers.px4flow.flow import body_flow_rates
 from filters.estimator import Estimator, EstimatorSettings
 from sim.imu_model import ImuErrorModel, ImuErrors
-from sim.motion import ImuTruth, Playback
+from sim.motion import ImuTruth, Playback, Vector3
 from sim.px4flow_model import Px4FlowErrors, Px4FlowModel
 from sim.trajectory import Truth
 
 # Paper Table I with a small drift since calibration (the paper's motivation for (19)).
 DRIFTED_IMU = ImuErrors(accel_offset_g=(0.0028 + 0.002, 0.0096 - 0.003, 0.0517 + 0.006),
                         vibration_amplitude_mps2=0.4, vibration_noise_mps2=0.3)
+
+
+def _quantised(v: Vector3, lsb: float) -> Vector3:
+    """`v` rounded to whole multiples of `lsb`, as the FC protocol's integer fields carry it."""
+    x, y, z = v
+    return round(x / lsb) * lsb, round(y / lsb) * lsb, round(z / lsb) * lsb
 
 
 @dataclass(frozen=True)
@@ -67,8 +73,8 @@ def fly(truth: Truth, settings: EstimatorSettings = EstimatorSettings(), imu_err
         motors_on = not truth.motors_off(t)
         accel, gyro = imu.measure(ImuTruth(tuple(truth.specific_force_q_mps2[i]), tuple(truth.omega_q_radps[i])),
                                   t, motors_on)
-        accel = tuple(round(a / ACCEL_MPS2_PER_LSB) * ACCEL_MPS2_PER_LSB for a in accel)
-        gyro = tuple(round(w / GYRO_RADPS_PER_LSB) * GYRO_RADPS_PER_LSB for w in gyro)
+        accel = _quantised(accel, ACCEL_MPS2_PER_LSB)
+        gyro = _quantised(gyro, GYRO_RADPS_PER_LSB)
         estimator.imu(t, t, accel, gyro, motors_off=not motors_on)
         if i and i % flow_period == 0:
             with_sonar = i % sonar_period == 0

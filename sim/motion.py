@@ -146,8 +146,9 @@ class ControlledDescent:
         """(roll, pitch, velocity in H, specific force in H) at `t_s`, while airborne."""
         t, tau = max(0.0, t_s - self.t0_s), self._tau_s
         decay = math.exp(-t / tau)
-        velocity = tuple(end + (v0 - end) * (1.0 + t / tau) * decay for v0, end in zip(self._v0, self._final))
-        accel = [-(v0 - end) * t / tau ** 2 * decay for v0, end in zip(self._v0, self._final)]
+        velocity = tuple(end + (v0 - end) * (1.0 + t / tau) * decay
+                         for v0, end in zip(self._v0, self._final, strict=True))
+        accel = [-(v0 - end) * t / tau ** 2 * decay for v0, end in zip(self._v0, self._final, strict=True)]
         f_h = (accel[0], accel[1], accel[2] - STANDARD_GRAVITY_MPS2)
         thrust = math.sqrt(f_h[0] ** 2 + f_h[1] ** 2 + f_h[2] ** 2)
         return math.asin(f_h[1] / thrust), math.atan2(-f_h[0], -f_h[2]), velocity, f_h  # type: ignore[return-value]

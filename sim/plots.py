@@ -15,14 +15,16 @@ def _scale(values: np.ndarray, lo: float, hi: float, a: float, b: float) -> np.n
     return a + (values - lo) / span * (b - a)
 
 
-def _frame(title: str, x_label: str, y_label: str, x_range: tuple[float, float], y_range: tuple[float, float]) -> list[str]:
+def _frame(title: str, x_label: str, y_label: str, x_range: tuple[float, float],
+           y_range: tuple[float, float]) -> list[str]:
     out = [f'<svg xmlns="http://www.w3.org/2000/svg" width="{WIDTH}" height="{HEIGHT}" font-family="sans-serif" '
            f'font-size="11"><rect width="100%" height="100%" fill="white"/>',
            f'<text x="{WIDTH / 2}" y="16" text-anchor="middle" font-size="13">{title}</text>',
            f'<rect x="{MARGIN}" y="{MARGIN / 2 + 4}" width="{WIDTH - 2 * MARGIN}" height="{HEIGHT - 1.5 * MARGIN - 4}" '
            'fill="none" stroke="#888"/>',
            f'<text x="{WIDTH / 2}" y="{HEIGHT - 8}" text-anchor="middle">{x_label}</text>',
-           f'<text x="12" y="{HEIGHT / 2}" transform="rotate(-90 12 {HEIGHT / 2})" text-anchor="middle">{y_label}</text>']
+           f'<text x="12" y="{HEIGHT / 2}" transform="rotate(-90 12 {HEIGHT / 2})" '
+           f'text-anchor="middle">{y_label}</text>']
     for frac in (0.0, 0.5, 1.0):
         x = x_range[0] + frac * (x_range[1] - x_range[0])
         y = y_range[0] + frac * (y_range[1] - y_range[0])
@@ -45,7 +47,7 @@ def time_series(title: str, y_label: str, series: Sequence[tuple[str, np.ndarray
         ok = np.isfinite(y)
         px = _scale(t[ok], *x_range, MARGIN, WIDTH - MARGIN)
         py = _scale(y[ok], *y_range, HEIGHT - MARGIN, MARGIN / 2 + 4)
-        points = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px, py))
+        points = " ".join(f"{a:.1f},{b:.1f}" for a, b in zip(px, py, strict=True))
         colour = COLOURS[n % len(COLOURS)]
         out.append(f'<polyline fill="none" stroke="{colour}" stroke-width="1.5" points="{points}"/>')
         out.append(f'<text x="{MARGIN + 8 + 150 * n}" y="{MARGIN / 2 + 18}" fill="{colour}">{label}</text>')

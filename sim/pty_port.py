@@ -15,6 +15,7 @@ import time
 import tty
 from collections.abc import Callable
 from pathlib import Path
+from typing import Protocol
 
 
 class PtyPort:
@@ -71,7 +72,7 @@ class PtyPort:
         self.close()
 
 
-class Device:
+class Device(Protocol):
     """What `serve` drives: bytes in -> reply bytes, and frames due by a time."""
 
     def receive_data(self, data: bytes, t_s: float) -> bytes: ...

@@ -13,8 +13,14 @@ import numpy as np
 import pytest
 
 from companiond import cli
-from companiond.calibrate import (CollectionGuide, CollectionStalled, collection_config, read_samples,
-                                  write_calibration, write_samples)
+from companiond.calibrate import (
+    CollectionGuide,
+    CollectionStalled,
+    collection_config,
+    read_samples,
+    write_calibration,
+    write_samples,
+)
 from companiond.config import EX_CONFIG, ConfigError, load_config, parse_config
 from filters.calibration import CalibrationError, StillnessCollector, fit_accel_ellipsoid
 from filters.frames import gravity_specific_force_q
@@ -250,7 +256,7 @@ def test_guide_finishes_when_every_orientation_is_captured():
     t = 0.0
     done = False
     for accel in [(0, 0, -1), (0, 0, 1), (1, 0, 0), (-1, 0, 0), (0, 1, 0), (0, -1, 0), (0.6, 0.6, -0.53)]:
-        for i in range(2 * RATE_HZ):
+        for _ in range(2 * RATE_HZ):
             done = guide.add(tuple(float(v) for v in accel), (0.0, 0.0, 0.0), t)  # type: ignore[arg-type]
             t += 1 / RATE_HZ
             if done:

@@ -12,7 +12,7 @@ import typing
 from pathlib import Path
 
 import pytest
-from pydantic import BaseModel
+from pydantic import BaseModel, ValidationError
 
 from companiond import cli
 from companiond.config import EX_CONFIG, Config, ConfigError, check_runtime_dir, load_config, parse_config, to_toml
@@ -90,7 +90,7 @@ def test_run_with_a_bad_config_exits_78_before_touching_devices(tmp_path, capsys
 
 def test_configuration_is_frozen():
     config = Config()
-    with pytest.raises(Exception):
+    with pytest.raises(ValidationError, match="frozen"):
         config.fc.baud = 115200  # type: ignore[misc]
 
 
@@ -221,7 +221,8 @@ def test_every_field_refuses_values_of_the_wrong_toml_type():
     ("[fc]\nrequest_timeout_s = \"0.1\"\n", "fc.request_timeout_s: Input should be a valid number (got '0.1')"),
     ("[fc]\nrequest_timeout_s = nan\n", "fc.request_timeout_s: Input should be a finite number (got nan)"),
     ("[fc]\nrequest_timeout_s = inf\n", "fc.request_timeout_s: Input should be a finite number (got inf)"),
-    ("[px4flow]\nsensor_compensates = \"yes\"\n", "px4flow.sensor_compensates: Input should be a valid boolean (got 'yes')"),
+    ("[px4flow]\nsensor_compensates = \"yes\"\n",
+     "px4flow.sensor_compensates: Input should be a valid boolean (got 'yes')"),
     ("[px4flow]\nsensor_compensates = 1\n", "px4flow.sensor_compensates: Input should be a valid boolean (got 1)"),
     ("[fc]\nbaud = \"921600\"\n", "fc.baud: Input should be 115200, 230400, 460800, 921600, 1000000, 1500000 or "
                                  "2000000 (got '921600')"),

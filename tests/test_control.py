@@ -81,7 +81,8 @@ def status(armed: bool, flags: FailsafeFlag = FailsafeFlag.NONE) -> Status:
     return Status(0, 0.0, 0, 12.0, armed, flags, 0, 0, 0, 0)
 
 
-def run_loop(link: FakeLink, vehicle: VehicleState, seconds: float, settings: ControlSettings = SETTINGS) -> CommandLoop:
+def run_loop(link: FakeLink, vehicle: VehicleState, seconds: float,
+             settings: ControlSettings = SETTINGS) -> CommandLoop:
     async def main() -> CommandLoop:
         clock = FakeClock()
         loop = CommandLoop(settings, link, clock, lambda: vehicle, VelocityReference)  # type: ignore[arg-type]

@@ -281,7 +281,8 @@ def test_running_the_daemon_never_loads_simulator_code(tmp_path):
     probe = ("import json, sys\n"
              "from companiond.cli import main\n"
              f"code = main(['run', '--config', {str(config)!r}, '--duration-s', '0.5'])\n"
-             "print(json.dumps({'code': code, 'sim': sorted(m for m in sys.modules if m == 'sim' or m.startswith('sim.'))}))\n")
+             "sim = sorted(m for m in sys.modules if m == 'sim' or m.startswith('sim.'))\n"
+             "print(json.dumps({'code': code, 'sim': sim}))\n")
     result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT, timeout=90)
     outcome = json.loads(result.stdout.strip().splitlines()[-1])
     assert outcome == {"code": 0, "sim": []}, result.stderr

@@ -70,7 +70,7 @@ def test_imu_at_rest_carries_the_table_i_biases():
 def test_imu_timestamps_follow_the_fc_schedule():
     pair = Pair()
     samples = [e for e in pair.run(1.0, step_s=0.037) if type(e) is ImuSample]
-    steps = {b.t_fc_us - a.t_fc_us for a, b in zip(samples, samples[1:])}
+    steps = {b.t_fc_us - a.t_fc_us for a, b in zip(samples, samples[1:], strict=False)}
     assert steps == {2000}
     assert [s.seq for s in samples] == list(range(len(samples)))
 
@@ -91,7 +91,8 @@ def test_command_timeout_levels_descends_and_disarms():
     assert pair.fc.failsafe & FailsafeFlag.LANDING and pair.fc.attitude_ignored >= 10
     assert pair.motion.last_thrust_n < hover.thrust_n
     pair.run(6.0)
-    assert not pair.fc.armed and pair.events[-1] == {"event": "disarmed", "t_s": pytest.approx(pair.events[-1]["t_s"]), "reason": "failsafe"}
+    assert not pair.fc.armed
+    assert pair.events[-1] == {"event": "disarmed", "t_s": pytest.approx(pair.events[-1]["t_s"]), "reason": "failsafe"}
     statuses = [e for e in pair.run(6.3) if type(e) is Status]
     assert statuses and not statuses[-1].armed and statuses[-1].fc_command_timeouts == 1
 

@@ -46,9 +46,9 @@ def test_imu_stream_at_500_hz_for_5_s_arrives_complete_and_in_order(start_emulat
     expected = (samples[-1].t_fc_us - samples[0].t_fc_us) // 2000 + 1
     assert expected >= 2400  # about 5 s of the FC's clock
     assert len(samples) >= 0.999 * expected
-    assert all((b.seq - a.seq) & 0xFFFF == 1 for a, b in zip(samples, samples[1:]))
-    assert all(b.t_fc_us > a.t_fc_us for a, b in zip(samples, samples[1:]))
-    assert all(b.t_rx_s >= a.t_rx_s for a, b in zip(samples, samples[1:]))
+    assert all((b.seq - a.seq) & 0xFFFF == 1 for a, b in zip(samples, samples[1:], strict=False))
+    assert all(b.t_fc_us > a.t_fc_us for a, b in zip(samples, samples[1:], strict=False))
+    assert all(b.t_rx_s >= a.t_rx_s for a, b in zip(samples, samples[1:], strict=False))
     assert stats["rx"]["crc_errors"] == 0 and stats["rx"]["bytes_discarded"] == 0
     assert stats["imu"]["subscriber_drops"] == 0
 

@@ -3,8 +3,8 @@
 from __future__ import annotations
 
 import math
-import struct
 import random
+import struct
 
 import pytest
 from hypothesis import given, settings
@@ -81,7 +81,8 @@ class TestRoundTrip:
         assert (hello.protocol_version, hello.firmware_major, hello.firmware_minor, hello.imu_rate_hz) == (1, 2, 7, 500)
         assert status.battery_v == pytest.approx(11.87) and status.armed
         assert status.failsafe_flags is FailsafeFlag.LANDING
-        assert (status.fc_rx_crc_errors, status.fc_rx_frames, status.fc_command_timeouts, status.last_command_age_ms) == (3, 99, 1, 250)
+        assert (status.fc_rx_crc_errors, status.fc_rx_frames, status.fc_command_timeouts,
+                status.last_command_age_ms) == (3, 99, 1, 250)
         assert (ack.request_seq, ack.request_msg_id, ack.result) == (5, MsgId.ARM, AckResult.OK)
         assert (param.request_seq, param.param, param.result, param.value) == (6, 1, AckResult.OK, 6.5)
 
@@ -282,7 +283,8 @@ def fc_message_frames(draw) -> list[bytes]:
         elif kind == "ack":
             out.append(enc.ack(draw(st.integers(0, 65535)), MsgId.ARM, AckResult(draw(st.integers(0, 4)))))
         else:
-            out.append(enc.param_value(draw(st.integers(0, 65535)), draw(st.integers(0, 255)), AckResult.OK, draw(_finite)))
+            out.append(enc.param_value(draw(st.integers(0, 65535)), draw(st.integers(0, 255)), AckResult.OK,
+                                       draw(_finite)))
     return out
 
 

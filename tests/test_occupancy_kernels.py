@@ -8,9 +8,9 @@ import numpy as np
 import pytest
 
 from occupancy import _kernels as k
+from occupancy import reference as ref
 from occupancy.geometry import DepthCamera, Region
 from occupancy.map import BofSettings, ObstacleMap, pooled_camera
-from occupancy import reference as ref
 
 REGION = Region()
 
@@ -31,7 +31,7 @@ def random_map(rng, density=0.05):
 def test_fast_atan2_is_within_1e_5_rad():
     rng = np.random.default_rng(0)
     x, y = rng.normal(size=10000), rng.normal(size=10000)
-    kernel = np.array([k.fast_atan2(a, b) for a, b in zip(y[:500], x[:500])])
+    kernel = np.array([k.fast_atan2(a, b) for a, b in zip(y[:500], x[:500], strict=True)])
     np.testing.assert_allclose(kernel, np.arctan2(y[:500], x[:500]), atol=1.5e-5)
     np.testing.assert_allclose(ref.fast_atan2(y, x), np.arctan2(y, x), atol=1.5e-5)
 

@@ -28,7 +28,8 @@ def encoder(sysid: int = PX4FLOW_SYSID, compid: int = PX4FLOW_COMPID) -> mavlink
 
 
 def rad(mav, t_us=20_000, dt_us=20_000, ix=0.0, iy=0.0, gx=0.0, gy=0.0, quality=200, age_us=5000, distance=1.0):
-    message = mavlink.MAVLink_optical_flow_rad_message(t_us, 0, dt_us, ix, iy, gx, gy, 0.0, 3500, quality, age_us, distance)
+    message = mavlink.MAVLink_optical_flow_rad_message(t_us, 0, dt_us, ix, iy, gx, gy, 0.0, 3500, quality, age_us,
+                                                       distance)
     return message.pack(mav, force_mavlink1=True)
 
 

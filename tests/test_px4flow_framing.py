@@ -112,7 +112,8 @@ def _field_strategy(field: str) -> st.SearchStrategy[float | int]:
 def frame_lists(draw: st.DrawFn, max_frames: int = 25) -> list[Built]:
     """Hypothesis-drawn frames: kinds, versions and every field value (edge floats included)."""
     encoders = _encoders()
-    specs = draw(st.lists(st.tuples(st.sampled_from(KINDS), st.sampled_from(VERSIONS)), min_size=1, max_size=max_frames))
+    specs = draw(st.lists(st.tuples(st.sampled_from(KINDS), st.sampled_from(VERSIONS)),
+                          min_size=1, max_size=max_frames))
     return [build(encoders, kind, version, i + 1, lambda field: draw(_field_strategy(field)))
             for i, (kind, version) in enumerate(specs)]
 
@@ -165,7 +166,8 @@ def _fake_header(rng: random.Random, frames: Sequence[Built], written: int) -> b
     return bytes((0xFD, rng.randint(1, 255), rng.randrange(2, 256))) + _random_bytes(rng, 7)  # bad incompat
 
 
-def make_stream(rng: random.Random, frames: Sequence[Built], condition: str) -> tuple[bytes, list[tuple[int, int]], int]:
+def make_stream(rng: random.Random, frames: Sequence[Built],
+                condition: str) -> tuple[bytes, list[tuple[int, int]], int]:
     """(stream, keys of the intact frames in order, garbage bytes) for condition a, b or c."""
     out = bytearray()
     intact: list[tuple[int, int]] = []
@@ -208,7 +210,8 @@ def frame_bytes(frame: MavlinkFrame) -> int:
 def decode(stream: bytes, chunks: Sequence[int] | None = None, framer: MavlinkFramer | None = None,
            ) -> tuple[list[MavlinkFrame], MavlinkFramer]:
     """Every frame of `stream`, fed in `chunks` (cycled) or whole, draining after each chunk."""
-    framer = framer if framer is not None else MavlinkFramer(max_buffered_bytes=max(4096, len(stream) + MAX_FRAME_BYTES))
+    if framer is None:
+        framer = MavlinkFramer(max_buffered_bytes=max(4096, len(stream) + MAX_FRAME_BYTES))
     out: list[MavlinkFrame] = []
     if not chunks:
         framer.receive_data(stream)
@@ -486,7 +489,8 @@ def test_a_signature_cut_short_does_not_eat_the_next_frame() -> None:
 def test_the_decoder_counts_what_it_does_not_use() -> None:
     encoders = _encoders()
     value = rng_value(random.Random(2))
-    stream = b"".join(build(encoders, kind, "v2", i + 1, value).data for i, kind in enumerate(("heartbeat", "attitude")))
+    stream = b"".join(build(encoders, kind, "v2", i + 1, value).data
+                      for i, kind in enumerate(("heartbeat", "attitude")))
     stranger = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
     stream += mavlink.MAVLink_optical_flow_rad_message(1, 0, 20_000, 0, 0, 0, 0, 0, 0, 0, 0, 1.0).pack(stranger)
     decoder = Px4FlowDecoder()

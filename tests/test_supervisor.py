@@ -47,7 +47,7 @@ def test_backoff_doubles_and_caps():
         return task.starts, supervisor.tasks["camera"]
 
     starts, health = asyncio.run(main())
-    gaps = [round(b - a, 2) for a, b in zip(starts, starts[1:])]
+    gaps = [round(b - a, 2) for a, b in zip(starts, starts[1:], strict=False)]
     assert gaps[:6] == [0.5, 1.0, 2.0, 4.0, 4.0, 4.0]
     assert len(starts) == 8 and health.restarts == 8 and health.state == "backoff"
     assert health.last_error == "RuntimeError: sensor unplugged"
@@ -63,7 +63,7 @@ def test_backoff_resets_after_healthy_uptime():
         return task.starts, supervisor.tasks["camera"]
 
     starts, health = asyncio.run(main())
-    gaps = [round(b - a, 2) for a, b in zip(starts, starts[1:])]
+    gaps = [round(b - a, 2) for a, b in zip(starts, starts[1:], strict=False)]
     assert gaps[:3] == [0.5, 1.0, 2.0]
     assert gaps[3] == 6.5  # 6 s of healthy running, then the initial 0.5 s again, not 4 s
     assert gaps[4] == 1.0

@@ -113,5 +113,6 @@ def table_ii(results: dict[str, float]) -> str:
         ref = f"{paper[0]:+.4f} / {paper[1]:.4f}" if paper else "       -"
         lines.append(f"  {axis}                    {mean:+.4f} / {std:.4f}          {ref}")
     lines.append(f"attitude RMS error: {results['attitude_error_rms_deg']:.2f} deg; "
-                 f"hover std x/y: {results['hover_velocity_error_std_x']:.4f} / {results['hover_velocity_error_std_y']:.4f}")
+                 f"hover std x/y: {results['hover_velocity_error_std_x']:.4f} / "
+                 f"{results['hover_velocity_error_std_y']:.4f}")
     return "\n".join(lines)

@@ -127,9 +127,11 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         blind = np.hypot(centres[..., 0] - offset[0], centres[..., 1] - offset[1]) < m._blind_rho  # noqa: SLF001
         prob = np.where(blind, prob, np.clip(survival * prob, s.eps, 1 - s.eps))
         if math.hypot(offset[0], offset[1]) > s.recentre_m:
-            prob = ref.recentre(prob, region, *offset, heading, s.prior, s.eps, s.recentre_nearest)
+            dx, dy, dz = offset
+            prob = ref.recentre(prob, region, dx, dy, dz, heading, s.prior, s.eps, s.recentre_nearest)
             offset, heading = np.zeros(3), 0.0
-        tiles = depth.reshape(grid.height, factor, grid.width, factor).swapaxes(1, 2).reshape(grid.height, grid.width, -1)
+        tiles = (depth.reshape(grid.height, factor, grid.width, factor).swapaxes(1, 2)
+                 .reshape(grid.height, grid.width, -1))
         pooled = np.where(tiles > 0, tiles, 65535).min(axis=2)
         pooled = np.where(pooled == 65535, 0, pooled).astype(np.uint16)
         R_hc, t_h = camera.pose_h(0.0, 0.0)

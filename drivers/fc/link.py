@@ -309,6 +309,7 @@ class FcLink:
     def _write(self, message: CompanionMessage) -> int:
         if not self.is_open:
             raise FcLinkLost("flight-controller port is not open")
+        assert self._transport is not None  # is_open said so
         seq, frame = self._protocol.send(message)
         self._transport.write(frame)
         self.tx.frames_sent += 1
@@ -349,7 +350,8 @@ class FcLink:
                     ) from None
         if self._protocol.state is not ConnectionState.CONNECTED:
             raise FcHandshakeError(f"flight controller speaks protocol version {ack.protocol_version}, we speak 1")
-        log.info("flight controller v%d.%d connected, IMU %d Hz", ack.firmware_major, ack.firmware_minor, ack.imu_rate_hz)
+        log.info("flight controller v%d.%d connected, IMU %d Hz", ack.firmware_major, ack.firmware_minor,
+                 ack.imu_rate_hz)
         return ack
 
     async def _request(self, message: CompanionMessage, what: str) -> Ack | ParamValue:
@@ -416,7 +418,8 @@ class FcLink:
             latest = self.latest_imu
             if latest is None:
                 if now - self._opened_at_s > self.settings.handshake_timeout_s:
-                    raise FcLinkLost(f"no IMU sample within {self.settings.handshake_timeout_s:g} s of opening the port")
+                    raise FcLinkLost(f"no IMU sample within {self.settings.handshake_timeout_s:g} s "
+                                     "of opening the port")
             elif now - latest.t_rx_s > self.settings.imu_timeout_s:
                 raise FcLinkLost(
                     f"no IMU sample for {now - latest.t_rx_s:.3f} s (limit {self.settings.imu_timeout_s:g} s)"

@@ -535,14 +535,18 @@ class FcEncoder:
     def __init__(self) -> None:
         self._framer = FrameEncoder()
 
-    def imu(self, t_fc_us: int, accel_q_mps2: tuple[float, float, float], gyro_q_radps: tuple[float, float, float]) -> bytes:
+    def imu(self, t_fc_us: int, accel_q_mps2: tuple[float, float, float],
+            gyro_q_radps: tuple[float, float, float]) -> bytes:
         """An IMU frame; values saturate at the int16 range like the real sensor."""
         a, g = ACCEL_MPS2_PER_LSB, GYRO_RADPS_PER_LSB
-        payload = _IMU.pack(t_fc_us & 0xFFFFFFFF, *(_to_lsb(v, a) for v in accel_q_mps2), *(_to_lsb(v, g) for v in gyro_q_radps))
+        payload = _IMU.pack(t_fc_us & 0xFFFFFFFF, *(_to_lsb(v, a) for v in accel_q_mps2),
+                            *(_to_lsb(v, g) for v in gyro_q_radps))
         return self._framer.frame(MsgId.IMU, payload)[1]
 
-    def hello_ack(self, firmware_major: int, firmware_minor: int, imu_rate_hz: int, protocol_version: int = PROTOCOL_VERSION) -> bytes:
-        return self._framer.frame(MsgId.HELLO_ACK, _HELLO_ACK.pack(protocol_version, firmware_major, firmware_minor, imu_rate_hz))[1]
+    def hello_ack(self, firmware_major: int, firmware_minor: int, imu_rate_hz: int,
+                  protocol_version: int = PROTOCOL_VERSION) -> bytes:
+        payload = _HELLO_ACK.pack(protocol_version, firmware_major, firmware_minor, imu_rate_hz)
+        return self._framer.frame(MsgId.HELLO_ACK, payload)[1]
 
     def status(self, t_fc_us: int, battery_v: float, armed: bool, failsafe_flags: FailsafeFlag, fc_rx_crc_errors: int,
                fc_rx_frames: int, fc_command_timeouts: int, last_command_age_ms: int) -> bytes:
@@ -627,8 +631,8 @@ class CompanionProtocol:
 
     def events(self) -> list[FcEvent]:
         """Every complete event now buffered."""
-        out = []
-        while (event := self.next_event()) is not NEED_DATA:
+        out: list[FcEvent] = []
+        while not isinstance(event := self.next_event(), _NeedData):  # NEED_DATA is the only _NeedData
             out.append(event)
         return out
 

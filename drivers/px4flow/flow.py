@@ -33,7 +33,8 @@ def body_flow_rates(integrated_x_rad: float, integrated_y_rad: float, integrated
     return c * sensor_vx - s * sensor_vy, s * sensor_vx + c * sensor_vy
 
 
-def sensor_flow_from_body(v_q_x_per_range: float, v_q_y_per_range: float, mount_yaw_deg: int = 0) -> tuple[float, float]:
+def sensor_flow_from_body(v_q_x_per_range: float, v_q_y_per_range: float,
+                          mount_yaw_deg: int = 0) -> tuple[float, float]:
     """Inverse direction, for the sensor model: translational flow rates about the sensor's x and y."""
     yaw = math.radians(mount_yaw_deg)
     c, s = round(math.cos(yaw)), round(math.sin(yaw))
