@@ -26,7 +26,8 @@ from typing import TextIO
 
 import numpy as np
 
-from companiond.config import EX_CONFIG, Config, ConfigError, check_runtime_dir, load_config
+from companiond.config import EX_CONFIG, Config
+from companiond.config_files import ConfigError, check_runtime_dir, load_config
 from drivers.fc.messages import STANDARD_GRAVITY_MPS2
 from filters.calibration import AccelCalibration, CalibrationError, StillnessCollector, fit_accel_ellipsoid
 

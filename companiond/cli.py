@@ -16,7 +16,8 @@ from collections.abc import Sequence
 from typing import TYPE_CHECKING
 
 from companiond.bench import GROUPS as BENCH_GROUPS  # a dict of names only: the groups load on demand
-from companiond.config import EX_CONFIG, Config, ConfigError, check_runtime_dir, load_config, to_toml
+from companiond.config import EX_CONFIG, Config
+from companiond.config_files import ConfigError, check_runtime_dir, load_config, to_toml
 
 if TYPE_CHECKING:
     from companiond.daemon import RunReport

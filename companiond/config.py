@@ -1,9 +1,10 @@
 """The configuration tree: one frozen pydantic model, loaded from TOML, never silently defaulted.
 
 Every field carries a description, a unit ("-" when dimensionless) and bounds; docs/config.md is
-generated from these models (`python -m companiond.config_docs`). A file that is missing, unreadable,
-not UTF-8, larger than MAX_CONFIG_BYTES, not valid TOML, or that fails validation raises ConfigError
-with one line per problem, naming the dotted path.
+generated from these models (`python -m companiond.config_docs`). Reading a file is
+companiond/config_files.py: one that is missing, unreadable, not UTF-8, larger than
+MAX_CONFIG_BYTES, not valid TOML, or that fails validation raises ConfigError there, with one line
+per problem naming the dotted path.
 
 Types are taken at TOML's word (strict validation): a TOML string is never read as a number
 (`imu_rate_hz = "500"`), an integer never as a boolean (`sensor_compensates = 1`), a float never as
@@ -13,7 +14,7 @@ misunderstanding), and a choice of numbers accepts only that number as an intege
 a float field (`request_timeout_s = 1`), which is how TOML is normally written. inf and nan are refused
 everywhere. TOML arrays arrive as lists and become the tuples of the vector fields.
 
-`check_runtime_dir(config)` is the filesystem half of validating `daemon.runtime_dir`: the model
+`config_files.check_runtime_dir(config)` is the filesystem half of validating `daemon.runtime_dir`: the model
 checks what can be decided from the string alone; whether the directory can be used depends on the
 machine and the user, so check-config and the daemon's start-up ask separately.
 """
@@ -21,17 +22,12 @@ machine and the user, so check-config and the daemon's start-up ask separately.
 from __future__ import annotations
 
 import math
-import os
 import posixpath
-import reprlib
-import stat
-import tomllib
 import typing
-from pathlib import Path
 from typing import Annotated, Any, Literal
 
 import numpy as np
-from pydantic import BaseModel, ConfigDict, Field, ValidationError, ValidationInfo, field_validator, model_validator
+from pydantic import BaseModel, ConfigDict, Field, ValidationInfo, field_validator, model_validator
 from pydantic_core import PydanticCustomError
 
 from companiond.control import ControlSettings
@@ -107,7 +103,7 @@ class Section(BaseModel):
 _FORBIDDEN_RUNTIME_ROOTS = ("/proc", "/sys", "/dev")
 
 
-def _runtime_dir_static_problem(value: str) -> str | None:
+def runtime_dir_static_problem(value: str) -> str | None:
     """What is wrong with `value` as a runtime directory, judged from the string alone; None if nothing.
 
     Pure (no filesystem access) so it can live in the model validator: the same string is refused
@@ -145,7 +141,7 @@ class DaemonConfig(Section):
     @classmethod
     def _runtime_dir_static(cls, value: str) -> str:
         """Refuse what no machine could use; check_runtime_dir looks at this machine's filesystem."""
-        problem = _runtime_dir_static_problem(value)
+        problem = runtime_dir_static_problem(value)
         if problem is not None:
             raise ValueError(problem)
         return value
@@ -537,191 +533,3 @@ class Config(Section):
     avoidance: AvoidanceConfig = Field(default_factory=AvoidanceConfig, description="Avoidance.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Velocity control.")
     emulator: EmulatorConfig = Field(default_factory=EmulatorConfig, description="Emulated devices.")
-
-
-class ConfigError(Exception):
-    """The configuration cannot be used; `problems` holds one line per problem."""
-
-    def __init__(self, source: str, problems: list[str]):
-        super().__init__(f"{source}: invalid configuration\n" + "\n".join(problems))
-        self.source = source
-        self.problems = problems
-
-
-_INPUT_REPR = reprlib.Repr()
-_INPUT_REPR.maxstring = 60
-_INPUT_REPR.maxother = 60
-_INPUT_REPR.maxlevel = 3
-_INPUT_REPR.maxlong = 40
-"""The offending value in an error line: short and bounded, so a 60 KB string or an array nested
-900 deep still gives one readable line (a plain repr of the latter would itself recurse too deep)."""
-
-
-def _clip(text: str, limit: int = 60) -> str:
-    return text if len(text) <= limit else text[:limit - 3] + "..."
-
-
-def _describe(error: Any) -> str:
-    """One line for one pydantic error: `dotted.path: what is wrong (got value)`."""
-    path = ".".join(_clip(str(part)) for part in error["loc"]) or "(top level)"
-    if error["type"] == "extra_forbidden":
-        return f"{path}: unknown key"
-    if error["type"] == "missing":
-        return f"{path}: required"
-    if error["type"] == "value_error":
-        return f"{path}: {error['msg'].removeprefix('Value error, ')}"
-    value = error["input"]
-    if isinstance(value, tuple):  # only _toml_types makes tuples: the file had an array
-        value = list(value)
-    return f"{path}: {error['msg']} (got {_INPUT_REPR.repr(value)})"
-
-
-def parse_config(data: dict[str, Any], source: str = "<config>") -> Config:
-    """Validate parsed TOML (or an equivalent dict); ConfigError with one line per problem."""
-    try:
-        return Config.model_validate(data)
-    except ValidationError as exc:
-        raise ConfigError(source, [_describe(e) for e in exc.errors()]) from None
-
-
-def _read_config_text(path: Path) -> str:
-    """The file's text, or ConfigError saying in one line why it cannot be a configuration.
-
-    Reads at most MAX_CONFIG_BYTES + 1 bytes, so /dev/zero or a huge file is refused at once.
-    """
-    source = str(path)
-    try:
-        with path.open("rb") as handle:
-            data = handle.read(MAX_CONFIG_BYTES + 1)
-    except FileNotFoundError:
-        raise ConfigError(source, [f"{path}: no such file"]) from None
-    except IsADirectoryError:
-        raise ConfigError(source, [f"{path}: is a directory, not a configuration file"]) from None
-    except PermissionError:
-        raise ConfigError(source, [f"{path}: cannot read: permission denied (running as uid {os.getuid()})"]) \
-            from None
-    except OSError as exc:
-        raise ConfigError(source, [f"{path}: cannot read: {exc.strerror or exc}"]) from None
-    if len(data) > MAX_CONFIG_BYTES:
-        raise ConfigError(source, [f"{path}: larger than {MAX_CONFIG_BYTES // 1024} KiB: not a configuration file "
-                                   "(every key written out is about 3 KB)"])
-    try:
-        return data.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        line = data.count(b"\n", 0, exc.start) + 1
-        raise ConfigError(source, [f"{path}: not UTF-8 text (byte 0x{data[exc.start]:02x} on line {line}): "
-                                   "a configuration is a TOML file, which is UTF-8"]) from None
-
-
-def load_config(path: str | Path) -> Config:
-    """Read and validate a TOML file; ConfigError on any problem (never a silent default, never a traceback)."""
-    path = Path(path)
-    text = _read_config_text(path)
-    try:
-        data = tomllib.loads(text)
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(str(path), [f"{path}: TOML syntax error: {exc}"]) from None
-    except RecursionError:  # tomllib parses nested arrays and inline tables recursively
-        raise ConfigError(str(path), [f"{path}: TOML nested too deeply (arrays or inline tables inside each other "
-                                      "hundreds of levels deep); no configuration key nests more than one array"]) \
-            from None
-    return parse_config(data, str(path))
-
-
-def _file_kind(mode: int) -> str:
-    """What a non-directory is, for messages: "a regular file", "a character device", ..."""
-    for test, kind in ((stat.S_ISREG, "a regular file"), (stat.S_ISCHR, "a character device"),
-                       (stat.S_ISBLK, "a block device"), (stat.S_ISFIFO, "a named pipe"),
-                       (stat.S_ISSOCK, "a socket")):
-        if test(mode):
-            return kind
-    return "not a directory"
-
-
-def check_runtime_dir(config: Config) -> list[str]:
-    """Problems that would stop `daemon.runtime_dir` from being created or used here; empty when usable.
-
-    The filesystem half of the check (the model validator did the part decidable from the string):
-    the path exists and is not a directory; a missing directory whose nearest existing ancestor is a
-    file, a dangling symbolic link or not writable (so it cannot be created); an existing directory
-    not writable; a symbolic link that leads under /proc, /sys or /dev. Each problem starts with
-    "daemon.runtime_dir: ". The answer holds for this machine and this user only, so check-config
-    calls it and the daemon calls it again at start-up, before creating the directory (exit 78 on
-    problems, rather than a traceback from mkdir). Nothing is created or changed.
-    """
-    key = "daemon.runtime_dir"
-    value = config.daemon.runtime_dir
-    static = _runtime_dir_static_problem(value)
-    if static is not None:  # only for a Config built without validation (model_construct)
-        return [f"{key}: {static}"]
-    path = Path(value)
-    problems: list[str] = []
-    resolved = os.path.realpath(path)
-    resolved_problem = _runtime_dir_static_problem(resolved)
-    if resolved != posixpath.normpath(value) and resolved_problem is not None:
-        problems.append(f"{key}: {value} leads through a symbolic link to {resolved}, which "
-                        + resolved_problem.removeprefix(f"{resolved} "))
-    uid = os.getuid()
-    for candidate in (path, *path.parents):
-        try:
-            status = os.stat(candidate)
-        except FileNotFoundError:
-            if os.path.islink(candidate):
-                problems.append(f"{key}: {path} cannot be created: {candidate} is a symbolic link to a missing "
-                                f"target ({os.readlink(candidate)})")
-                break
-            continue
-        except NotADirectoryError:  # a file further up: reported when the loop reaches it
-            continue
-        except PermissionError:
-            problems.append(f"{key}: cannot look at {candidate}: permission denied on a parent directory "
-                            f"(running as uid {uid})")
-            break
-        except OSError as exc:
-            problems.append(f"{key}: cannot use {candidate}: {exc.strerror or exc}")
-            break
-        is_target = candidate == path
-        if not stat.S_ISDIR(status.st_mode):
-            if is_target:
-                problems.append(f"{key}: {path} exists and is {_file_kind(status.st_mode)}, not a directory")
-            else:
-                problems.append(f"{key}: {path} cannot be created: {candidate} is {_file_kind(status.st_mode)}, "
-                                "not a directory")
-        elif not os.access(candidate, os.W_OK | os.X_OK):
-            if is_target:
-                problems.append(f"{key}: {path} is not writable (running as uid {uid})")
-            else:
-                problems.append(f"{key}: {path} cannot be created: {candidate} is not writable "
-                                f"(running as uid {uid})")
-        break
-    return problems
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, (int, float)):
-        return repr(value)
-    if isinstance(value, str):
-        return '"' + value.replace("\\", "\\\\").replace('"', '\\"') + '"'
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {value!r} as TOML")
-
-
-def to_toml(config: BaseModel) -> str:
-    """The effective configuration as TOML; unset optional values are written as comments."""
-    lines: list[str] = []
-
-    def section(model: BaseModel, prefix: str) -> None:
-        scalars = [(k, v) for k, v in model if not isinstance(v, BaseModel)]
-        if prefix:
-            lines.extend(["", f"[{prefix}]"])
-        for key, value in scalars:
-            lines.append(f"# {key} = (unset)" if value is None else f"{key} = {_toml_value(value)}")
-        for key, value in model:
-            if isinstance(value, BaseModel):
-                section(value, f"{prefix}.{key}" if prefix else key)
-
-    section(config, "")
-    return "\n".join(lines).lstrip("\n") + "\n"

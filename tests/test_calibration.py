@@ -21,7 +21,8 @@ from companiond.calibrate import (
     write_calibration,
     write_samples,
 )
-from companiond.config import EX_CONFIG, ConfigError, load_config, parse_config
+from companiond.config import EX_CONFIG
+from companiond.config_files import ConfigError, load_config, parse_config
 from filters.calibration import CalibrationError, StillnessCollector, fit_accel_ellipsoid
 from filters.frames import gravity_specific_force_q
 

@@ -15,8 +15,9 @@ import pytest
 from pydantic import BaseModel, ValidationError
 
 from companiond import cli
-from companiond.config import EX_CONFIG, Config, ConfigError, check_runtime_dir, load_config, parse_config, to_toml
+from companiond.config import EX_CONFIG, Config
 from companiond.config_docs import render
+from companiond.config_files import ConfigError, check_runtime_dir, load_config, parse_config, to_toml
 
 ROOT = Path(__file__).resolve().parent.parent
 
