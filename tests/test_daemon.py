@@ -286,3 +286,28 @@ def test_running_the_daemon_never_loads_simulator_code(tmp_path):
     result = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, cwd=ROOT, timeout=90)
     outcome = json.loads(result.stdout.strip().splitlines()[-1])
     assert outcome == {"code": 0, "sim": []}, result.stderr
+
+
+def _processes_mentioning(text: str) -> list[int]:
+    found = []
+    for entry in Path("/proc").iterdir():
+        if entry.name.isdigit():
+            try:
+                if text in (entry / "cmdline").read_bytes().replace(b"\0", b" ").decode(errors="replace"):
+                    found.append(int(entry.name))
+            except OSError:
+                continue
+    return found
+
+
+def test_when_the_daemon_is_killed_its_emulator_stops_and_removes_its_links(tmp_path):
+    daemon = DaemonProcess(emulated_config(tmp_path))
+    daemon.wait_for_line("ready: fc=connected", 60.0)
+    link = tmp_path / "run" / "fc"
+    assert link.is_symlink() and _processes_mentioning(str(link))
+    os.kill(daemon.process.pid, signal.SIGKILL)  # no staged stop: the emulator learns it from its stdin
+    daemon.wait(5.0)
+    deadline = time.monotonic() + 5.0
+    while (link.is_symlink() or _processes_mentioning(str(link))) and time.monotonic() < deadline:
+        time.sleep(0.05)
+    assert not link.is_symlink() and not _processes_mentioning(str(link))
