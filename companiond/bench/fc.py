@@ -7,9 +7,9 @@ comparable message. Each is run REPEATS times, interleaved, and the medians are 
 
 from __future__ import annotations
 
-import statistics
 import time
 
+from companiond.bench.pairing import paired_medians
 from drivers.fc.protocol import FC_TO_COMPANION, NEED_DATA, FcEncoder, FrameDecoder
 
 FRAMES = 20_000
@@ -73,13 +73,7 @@ def _time_mavlink(stream: bytes) -> float:
 def run() -> dict[str, float]:
     fc_stream = _fc_stream()
     mav_stream = _mavlink_stream(len(fc_stream))
-    _time_fc(fc_stream), _time_mavlink(mav_stream)  # warm caches and imports
-    fc_rates, mav_rates = [], []
-    for _ in range(REPEATS):
-        fc_rates.append(_time_fc(fc_stream))
-        mav_rates.append(_time_mavlink(mav_stream))
-    fc_rate = statistics.median(fc_rates)
-    mav_rate = statistics.median(mav_rates)
+    fc_rate, mav_rate = paired_medians(lambda: _time_fc(fc_stream), lambda: _time_mavlink(mav_stream), REPEATS)
     return {
         "fc_decode_frames_per_s": fc_rate,
         "pymavlink_decode_msgs_per_s": mav_rate,

@@ -9,11 +9,11 @@ read's worth), REPEATS interleaved runs each, and the medians are compared.
 
 from __future__ import annotations
 
-import statistics
 import time
 
 from pymavlink.dialects.v20 import common as mavlink
 
+from companiond.bench.pairing import paired_medians
 from drivers.px4flow.codec import PX4FLOW_COMPID, PX4FLOW_SYSID, Px4FlowDecoder
 
 FRAMES = 20_000
@@ -65,13 +65,7 @@ def _time_pymavlink(stream: bytes) -> float:
 
 def run() -> dict[str, float]:
     stream = _stream()
-    _time_ours(stream), _time_pymavlink(stream)  # warm caches and imports
-    ours, theirs = [], []
-    for _ in range(REPEATS):
-        ours.append(_time_ours(stream))
-        theirs.append(_time_pymavlink(stream))
-    ours_rate = statistics.median(ours)
-    theirs_rate = statistics.median(theirs)
+    ours_rate, theirs_rate = paired_medians(lambda: _time_ours(stream), lambda: _time_pymavlink(stream), REPEATS)
     return {
         "px4flow_decode_msgs_per_s": ours_rate,
         "pymavlink_parse_msgs_per_s": theirs_rate,
