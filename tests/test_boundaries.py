@@ -2,8 +2,8 @@
 
 `companiond run` is also checked at run time (tests/test_daemon.py: no `sim` module in sys.modules
 after a run). This static check covers every module, including those a run does not happen to load.
-The bench harness (companiond/bench) measures against simulated scenes and is loaded only by
-`companiond bench`; the demo lives in sim/.
+The bench groups that need simulated scenes live in sim/bench and the demo in sim/demo.py;
+`companiond bench` loads those groups by name, only for that subcommand.
 """
 
 from __future__ import annotations
@@ -15,7 +15,6 @@ import pytest
 
 ROOT = Path(__file__).resolve().parent.parent
 PRODUCT = ("companiond", "drivers", "filters", "occupancy")
-MAY_IMPORT_SIM = ("companiond/bench/",)
 
 
 def imported_top_levels(path: Path) -> set[str]:
@@ -29,8 +28,7 @@ def imported_top_levels(path: Path) -> set[str]:
 
 
 def product_modules() -> list[Path]:
-    paths = (p for package in PRODUCT for p in (ROOT / package).rglob("*.py"))
-    return sorted(p for p in paths if not p.relative_to(ROOT).as_posix().startswith(MAY_IMPORT_SIM))
+    return sorted(p for package in PRODUCT for p in (ROOT / package).rglob("*.py"))
 
 
 @pytest.mark.parametrize("path", product_modules(), ids=lambda p: str(p.relative_to(ROOT)))

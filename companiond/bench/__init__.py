@@ -3,6 +3,8 @@
 Each group is a module with `run() -> dict[str, float]`; the keys are stable (later issues add
 theirs) and ratios compare against a baseline measured in the same process moments apart, so a
 noisy shared machine shifts both sides alike. Medians of repeated runs, never single timings.
+Groups that need simulated scenes (rendered depth, simulated flights) live in sim/bench and are
+imported by name here only when asked for: the on-board daemon never loads the simulator.
 """
 
 from __future__ import annotations
@@ -14,8 +16,8 @@ from collections.abc import Sequence
 
 GROUPS: dict[str, str] = {
     "fc": "companiond.bench.fc",
-    "estimator": "companiond.bench.estimator",
-    "occupancy": "companiond.bench.occupancy",
+    "estimator": "sim.bench.estimator",
+    "occupancy": "sim.bench.occupancy",
     "px4flow": "companiond.bench.px4flow",
 }
 
