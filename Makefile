@@ -7,6 +7,7 @@ STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 .PHONY: demo lint test bench check-config docs clean
 
 $(STAMP): pyproject.toml
+	@echo "installing companiond and its dependencies into $(VENV) (first use, or pyproject.toml changed)"
 	test -x $(BIN)/python || $(PYTHON) -m venv $(VENV)
 	$(BIN)/python -m pip install --quiet --upgrade pip
 	$(BIN)/python -m pip install --quiet -e '.[test,bench,fast]'

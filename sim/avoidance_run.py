@@ -51,7 +51,9 @@ def fly(world: World, command: CommandFn, duration_s: float, start_ned_m=(0.0, 0
         velocity_bias_h_mps=(0.0, 0.0, 0.0), velocity_noise_mps: float = 0.01, lag_s: float = 0.1,
         noise_m_per_m2: float = 0.002, invalid_fraction: float = 0.01, bof: BofSettings = BofSettings(),
         avoid: AvoidanceSettings = AvoidanceSettings(),
-        frame_override: Callable[[int, np.ndarray], np.ndarray] | None = None, seed: int = 0) -> Flight:
+        frame_override: Callable[[int, np.ndarray], np.ndarray] | None = None, seed: int = 0,
+        on_frame: Callable[[float], None] | None = None) -> Flight:
+    """Fly `duration_s` of simulated time; `on_frame(t_s)` (if given) is called after every frame (progress)."""
     rng = np.random.default_rng(seed)
     renderer = DepthRenderer(camera, world, noise_m_per_m2, invalid_fraction, seed)
     obstacle_map = ObstacleMap(camera=camera, settings=bof)
@@ -86,6 +88,8 @@ def fly(world: World, command: CommandFn, duration_s: float, start_ned_m=(0.0, 0
         out_v.append(velocity_h.copy())
         results.append(result)
         gaps.append(clearance(world, position, band))
+        if on_frame is not None:
+            on_frame(t)
     return Flight(np.array(out_t), np.array(out_p), np.array(out_yaw), np.array(out_v), results, np.array(gaps),
                   obstacle_map)
 

@@ -149,7 +149,14 @@ def avoidance_flight() -> tuple[str, str]:
     from sim.plots import top_view
 
     world = World((Box((1.8, 0.6, -3.0), (2.2, 1.0, 0.0)), rotated_wall((3.5, -2.0), math.radians(45), 7.0)))
-    flight = fly(world, constant((0.5, 0.0, 0.0)), 16.0)
+    last_report = [time.monotonic()]
+
+    def report_progress(t_s: float) -> None:
+        if time.monotonic() - last_report[0] >= PROGRESS_PERIOD_S:
+            last_report[0] = time.monotonic()
+            progress(f"phase 3/3, avoidance flight: {t_s:.1f} of 16 s simulated")
+
+    flight = fly(world, constant((0.5, 0.0, 0.0)), 16.0, on_frame=report_progress)
     path = flight.position_ned_m[:, :2]
     travelled = float(np.sum(np.linalg.norm(np.diff(path, axis=0), axis=1)))
     summary = (f"avoidance flight: operator pushes 0.5 m/s straight ahead for 16 s; travelled {travelled:.1f} m, "
@@ -190,6 +197,7 @@ def main(argv: list[str] | None = None) -> int:
     (output / "avoidance.svg").write_text(svg)
     print(summary)
     print(f"plots: {output}/estimation.svg, {output}/avoidance.svg")
+    progress(f"done: exit {report.exit_code}")
     return report.exit_code
 
 
