@@ -60,7 +60,15 @@ class VelocityReference:
 
 
 def velocity_command(settings: ControlSettings, reference: VelocityReference, state: VehicleState) -> AttitudeCommand:
-    """The near-hovering law: attitude and thrust that drive `state`'s velocity to `reference`."""
+    """The near-hovering law: attitude and thrust that drive `state`'s velocity to `reference`.
+
+    ValueError when an input is NaN or infinite: the saturations below would otherwise turn a NaN
+    into a full tilt (min/max with NaN return the limit).
+    """
+    inputs = (*state.velocity_h_mps, state.roll_rad, state.pitch_rad, *reference.velocity_h_mps,
+              reference.yaw_rate_radps)
+    if not all(math.isfinite(v) for v in inputs):
+        raise ValueError(f"velocity command from non-finite inputs: state {state!r}, reference {reference!r}")
     g, m = STANDARD_GRAVITY_MPS2, settings.mass_kg
     kx, ky, kz = settings.velocity_gain_per_s
     v, vd = state.velocity_h_mps, reference.velocity_h_mps
@@ -86,6 +94,9 @@ class CommandStats:
     """Commands sent at idle thrust (armed on the ground)."""
     dropped: int = 0
     """Not written: the port's write buffer was over its cap (FcLink counts them too)."""
+    not_finite: int = 0
+    """Not sent: the estimate gave a NaN or infinite command. Sending nothing lets the FC's own
+    command timeout land the vehicle if it lasts; raising would stop the daemon instead."""
 
 
 class CommandLoop:
@@ -113,7 +124,13 @@ class CommandLoop:
         if state.ground_distance_m < self.settings.airborne_distance_m:
             self.stats.idle += 1
             return AttitudeCommand(0.0, 0.0, 0.0, self.settings.idle_thrust_n)
-        return velocity_command(self.settings, self._reference(), state)
+        try:
+            return velocity_command(self.settings, self._reference(), state)
+        except ValueError as exc:
+            if not self.stats.not_finite:
+                log.error("%s: not sent (the FC's timeout lands the vehicle if this lasts)", exc)
+            self.stats.not_finite += 1
+            return None
 
     async def run(self) -> None:
         """Never returns; a failure (a bug, the link gone) is critical for the daemon."""

@@ -117,3 +117,19 @@ def test_a_backed_up_port_is_counted_not_queued():
     link = FakeLink(latest_status=status(True), accept=False)
     loop = run_loop(link, state(), 0.5)
     assert loop.stats.sent == 0 and loop.stats.dropped == pytest.approx(50, abs=2)
+
+
+def test_a_non_finite_estimate_sends_nothing_and_is_counted_instead_of_stopping_the_daemon():
+    link = FakeLink(latest_status=status(True))
+    loop = run_loop(link, state(velocity=(math.nan, 0.0, 0.0)), 0.3)
+    assert link.sent == [] and loop.stats.not_finite == pytest.approx(30, abs=2)
+
+
+@pytest.mark.parametrize("bad", [math.nan, math.inf])
+def test_the_law_refuses_non_finite_inputs_instead_of_saturating_them_into_a_tilt(bad):
+    with pytest.raises(ValueError, match="non-finite"):
+        velocity_command(SETTINGS, VelocityReference(), state(velocity=(bad, 0.0, 0.0)))
+    with pytest.raises(ValueError, match="non-finite"):
+        velocity_command(SETTINGS, VelocityReference((0.0, bad, 0.0)), state())
+    with pytest.raises(ValueError, match="non-finite"):
+        velocity_command(SETTINGS, VelocityReference(), state(roll=bad))
