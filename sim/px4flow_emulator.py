@@ -41,7 +41,9 @@ class Px4FlowEmulator:
         return b""
 
     def _pack(self, message) -> bytes:
-        return message.pack(self._mav, force_mavlink1=True)
+        frame = message.pack(self._mav, force_mavlink1=True)
+        self._mav.seq = (self._mav.seq + 1) % 256  # pack() alone does not count, send() would
+        return frame
 
     def tick(self, t_s: float) -> bytes:
         out = bytearray()

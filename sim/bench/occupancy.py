@@ -24,6 +24,7 @@ import numpy as np
 from filters.frames import rot_z
 from occupancy import reference as ref
 from occupancy.avoidance import Avoidance, OperatorCommand
+from occupancy.avoidance import warm_up as warm_up_avoidance
 from occupancy.geometry import DepthCamera
 from occupancy.map import ObstacleMap, warm_up
 from sim.depth_camera import Box, DepthRenderer, World
@@ -170,6 +171,7 @@ def run() -> dict[str, float]:
     qvga, vga = DepthCamera.xtion(320), DepthCamera.xtion(640)
     frames_qvga, frames_vga = _sequence(qvga), _sequence(vga)
     warm_up()  # compile or load every kernel before timing
+    warm_up_avoidance()
     kernel_qvga, obstacle_map = _time_kernels(qvga, frames_qvga)
     kernel_vga, _ = _time_kernels(vga, frames_vga)
     numpy_qvga = _time_numpy(qvga, frames_qvga[:20])
