@@ -23,7 +23,7 @@ from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
-from companiond.clock import Clock, SystemClock
+from companiond.clock import Clock, SystemClock, within
 from companiond.config import EX_CONFIG, Config
 from companiond.control import CommandLoop, VelocityReference
 from companiond.emulated import EmulatedDevices, EmulatorError
@@ -186,7 +186,7 @@ class Daemon:
             log.warning("FC streams IMU at %d Hz, configured %d Hz", ack.imu_rate_hz, self.config.fc.imu_rate_hz)
         subscription = link.subscribe_imu(1)
         try:
-            await asyncio.wait_for(anext(subscription), self.config.fc.handshake_timeout_s)
+            await within(self.clock, anext(subscription), self.config.fc.handshake_timeout_s)
         except TimeoutError:
             raise FcLinkError(f"no IMU sample within {self.config.fc.handshake_timeout_s:g} s "
                               "of the handshake") from None
@@ -231,7 +231,7 @@ class Daemon:
     async def _command_safe_state(self, link: FcLink, budget_s: float) -> None:
         """LAND, then wait (within the budget) for a status frame that says disarmed."""
         deadline = self.clock.monotonic_s() + budget_s
-        await asyncio.wait_for(link.arm(ArmAction.LAND), budget_s)
+        await within(self.clock, link.arm(ArmAction.LAND), budget_s)
 
         def disarmed(status: Status) -> bool:
             return not status.armed
