@@ -24,6 +24,7 @@ from __future__ import annotations
 import math
 import posixpath
 import typing
+from dataclasses import replace
 from typing import Annotated, Any, Literal
 
 import numpy as np
@@ -276,29 +277,66 @@ class OccupancyConfig(Section):
                                      "trilinear interpolation.", "-")
     recentre_m: float = setting(_BOF.recentre_m, "Distance from the grid's centre at which it is resampled "
                                 "around the vehicle.", "m", gt=0.0, le=2.0)
+    known_survival_per_s: float = setting(_BOF.known_survival_per_s, "Knowledge of free space kept per second "
+                                          "where the camera does not look (outside the blind range): free space "
+                                          "not confirmed for long becomes unknown.", "1/s", gt=0.0, le=1.0)
+    no_return_free_m: float = setting(_BOF.no_return_free_m, "Pixels without a return count as knowledge of free "
+                                      "space up to this depth (never as occupancy evidence); 0 keeps such space "
+                                      "unknown.", "m", ge=0.0, le=10.0)
 
     def to_region(self) -> Region:
         return Region(self.rho_max_m, self.d_rho_m, self.n_psi, self.z_min_m, self.z_max_m, self.d_z_m,
                       self.restricted_rho_m, self.restricted_z_min_m, self.restricted_z_max_m, self.boundary_width_m)
 
     def to_settings(self) -> BofSettings:
+        """The filter's settings; the body's size comes from [avoidance] (see companiond/perception.py)."""
         fields = {name for name in BofSettings.__dataclass_fields__}
         return BofSettings(**{name: value for name, value in self if name in fields})
 
 
 class AvoidanceConfig(Section):
-    """Passive avoidance (21), active repulsion (22), output limits (docs/occupancy.md)."""
+    """Passive avoidance (21) with the known-free speed limit and the way planner, active repulsion (22),
+    output limits (docs/occupancy.md)."""
 
-    w_t: float = setting(_AVOID.w_t, "Weight of the collision probability at each step of (21).", "-",
-                         ge=0.0, le=1000.0)
-    w_psi: float = setting(_AVOID.w_psi, "Weight of a change of direction in (21).", "1/rad", ge=0.0, le=1000.0)
-    w_z: float = setting(_AVOID.w_z, "Weight of a change of vertical speed in (21).", "s/m", ge=0.0, le=1000.0)
-    w_rho: float = setting(_AVOID.w_rho, "Weight of slowing down (1 - speed scale).", "-", ge=0.0, le=1000.0)
-    w_switch: float = setting(_AVOID.w_switch, "Weight of changing the chosen direction from the last step "
-                              "(no ping-pong).", "1/rad", ge=0.0, le=1000.0)
-    horizon_s: float = setting(_AVOID.horizon_s, "Prediction horizon of (21).", "s", gt=0.0, le=10.0)
-    steps: int = setting(_AVOID.steps, "N of (21).", "-", ge=1, le=50)
-    p_min: float = setting(_AVOID.p_min, "Bins below this occupancy are ignored by (21).", "-", ge=0.0, lt=1.0)
+    w_psi: float = setting(_AVOID.w_psi, "Cost per radian of direction away from the planned way ((21)'s w_psi).",
+                           "1/rad", ge=0.0, le=1000.0)
+    w_z: float = setting(_AVOID.w_z, "Cost per m/s of vertical speed changed ((21)'s w_z).", "s/m", ge=0.0, le=1000.0)
+    w_rho: float = setting(_AVOID.w_rho, "Cost of stopping, scaled by the fraction of speed given up.", "-",
+                           ge=0.0, le=1000.0)
+    w_rho_blocked: float = setting(_AVOID.w_rho_blocked, "Cost of stopping where no way exists (below w_rho: no "
+                                   "slide to nowhere).", "-", ge=0.0, le=1000.0)
+    w_cmd: float = setting(_AVOID.w_cmd, "Cost per radian away from the operator's own direction.", "1/rad",
+                           ge=0.0, le=1000.0)
+    w_switch: float = setting(_AVOID.w_switch, "Cost per radian of changing side from the last choice (no "
+                              "ping-pong).", "1/rad", ge=0.0, le=1000.0)
+    max_deflection_deg: float = setting(_AVOID.max_deflection_deg, "Largest deviation from the operator's "
+                                        "direction.", "deg", ge=0.0, le=180.0)
+    horizon_s: float = setting(_AVOID.horizon_s, "A climb candidate's vertical travel is its speed times this.",
+                               "s", gt=0.0, le=10.0)
+    p_min: float = setting(_AVOID.p_min, "Bins above this occupancy are obstacles.", "-", ge=0.0, lt=1.0)
+    known_min: float = setting(_AVOID.known_min, "Bins whose knowledge of free space is below this are unknown.",
+                               "-", gt=0.0, le=1.0)
+    body_radius_m: float = setting(_AVOID.body_radius_m, "Radius of the vehicle's body (a vertical cylinder).", "m",
+                                   gt=0.05, le=2.0)
+    body_half_height_m: float = setting(_AVOID.body_half_height_m, "Half-height of the body.", "m", gt=0.02, le=1.0)
+    clearance_margin_m: float = setting(_AVOID.clearance_margin_m, "Kept between the body and the obstacles (each "
+                                        "bin inflated by its half-diagonal) when planning.", "m", ge=0.0, le=1.0)
+    hard_margin_m: float = setting(_AVOID.hard_margin_m, "A vehicle already inside the clearance margin may move "
+                                   "as long as it keeps this.", "m", ge=0.0, le=1.0)
+    vertical_margin_m: float = setting(_AVOID.vertical_margin_m, "Vertical clearance above and below the body.",
+                                       "m", ge=0.0, le=1.0)
+    centre_line_m: float = setting(_AVOID.centre_line_m, "Half-width of the path that must have been seen free.",
+                                   "m", ge=0.0, le=1.0)
+    latency_s: float = setting(_AVOID.latency_s, "From a depth frame to the vehicle decelerating.", "s",
+                               ge=0.0, le=2.0)
+    brake_mps2: float = setting(_AVOID.brake_mps2, "Deceleration counted on to stop inside known free space.",
+                                "m/s^2", gt=0.1, le=20.0)
+    standoff_extra_m: float = setting(_AVOID.standoff_extra_m, "Stop this much beyond the camera's blind range "
+                                      "from an obstacle in view.", "m", ge=0.0, le=2.0)
+    floor_margin_m: float = setting(_AVOID.floor_margin_m, "Bins within this of the floor are the floor.", "m",
+                                    ge=0.0, le=1.0)
+    goal_distance_m: float = setting(_AVOID.goal_distance_m, "The way planner's goal lies this far along the "
+                                     "operator's direction.", "m", gt=0.2, le=10.0)
     active_gain_mps: float = setting(_AVOID.active_gain_mps, "a of (22).", "m/s", ge=0.0, le=2.0)
     active_p_min: float = setting(_AVOID.active_p_min, "S_O of (22): bins of S_Rb above this occupancy.", "-",
                                   ge=0.0, lt=1.0)
@@ -310,7 +348,7 @@ class AvoidanceConfig(Section):
     max_accel_mps2: float = setting(_AVOID.max_accel_mps2, "Rate limit of the output.", "m/s^2", gt=0.0, le=20.0)
 
     def to_settings(self) -> AvoidanceSettings:
-        return AvoidanceSettings(**dict(self))
+        return replace(AvoidanceSettings(), **dict(self))
 
 
 _CONTROL = ControlSettings()

@@ -21,8 +21,8 @@ M_FX, M_FY, M_CX, M_CY, M_RANGE_MIN, M_RANGE_MAX, M_FLOOR_Z, M_CEILING_Z, M_BLOC
 MEAS_SIZE = 9
 
 # BOF update constants
-U_P_D, U_P_FA, U_EPS, U_MIN_VALID, U_FREE_MARGIN = range(5)
-UPD_SIZE = 5
+U_P_D, U_P_FA, U_EPS, U_MIN_VALID, U_FREE_MARGIN, U_NO_RETURN = range(6)
+UPD_SIZE = 6
 
 
 @kernel
@@ -161,16 +161,20 @@ def block_statistics(depth_mm, block, block_min, block_valid):
 
 
 @kernel
-def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ring_rho, ring_threshold,
+def bof_update(prob, known, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ring_rho, ring_threshold,
                sector_cos, sector_sin, layer_z, observed):
     """Bin-occupancy update (Erdinc, Willett, Bar-Shalom 2009) of every bin the camera saw.
 
     Each bin centre is projected into the image. A bin with at least its ring's hit threshold is a
-    detection: p = P_D p / (P_D p + P_FA (1 - p)). A bin in front of the nearest surface measured
-    in its image block (and beyond the sensor's minimum range, in a block with enough valid pixels)
-    is observed free: p = (1 - P_D) p / ((1 - P_D) p + (1 - P_FA)(1 - p)). Everything else (outside
-    the field of view, behind a surface, too close, behind invalid pixels) keeps its state.
-    `observed` receives 1 (detection), -1 (free) or 0 per bin. Returns (detections, free bins).
+    detection: p = P_D p / (P_D p + P_FA (1 - p)), and its knowledge of free space `known` drops to
+    0. A bin in front of the nearest surface measured in its image block (in a block with enough
+    valid pixels) is observed free: p = (1 - P_D) p / ((1 - P_D) p + (1 - P_FA)(1 - p)), known = 1.
+    That holds closer than the sensor's minimum range too, but only in a block whose pixels are ALL
+    valid: a ray that returned a depth beyond the minimum range passed every point before it, while
+    something inside the minimum range returns no depth (its pixels are invalid, so its block is not
+    used and its bins keep their last state). Everything else (outside the field of view, behind a
+    surface, behind invalid pixels) keeps its state. `observed` receives 1 (detection), -1 (free)
+    or 0 per bin. Returns (detections, free bins).
     """
     n_rho, n_psi, n_z = prob.shape
     fx, fy, cx, cy = meas[M_FX], meas[M_FY], meas[M_CX], meas[M_CY]
@@ -180,7 +184,9 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
     width, height = n_bu * block, n_bv * block
     p_d, p_fa, eps = upd[U_P_D], upd[U_P_FA], upd[U_EPS]
     min_valid = upd[U_MIN_VALID] * block * block
+    all_valid = block * block
     margin = upd[U_FREE_MARGIN]
+    no_return = upd[U_NO_RETURN]
     detections = 0
     free = 0
     observed[:] = 0
@@ -195,7 +201,7 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
             za, zb = layer_z[0] - t_h[2], layer_z[n_z - 1] - t_h[2]
             zc_a = R_ch[2, 0] * dx + R_ch[2, 1] * dy + R_ch[2, 2] * za
             zc_b = R_ch[2, 0] * dx + R_ch[2, 1] * dy + R_ch[2, 2] * zb
-            if zc_a < range_min and zc_b < range_min:
+            if zc_a <= 0.0 and zc_b <= 0.0:
                 continue
             if zc_a > 0.0 and zc_b > 0.0:
                 ua = fx * (R_ch[0, 0] * dx + R_ch[0, 1] * dy + R_ch[0, 2] * za) / zc_a + cx
@@ -205,7 +211,7 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
             for k in range(n_z):
                 dz = layer_z[k] - t_h[2]
                 zc = R_ch[2, 0] * dx + R_ch[2, 1] * dy + R_ch[2, 2] * dz
-                if zc < range_min:
+                if zc <= 0.0:
                     continue
                 xc = R_ch[0, 0] * dx + R_ch[0, 1] * dy + R_ch[0, 2] * dz
                 yc = R_ch[1, 0] * dx + R_ch[1, 1] * dy + R_ch[1, 2] * dz
@@ -214,16 +220,28 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, geo, meas, upd, ri
                 if u < 0.0 or v < 0.0 or u >= width or v >= height:
                     continue
                 p = prob[i, j, k]
-                if hits[i, j, k] >= threshold:
+                if zc >= range_min and hits[i, j, k] >= threshold:
                     p = p_d * p / (p_d * p + p_fa * (1.0 - p))
                     observed[i, j, k] = 1
+                    known[i, j, k] = 0.0
                     detections += 1
                 else:
                     bv, bu = int(v) // block, int(u) // block
-                    if block_valid[bv, bu] < min_valid or zc + margin >= block_min[bv, bu]:
+                    if zc + margin >= block_min[bv, bu]:
+                        continue
+                    valid = block_valid[bv, bu]
+                    if valid < (min_valid if zc >= range_min else all_valid):
+                        # Too few returns for the filter. As knowledge only, in front of every return
+                        # the block has, rays without a return count as free up to no_return_m: open
+                        # space beyond the sensor's reach would otherwise stay unknown for ever, and
+                        # the vehicle could not fly where nothing is in range. A near object returns
+                        # nothing too, but one the map has seen stays occupied (p is not touched).
+                        if zc <= no_return:
+                            known[i, j, k] = 1.0
                         continue
                     p = (1.0 - p_d) * p / ((1.0 - p_d) * p + (1.0 - p_fa) * (1.0 - p))
                     observed[i, j, k] = -1
+                    known[i, j, k] = 1.0
                     free += 1
                 prob[i, j, k] = min(max(p, eps), 1.0 - eps)
     return detections, free
@@ -348,6 +366,28 @@ def decay(prob, survival, birth, eps, pose, blind_rho, ring_rho, sector_cos, sec
             for k in range(n_z):
                 p = survival * prob[i, j, k] + birth * (1.0 - prob[i, j, k])
                 prob[i, j, k] = min(max(p, eps), 1.0 - eps)
+
+
+@kernel
+def mark_footprint_free(known, pose, radius, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z):
+    """known = 1 for the bins inside the vehicle's body (within `radius` horizontally, z_lo < z < z_hi
+    in H): nothing else can be where the vehicle is. A forward camera never sees the space right beside
+    and just ahead of the body; what the body has swept is free all the same."""
+    n_rho, n_psi, n_z = known.shape
+    reach = radius + math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
+    r2 = radius * radius
+    for i in range(n_rho):
+        rho = ring_rho[i]
+        if rho >= reach:
+            break
+        for j in range(n_psi):
+            hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
+            if hx * hx + hy * hy >= r2:
+                continue
+            for k in range(n_z):
+                hz = layer_z[k] - pose[2]
+                if z_lo < hz < z_hi:
+                    known[i, j, k] = 1.0
 
 
 @kernel

@@ -1,27 +1,29 @@
-"""Passive avoidance by optimising the operator's command (21), active repulsion (22), output shaping.
+"""Passive avoidance by choosing among variations of the operator's command (21), active repulsion
+(22), output shaping. Design and measurements: docs/occupancy.md.
 
-The operator's command is a velocity in H (plus a yaw rate, passed through). In the cylindrical
-terms of (21) it is a speed u_rho, a direction u_psi and a vertical speed u_z. The candidate set
-varies each around the command: the direction by the offsets in `direction_offsets_deg` (both
-sides), the speed by the factors in `speed_scales` (never faster than the operator), the vertical
-speed by `climb_offsets_mps`. For every candidate the obstacle state is shifted by the displacement
-the vehicle would make after each of `steps` steps over `horizon_s` (equivalently: the vehicle is
-moved through the map) and the collision probability (20) of S_R summed with weight w_t. The costs
-of changing the operator's input follow: w_psi |d psi| (rad) + w_z |d u_z| (m/s), as in (21), plus
-two terms the paper leaves implicit: w_rho (1 - scale), so that slowing down is not free, and
-w_switch |d psi - previous d psi| when d psi is on the other side than last time, so that the choice
-does not ping-pong between two equally good sides (a wall straight ahead, a corner). Why these
-numbers: the horizon (1.25 s, 5 steps) covers the stopping distance at the 1 m/s speed limit plus
-the 0.5 m of S_R; 11 directions x 4 speeds x 5 climbs + 5 stops = 225 candidates keep one
-optimisation within a millisecond; w_rho = 5 makes stopping dearer than turning up to 95 degrees,
-so the vehicle slides along a wall at an angle instead of stopping at it, and dearer than slowing
-down while climbing 0.5 m/s, so that it goes over or under a beam instead of waiting in front of it.
+The operator's command is a velocity in H (plus a yaw rate, passed through): a speed u_rho, a
+direction u_psi and a vertical speed u_z in the terms of (21). The candidates vary the direction (72
+directions, every 5 degrees, at most `max_deflection_deg` from the command), the speed (the scales
+in `speed_scales`, never faster than the operator) and the vertical speed (`climb_offsets_mps`),
+plus stopping. Each candidate is judged on the map's columns around the vehicle:
 
-Evaluating (21) only needs the bins that can reach S_R within the horizon and that are not
-negligible (p > p_min): they are gathered once per step, and each candidate sums their log(1 - p)
-over the bins that its displacement brings into S_R (occupancy/_kernels.py: candidate_costs). The
-buffer they are gathered into has a row for every bin of S, so none can be left out, however dense
-the map and however fast the command (an obstacle left out would be flown into as free space).
+- **Collision** (the w_t term of (21), made a hard constraint): the body (a vertical cylinder of
+  `body_radius_m`, `body_half_height_m`) plus `clearance_margin_m` may not reach a bin with
+  p > p_min, each bin inflated by its own half-diagonal (the obstacle is somewhere in it). In the
+  camera's view it may not come closer than the camera's blind range either (`standoff`), so that
+  what it stopped in front of stays seen. A finite w_t traded collision probability against the
+  deviation costs, and the bin-centre test of S_R made every slide along a wall "collide" (a stall).
+- **Unknown is not free**: the speed toward a direction is at most what lets the vehicle stop,
+  with `latency_s` and `brake_mps2`, inside space the map has seen free along that direction
+  (`known` >= known_min on the body's centre line): never-seen or long-unconfirmed space is slow or
+  refused, seen-free space is not slowed.
+- **No stall in front of an open way**: a path search on the occupied columns (occupancy/_avoid_kernels.py:
+  plan) toward a goal `goal_distance_m` along the command finds the passage and the direction to
+  it; the candidates' deviation cost w_psi is measured from that direction, so the vehicle slides
+  toward the passage and through. The target is kept while it stays nearly as good: no ping-pong.
+- The costs of changing the operator's input follow (21): w_psi |d psi| + w_z |d u_z|, plus
+  w_cmd |d psi from the command| (the least deviation among equal ways), w_rho (1 - scale) (slowing
+  is not free) and w_switch when the side changes.
 
 The active term (22) pushes away from occupied bins of S_Rb; the sum is then limited in speed and
 acceleration. With no operator command and nothing in S_Rb the output is zero.
@@ -34,6 +36,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from occupancy import _avoid_kernels as ak
 from occupancy import _kernels as k
 from occupancy.map import ObstacleMap
 
@@ -42,21 +45,59 @@ Vector3 = tuple[float, float, float]
 
 @dataclass(frozen=True, slots=True)
 class AvoidanceSettings:
-    w_t: float = 10.0
     w_psi: float = 3.0
+    """Cost per radian of direction away from the planned way (paper's w_psi)."""
     w_z: float = 3.0
+    """Cost per m/s of vertical speed changed (paper's w_z)."""
     w_rho: float = 5.0
+    """Cost of stopping (scaled by 1 - speed scale): stopping is dearer than a 90 degree slide."""
+    w_rho_blocked: float = 3.0
+    """Cost of stopping where no way toward the operator's goal exists: cheaper than a slide to nowhere."""
+    climb_in_place_factor: float = 0.3
+    """Climbing (or descending) in place costs this fraction of w_rho_blocked (plus w_z |d u_z|) where
+    the operator's direction is open at the height it leads to."""
+    w_cmd: float = 0.5
+    """Cost per radian away from the operator's own direction."""
     w_switch: float = 0.5
-    horizon_s: float = 1.25
-    steps: int = 5
-    direction_offsets_deg: tuple[float, ...] = (0.0, 15.0, 30.0, 45.0, 60.0, 90.0)
+    """Cost per radian of changing side from the last choice."""
     speed_scales: tuple[float, ...] = (1.0, 0.7, 0.4, 0.15)
     climb_offsets_mps: tuple[float, ...] = (0.0, -0.25, 0.25, -0.5, 0.5)
     """Added to the operator's vertical speed (H z-down: negative climbs)."""
+    n_directions: int = 72
+    max_deflection_deg: float = 120.0
+    """Never more than this from the operator's direction: the operator keeps authority."""
+    horizon_s: float = 1.25
+    """The vertical extent a climb candidate sweeps is its speed times this."""
     p_min: float = 0.25
-    """Bins below this occupancy are ignored by (21): the tails that interpolating the state at a
-    re-centring leaves around surfaces (and single false alarms) would otherwise add up over S_R
-    and forbid every motion next to a wall. An obstacle seen a few times is near 1."""
+    """Bins above this occupancy are obstacles."""
+    known_min: float = 0.3
+    """Bins whose knowledge of free space is below this are unknown."""
+    body_radius_m: float = 0.35
+    body_half_height_m: float = 0.15
+    clearance_margin_m: float = 0.1
+    """Kept between the body and the (inflated) obstacles when planning."""
+    hard_margin_m: float = 0.03
+    """A vehicle already closer than the margin may still move as long as it keeps this."""
+    vertical_margin_m: float = 0.1
+    centre_line_m: float = 0.1
+    """Half-width of the path whose space must be known free (a forward camera never sees the space
+    right beside the body; the body sweeps it and the map marks it free)."""
+    latency_s: float = 0.3
+    """From a depth frame to the vehicle decelerating: frame, map, controller lag."""
+    brake_mps2: float = 2.0
+    """Deceleration counted on to stop (the output's rate limit and the controller allow more)."""
+    standoff_extra_m: float = 0.05
+    """Stop this much beyond the camera's blind range from an obstacle in view."""
+    floor_margin_m: float = 0.15
+    """Bins within this of the floor (from the estimated ground distance) are the floor, not obstacles."""
+    goal_distance_m: float = 2.5
+    plan_cell_m: float = 0.1
+    plan_half_cells: int = 30
+    soft_cost: float = 3.0
+    kappa: float = 0.15
+    keep_m: float = 0.3
+    min_gain_m: float = 0.3
+    lookahead_m: float = 0.6
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -84,11 +125,33 @@ class AvoidanceResult:
     passive_h_mps: Vector3
     active_h_mps: tuple[float, float]
     direction_offset_rad: float
+    """Chosen direction minus the operator's."""
     speed_scale: float
     climb_offset_mps: float
-    collision_cost: float
-    """The collision part of (21) for the chosen candidate."""
+    way_offset_rad: float
+    """The planned way's direction minus the operator's (0 when the command is open)."""
+    blocked: bool
+    """No way toward the operator's goal was found: the vehicle holds (or only climbs)."""
+    free_run_m: float
+    """How far the chosen direction is free of obstacles."""
+    known_run_m: float
+    """How far the chosen direction has been seen free."""
     candidates: int
+
+
+def stop_distance(speed_mps: float, latency_s: float, brake_mps2: float) -> float:
+    """How far the vehicle travels before it stops from speed_mps: v latency + v^2 / (2 a)."""
+    return speed_mps * latency_s + speed_mps * speed_mps / (2.0 * brake_mps2)
+
+
+def stopping_speed(distance_m: np.ndarray, latency_s: float, brake_mps2: float) -> np.ndarray:
+    """The speed from which the vehicle stops within distance_m: v latency + v^2 / (2 a) = d."""
+    d = np.maximum(distance_m, 0.0)
+    return brake_mps2 * (np.sqrt(latency_s * latency_s + 2.0 * d / brake_mps2) - latency_s)
+
+
+def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
+    return (np.asarray(angle) + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Avoidance:
@@ -97,72 +160,185 @@ class Avoidance:
     def __init__(self, obstacle_map: ObstacleMap, settings: AvoidanceSettings = AvoidanceSettings()) -> None:
         self.map = obstacle_map
         self.settings = s = settings
-        offsets = sorted({0.0, *(math.radians(d) for d in s.direction_offsets_deg),
-                          *(-math.radians(d) for d in s.direction_offsets_deg)})
-        grid = [(d, sc, c) for d in offsets for sc in s.speed_scales for c in s.climb_offsets_mps]
-        grid += [(0.0, 0.0, c) for c in s.climb_offsets_mps]  # stop (and only change height)
-        self._candidates = np.array(grid, dtype=np.float64)
-        n = len(grid)
-        self._displacements = np.empty((n, s.steps, 3))
-        self._costs = np.empty(n)
-        # One row per bin of S: near_obstacles writes at most one row per bin, so this bound holds for
-        # every pose, command and map (a bound from the reach would depend on the command's speed,
-        # which is not limited before (21)). Default S: 54,000 bins x 4 float64 = 1.7 MB, touched
-        # only up to the count found. The map's shape never changes (re-centring swaps equal buffers).
-        self._obstacles = np.empty((obstacle_map.prob.size, 4))
+        region, camera = obstacle_map.region, obstacle_map.camera
+        self._directions = np.arange(s.n_directions) * (2.0 * math.pi / s.n_directions) - math.pi
+        self._dir_cos, self._dir_sin = np.cos(self._directions), np.sin(self._directions)
+        self._scales = np.asarray(s.speed_scales, dtype=np.float64)
+        self._climbs = np.asarray(s.climb_offsets_mps, dtype=np.float64)
+        n_slices = len(self._climbs)
+        if not n_slices or self._climbs[0] != 0.0:
+            raise ValueError("climb_offsets_mps must start with 0.0 (the operator's own vertical speed)")
+        if n_slices > 30:
+            raise ValueError("at most 30 climb offsets (one bit each in a column summary)")
+        self._slices = np.empty((n_slices, 6))
+        self._climb_run = np.zeros(n_slices)
+        self._columns = np.empty((region.n_rho * region.n_psi, ak.COLUMN_SIZE))
+        self._ring_half = 0.5 * np.hypot(region.d_rho_m, obstacle_map.ring_rho * region.d_psi_rad)
+        self._l_free = np.empty((s.n_directions, n_slices))
+        self._l_end = np.empty((s.n_directions, n_slices))
+        self._l_known = np.empty((s.n_directions, n_slices))
+        n = 2 * s.plan_half_cells + 1
+        self._grid = np.zeros((n, n), dtype=np.int8)
+        self._dist = np.empty((n, n))
+        self._pred = np.empty((n, n), dtype=np.int64)
+        self._heap_cost = np.empty(8 * n * n)
+        self._heap_node = np.empty(8 * n * n, dtype=np.int64)
+        self._plan_out = np.empty(6)
+        # The camera's view in the horizontal plane (half angle), and how far it is blind ahead.
+        half_fov = math.atan2(camera.width / 2.0, camera.fx)
+        self._view_cos = math.cos(half_fov)
+        self._standoff = camera.range_min_m + float(camera.p_q_c_m[0]) + s.standoff_extra_m
+        self._r_plan = s.body_radius_m + s.clearance_margin_m
+        # Knowledge is asked of the layers whose centres lie inside the body: the body's top and
+        # bottom layer, straddling its edge, cannot be seen just ahead of it (vertical field of view).
+        self._known_half_m = max(s.body_half_height_m - 0.5 * region.d_z_m, 0.25 * region.d_z_m)
+        self._r_hard = s.body_radius_m + s.hard_margin_m
+        self._max_run = region.rho_max_m
         self._previous_offset = 0.0
         self._previous_output = np.zeros(3)
+        self._target_world: tuple[float, float] | None = None
 
     def reset(self) -> None:
         self._previous_offset = 0.0
         self._previous_output[:] = 0.0
+        self._target_world = None
 
-    def _passive(self, command: np.ndarray) -> tuple[np.ndarray, float, float, float, float]:
-        s, region = self.settings, self.map.region
+    # ---------------------------------------------------------------- the map around the vehicle
+
+    def _summarise(self, vz_mps: np.ndarray, ground_distance_m: float) -> int:
+        s, m = self.settings, self.map
+        reach = self._max_run + self._r_plan
+        for c, vz in enumerate(vz_mps):
+            travel = vz * s.horizon_s
+            self._slices[c, 0] = min(0.0, travel) - s.body_half_height_m - s.vertical_margin_m
+            self._slices[c, 1] = max(0.0, travel) + s.body_half_height_m + s.vertical_margin_m
+            # Knowledge is asked at the current height only: the camera never sees right above or
+            # below the body, and a climb's path through known obstacles is judged by occupancy.
+            self._slices[c, 2] = -self._known_half_m
+            self._slices[c, 3] = self._known_half_m
+            self._slices[c, 4] = travel - s.body_half_height_m - s.vertical_margin_m
+            self._slices[c, 5] = travel + s.body_half_height_m + s.vertical_margin_m
+        floor_z = ground_distance_m - s.floor_margin_m if math.isfinite(ground_distance_m) else math.inf
+        return int(ak.column_summary(m.prob, m.known, m.pose, reach, self._slices, floor_z, -math.inf, s.p_min,
+                                     s.known_min, m.ring_rho, self._ring_half, m.sector_cos, m.sector_sin,
+                                     m.layer_z, self._columns))
+
+    def _world_from_h(self, x: float, y: float) -> tuple[float, float]:
+        ox, oy, yaw = self.map.odometry
+        c, sn = math.cos(yaw), math.sin(yaw)
+        return ox + c * x - sn * y, oy + sn * x + c * y
+
+    def _h_from_world(self, x: float, y: float) -> tuple[float, float]:
+        ox, oy, yaw = self.map.odometry
+        c, sn = math.cos(yaw), math.sin(yaw)
+        dx, dy = x - ox, y - oy
+        return c * dx + sn * dy, -sn * dx + c * dy
+
+    def _way(self, count: int, heading: float) -> tuple[float, bool]:
+        """(direction of the way toward the operator's goal, whether one exists)."""
+        s = self.settings
+        goal_x, goal_y = s.goal_distance_m * math.cos(heading), s.goal_distance_m * math.sin(heading)
+        prev = self._h_from_world(*self._target_world) if self._target_world is not None else (math.nan, math.nan)
+        out = self._plan_out
+        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_hard, self._r_plan, s.soft_cost,
+                goal_x, goal_y, prev[0], prev[1], s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, self._grid,
+                self._dist, self._pred, self._heap_cost, self._heap_node, out)
+        if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
+            self._target_world = None
+            return heading, False
+        self._target_world = self._world_from_h(float(out[1]), float(out[2]))
+        return math.atan2(out[4], out[3]), True
+
+    # ---------------------------------------------------------------- (21)
+
+    def _passive(self, command: np.ndarray, ground_distance_m: float) -> tuple[np.ndarray, dict[str, float]]:
+        s = self.settings
         speed = math.hypot(command[0], command[1])
         heading = math.atan2(command[1], command[0]) if speed > 0.0 else 0.0
-        offsets, scales, climbs = self._candidates[:, 0], self._candidates[:, 1], self._candidates[:, 2]
-        vx = scales * speed * np.cos(heading + offsets)
-        vy = scales * speed * np.sin(heading + offsets)
-        vz = np.clip(scales * command[2] + climbs, -s.max_speed_z_mps, s.max_speed_z_mps)
-        times = (np.arange(1, s.steps + 1) * (s.horizon_s / s.steps))[None, :]
-        self._displacements[:, :, 0] = vx[:, None] * times
-        self._displacements[:, :, 1] = vy[:, None] * times
-        self._displacements[:, :, 2] = vz[:, None] * times
-        m = self.map
-        # Only bins that some candidate can bring into S_R within the horizon matter.
-        reach = region.restricted_rho_m + speed * s.horizon_s + region.d_rho_m
-        z_reach = float(np.max(np.abs(vz))) * s.horizon_s + region.d_z_m
-        count = k.near_obstacles(m.prob, m.pose, s.p_min, reach, region.restricted_z_min_m - z_reach,
-                                 region.restricted_z_max_m + z_reach, m.ring_rho, m.sector_cos, m.sector_sin,
-                                 m.layer_z, self._obstacles)
-        if count > len(self._obstacles):  # cannot happen with the buffer above; never fly past it silently
-            raise RuntimeError(f"avoidance bug: {count} obstacle bins within reach, buffer holds "
-                               f"{len(self._obstacles)}")
-        # Hysteresis against ping-pong: only turning to the other side than last time costs extra.
-        other_side = offsets * self._previous_offset < 0.0
-        self._costs[:] = (s.w_psi * np.abs(offsets) + s.w_z * np.abs(climbs) + s.w_rho * (1.0 - scales)
-                          + s.w_switch * np.abs(offsets - self._previous_offset) * other_side)
-        collision = np.zeros(len(self._costs))
-        k.candidate_costs(self._obstacles, count, self._displacements, region.restricted_rho_m,
-                          region.restricted_z_min_m, region.restricted_z_max_m, s.w_t, collision)
-        self._costs += collision
-        best = int(np.argmin(self._costs))
-        self._previous_offset = float(offsets[best])
-        return (np.array([vx[best], vy[best], vz[best]]), float(offsets[best]), float(scales[best]),
-                float(climbs[best]), float(collision[best]))
+        vz = np.clip(command[2] + self._climbs, -s.max_speed_z_mps, s.max_speed_z_mps)
+        count = self._summarise(vz, ground_distance_m)
+        # A climb is done within speed * horizon along the path (a slower candidate finishes sooner):
+        # beyond that only the end height is in the way.
+        self._climb_run[:] = np.where(self._climbs == 0.0, 0.0, speed * s.horizon_s)
+        ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard,
+                 s.centre_line_m, s.body_radius_m, self._standoff, self._view_cos, self._max_run, self._climb_run,
+                 self._l_free, self._l_end, self._l_known)
+        # The operator's direction is followed while obstacles let it be flown at the commanded speed;
+        # otherwise the way the plan found (through space seen free) becomes the reference.
+        command_dir = int(np.argmin(np.abs(_wrap(self._directions - heading))))
+        command_open = speed <= float(stopping_speed(self._l_free[command_dir, 0], s.latency_s, s.brake_mps2))
+        if speed > 0.0 and not command_open:
+            way, open_way = self._way(count, heading)
+        else:
+            way, open_way = heading, True
+            self._target_world = None
+        # Candidates: direction d, scale, climb c (plus stops for each climb).
+        offsets = _wrap(self._directions - heading)
+        allowed_dir = np.abs(offsets) <= math.radians(s.max_deflection_deg) + 1e-9
+        run = np.minimum(self._l_free, self._l_known)  # (n_dir, n_slices)
+        cap = stopping_speed(run, s.latency_s, s.brake_mps2)
+        # Each scale of the operator's speed, but never faster than the vehicle can stop from.
+        speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)
+        feasible = (speeds > 1e-3) & allowed_dir[:, None, None]
+        ref = np.where(np.arange(len(self._climbs)) == 0, way, heading)  # the plan is for the current height
+        dev = np.abs(_wrap(self._directions[:, None] - ref[None, :]))  # (n_dir, n_slices)
+        other_side = (offsets * self._previous_offset < 0.0)[:, None]
+        cost = (s.w_psi * dev[:, None, :] + s.w_cmd * np.abs(offsets)[:, None, None]
+                + s.w_z * np.abs(self._climbs)[None, None, :] + s.w_rho * (1.0 - speeds / speed)
+                + s.w_switch * (np.abs(offsets - self._previous_offset)[:, None] * other_side)[:, :, None])
+        cost = np.where(feasible, cost, np.inf)
+        # Stopping horizontally: with each vertical speed whose slice is clear around the vehicle, or
+        # holding height (always possible; it costs the change of the operator's vertical speed).
+        # Where no way exists at this height, stopping is the right answer and costs less than a slide
+        # that leads nowhere; climbing (or descending) in place costs less again where the operator's
+        # direction is open at the height it leads to: then the vehicle goes over or under.
+        stop_base = s.w_rho if open_way else s.w_rho_blocked
+        stop_vz = np.append(vz, 0.0)
+        opens = self._l_end[command_dir] >= float(stop_distance(speed, s.latency_s, s.brake_mps2))
+        climb_cost = np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base) + s.w_z * np.abs(self._climbs)
+        climb_cost[0] = stop_base
+        stop_cost = np.append(np.where(self._vertical_clear(count), climb_cost, np.inf), stop_base + s.w_z * abs(command[2]))
+        best_flat = int(np.argmin(cost))
+        best_stop = int(np.argmin(stop_cost))
+        info = {"way": float(_wrap(way - heading)), "blocked": 0.0 if open_way else 1.0}
+        if cost.flat[best_flat] < stop_cost[best_stop]:
+            d, sc, c = np.unravel_index(best_flat, cost.shape)
+            v = float(speeds[d, sc, c])
+            out = np.array([v * self._dir_cos[d], v * self._dir_sin[d], vz[c]])
+            self._previous_offset = float(offsets[d])
+            info.update(offset=float(offsets[d]), scale=v / speed, climb=float(self._climbs[c]),
+                        free=float(self._l_free[d, c]), known=float(self._l_known[d, c]))
+            return out, info
+        self._previous_offset = 0.0
+        climb = float(stop_vz[best_stop] - command[2])
+        info.update(offset=0.0, scale=0.0, climb=climb, free=0.0, known=0.0)
+        return np.array([0.0, 0.0, float(stop_vz[best_stop])]), info
 
-    def step(self, command: OperatorCommand, dt_s: float) -> AvoidanceResult:
-        """One avoidance step for the operator's command; dt_s since the previous step (rate limit)."""
+    def _vertical_clear(self, count: int) -> np.ndarray:
+        """Per slice: no occupied column within the hard radius of the vehicle (a climb in place is safe)."""
+        cols = self._columns[:count]
+        near = np.hypot(cols[:, ak.C_X], cols[:, ak.C_Y]) < self._r_hard + cols[:, ak.C_HALF]
+        bits = cols[near, ak.C_OCC].astype(np.int64)
+        return np.array([not np.any(bits & (1 << c)) for c in range(len(self._climbs))])
+
+    # ---------------------------------------------------------------- one step
+
+    def step(self, command: OperatorCommand, dt_s: float, ground_distance_m: float = math.inf) -> AvoidanceResult:
+        """One avoidance step for the operator's command; dt_s since the previous step (rate limit);
+        ground_distance_m (estimated) tells the floor apart from obstacles."""
         s, m = self.settings, self.map
         wanted = np.asarray(command.velocity_h_mps, dtype=np.float64)
         if not np.all(np.isfinite(wanted)) or not math.isfinite(command.yaw_rate_radps):
             raise ValueError(f"operator command must be finite: {command}")
+        if math.isnan(ground_distance_m):
+            ground_distance_m = math.inf
+        info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0}
         if math.hypot(wanted[0], wanted[1]) > s.min_command_mps or abs(wanted[2]) > s.min_command_mps:
-            passive, offset, scale, climb, collision = self._passive(wanted)
+            passive, info = self._passive(wanted, ground_distance_m)
         else:
-            passive, offset, scale, climb, collision = np.zeros(3), 0.0, 0.0, 0.0, 0.0
+            passive = np.zeros(3)
             self._previous_offset = 0.0
+            self._target_world = None
         region = m.region
         ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m,
                              region.restricted_z_min_m, region.restricted_z_max_m, s.active_p_min, s.active_gain_mps,
@@ -185,13 +361,15 @@ class Avoidance:
         self._previous_output = out
         return AvoidanceResult((float(out[0]), float(out[1]), float(out[2])), command.yaw_rate_radps,
                                (float(passive[0]), float(passive[1]), float(passive[2])),
-                               (float(active[0]), float(active[1])), offset, scale, climb, collision,
-                               len(self._costs))
+                               (float(active[0]), float(active[1])), info["offset"], info["scale"], info["climb"],
+                               info["way"], bool(info["blocked"]), info["free"], info["known"],
+                               int(self._l_free.size * len(self._scales) + len(self._climbs)))
 
 
 def warm_up() -> None:
     """Compile (or load from numba's cache) the avoidance kernels before the daemon reports ready: one
-    step with a command (passive (21) and active (22)) over a map with an obstacle ahead."""
+    step with a command over a map with an obstacle ahead and seen free space."""
     obstacle_map = ObstacleMap()
     obstacle_map.prob[obstacle_map.region.index_of(np.array([0.8, 0.0, 0.0]))] = 0.9
-    Avoidance(obstacle_map).step(OperatorCommand((0.3, 0.0, 0.0), 0.0), 0.033)
+    obstacle_map.known[:] = 1.0
+    Avoidance(obstacle_map).step(OperatorCommand((0.3, 0.0, 0.0), 0.0), 0.033, 1.0)

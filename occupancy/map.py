@@ -55,6 +55,16 @@ class BofSettings:
     """Re-centre by nearest bin (moves each value by at most half a bin, never invents intermediate
     values) rather than trilinear interpolation (whose tails, next to a wall the vehicle stopped at,
     land in the blind range where nothing clears them)."""
+    known_survival_per_s: float = 0.85
+    """Fraction of the knowledge of free space (`known`) kept per second where the camera does not
+    look, outside the blind range: free space not confirmed for long becomes unknown, never free."""
+    no_return_free_m: float = 2.0
+    """Pixels without a return (open space beyond the sensor's reach, or a surface it cannot see)
+    count as knowledge of free space up to this depth, beyond the minimum range; they never change
+    the occupancy. 0 keeps such space unknown (then the vehicle cannot fly where nothing is in range)."""
+    body_radius_m: float = 0.35
+    """The vehicle's body (a vertical cylinder): the space it occupies is marked known free."""
+    body_half_height_m: float = 0.15
 
 
 @dataclass(frozen=True, slots=True)
@@ -85,6 +95,9 @@ class ObstacleMap:
                              f"and blocks of {settings.block_px}")
         self._pooled = np.empty((grid.height, grid.width), dtype=np.uint16)
         self.prob = np.full(region.shape, settings.prior, dtype=np.float32)
+        self.known = np.zeros(region.shape, dtype=np.float32)
+        """Knowledge of free space per bin: 1 = seen free just now (or swept by the body), decaying
+        out of view toward 0 = unknown (never seen, seen occupied, or not confirmed for long)."""
         self._next = np.empty_like(self.prob)
         self.hits = np.zeros(region.shape, dtype=np.int16)  # pooled frames have at most 160 x 120 points
         self.observed = np.zeros(region.shape, dtype=np.int8)
@@ -104,15 +117,20 @@ class ObstacleMap:
         expected_px = region.d_psi_rad * grid.fx * region.d_z_m * grid.fy / self.ring_rho
         self._ring_threshold = np.maximum(settings.min_hits, settings.hit_fraction * expected_px)
         self._upd = np.array([settings.p_detect, settings.p_false_alarm, settings.eps, settings.min_valid_fraction,
-                              settings.free_margin_m], dtype=np.float64)
+                              settings.free_margin_m, settings.no_return_free_m], dtype=np.float64)
         self.pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
         self._blind_rho = camera.range_min_m + float(np.linalg.norm(camera.p_q_c_m)) + settings.blind_margin_m
         self._heading = 0.0
         self._spread_var = 0.0
         self.recentres = 0
+        self.odometry = np.zeros(3)
+        """(x, y, yaw) of the vehicle in the map's own world frame (H when the map was created), from
+        the same estimated motion as the map: where a consumer stores a place it wants to remember."""
 
     def reset(self) -> None:
         self.prob.fill(self.settings.prior)
+        self.known.fill(0.0)
+        self.odometry[:] = 0.0
         self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
         self._heading = 0.0
         self._spread_var = 0.0
@@ -147,11 +165,20 @@ class ObstacleMap:
             depth_mm = self._pooled
         k.measure(depth_mm, self._ray_x, self._ray_y, R_gc, t_g, self._geo, meas, self.hits, self._block_min,
                   self._block_valid, self._scratch, self._bin_of_pixel)
-        detections, free = k.bof_update(self.prob, self.hits, self._block_min, self._block_valid,
+        detections, free = k.bof_update(self.prob, self.known, self.hits, self._block_min, self._block_valid,
                                         np.ascontiguousarray(R_gc.T), t_g, self._geo, meas, self._upd, self.ring_rho,
                                         self._ring_threshold, self.sector_cos, self.sector_sin, self.layer_z,
                                         self.observed)
+        self.mark_footprint_free()
         return UpdateStats(int(detections), int(free), int(self._block_valid.sum()))
+
+    def mark_footprint_free(self) -> None:
+        """The bins the vehicle's body occupies now are known free (it is there)."""
+        s = self.settings
+        # Every layer the body reaches into, whole: the avoidance asks for knowledge over the body's height.
+        reach = s.body_half_height_m + 0.5 * self.region.d_z_m
+        k.mark_footprint_free(self.known, self.pose, s.body_radius_m, -reach, reach, self.ring_rho, self.sector_cos,
+                              self.sector_sin, self.layer_z)
 
     def predict(self, velocity_h_mps: tuple[float, float, float], yaw_rate_radps: float, dt_s: float,
                 velocity_sigma_mps: float = 0.0) -> None:
@@ -161,7 +188,12 @@ class ObstacleMap:
                 or not all(math.isfinite(v) for v in (*velocity_h_mps, yaw_rate_radps))):
             raise ValueError("predict needs finite velocity, yaw rate and dt >= 0")
         s = self.settings
-        self.pose[:3] += self._grid_from_h() @ (np.asarray(velocity_h_mps, dtype=float) * dt_s)
+        step_h = np.asarray(velocity_h_mps, dtype=float) * dt_s
+        self.pose[:3] += self._grid_from_h() @ step_h
+        c, sn = math.cos(self.odometry[2]), math.sin(self.odometry[2])
+        self.odometry[0] += c * step_h[0] - sn * step_h[1]
+        self.odometry[1] += sn * step_h[0] + c * step_h[1]
+        self.odometry[2] += yaw_rate_radps * dt_s
         self._heading += yaw_rate_radps * dt_s
         self.pose[3], self.pose[4] = math.cos(self._heading), math.sin(self._heading)
         self._spread_var += (velocity_sigma_mps * dt_s) ** 2
@@ -169,6 +201,8 @@ class ObstacleMap:
         birth = 1.0 - (1.0 - s.birth_per_s) ** dt_s
         k.decay(self.prob, survival, birth, s.eps, self.pose, self._blind_rho, self.ring_rho, self.sector_cos,
                 self.sector_sin)
+        k.decay(self.known, s.known_survival_per_s ** dt_s, 0.0, 0.0, self.pose, self._blind_rho, self.ring_rho,
+                self.sector_cos, self.sector_sin)
         if math.hypot(self.pose[0], self.pose[1]) > s.recentre_m or abs(self.pose[2]) > s.recentre_m:
             self.recentre()
 
@@ -181,6 +215,11 @@ class ObstacleMap:
                   spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, s.prior, s.eps, self.ring_rho,
                   self.sector_cos, self.sector_sin, self.layer_z, s.recentre_nearest)
         self.prob, self._next = self._next, self.prob
+        # Knowledge moves with the same nearest-bin resampling; what enters S is unknown (0).
+        k.predict(self.known, self._next, self._geo, dx, dy, dz, self._heading,
+                  spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, 0.0, 0.0, self.ring_rho, self.sector_cos,
+                  self.sector_sin, self.layer_z, s.recentre_nearest)
+        self.known, self._next = self._next, self.known
         self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
         self._heading = 0.0
         self._spread_var = 0.0
@@ -203,7 +242,7 @@ class ObstacleMap:
     @property
     def nbytes(self) -> int:
         """The state and its double buffer, with the per-bin scratch (hits, observed)."""
-        return self.prob.nbytes + self._next.nbytes + self.hits.nbytes + self.observed.nbytes
+        return self.prob.nbytes + self.known.nbytes + self._next.nbytes + self.hits.nbytes + self.observed.nbytes
 
     @property
     def frame_scratch_nbytes(self) -> int:

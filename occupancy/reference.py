@@ -48,24 +48,43 @@ def block_statistics(depth_mm, block):
 
 
 def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, region, fx, fy, cx, cy, range_min, block,
-               threshold, p_d, p_fa, eps, min_valid_fraction, margin):
+               threshold, p_d, p_fa, eps, min_valid_fraction, margin, known=None, no_return_m=0.0):
+    """(new prob, detected, free, new known): the kernel's rules, vectorised.
+
+    Detections only beyond the minimum range; free space beyond it in blocks with enough valid pixels,
+    and closer than it (in front of the camera) only in blocks whose pixels are all valid.
+    """
     c = region.centres_h() - t_h
     pc = c @ R_ch.T
     with np.errstate(divide="ignore", invalid="ignore"):
         u = fx * pc[..., 0] / pc[..., 2] + cx
         v = fy * pc[..., 1] / pc[..., 2] + cy
     n_bv, n_bu = block_min.shape
-    in_view = (pc[..., 2] >= range_min) & (u >= 0) & (v >= 0) & (u < n_bu * block) & (v < n_bv * block)
-    detected = in_view & (hits >= threshold[:, None, None])
-    bu = np.clip(np.where(in_view, u, 0).astype(int) // block, 0, n_bu - 1)
-    bv = np.clip(np.where(in_view, v, 0).astype(int) // block, 0, n_bv - 1)
-    free = in_view & ~detected & (block_valid[bv, bu] >= min_valid_fraction * block * block) \
-        & (pc[..., 2] + margin < block_min[bv, bu])
+    in_front = (pc[..., 2] > 0) & (u >= 0) & (v >= 0) & (u < n_bu * block) & (v < n_bv * block)
+    beyond = pc[..., 2] >= range_min
+    detected = in_front & beyond & (hits >= threshold[:, None, None])
+    bu = np.clip(np.where(in_front, u, 0).astype(int) // block, 0, n_bu - 1)
+    bv = np.clip(np.where(in_front, v, 0).astype(int) // block, 0, n_bv - 1)
+    needed = np.where(beyond, min_valid_fraction * block * block, block * block)
+    free = in_front & ~detected & (block_valid[bv, bu] >= needed) & (pc[..., 2] + margin < block_min[bv, bu])
     p = prob.astype(np.float64)
     p_det = p_d * p / (p_d * p + p_fa * (1 - p))
     p_free = (1 - p_d) * p / ((1 - p_d) * p + (1 - p_fa) * (1 - p))
     out = np.where(detected, p_det, np.where(free, p_free, p))
-    return np.where(detected | free, np.clip(out, eps, 1 - eps), p), detected, free
+    in_front_of = in_front & ~detected & (pc[..., 2] + margin < block_min[bv, bu])
+    open_space = in_front_of & ~free & (pc[..., 2] <= no_return_m)
+    new_known = None if known is None else np.where(detected, 0.0, np.where(free | open_space, 1.0, known))
+    return np.where(detected | free, np.clip(out, eps, 1 - eps), p), detected, free, new_known
+
+
+def footprint_free(known, region: Region, pose, radius, z_lo, z_hi):
+    """The kernel mark_footprint_free: known = 1 inside the body (around the pose in the grid)."""
+    c = region.centres_h()
+    ex, ey = c[..., 0] - pose[0], c[..., 1] - pose[1]
+    hx, hy = pose[3] * ex + pose[4] * ey, -pose[4] * ex + pose[3] * ey
+    hz = c[..., 2] - pose[2]
+    inside = (hx * hx + hy * hy < radius * radius) & (hz > z_lo) & (hz < z_hi)
+    return np.where(inside, 1.0, known)
 
 
 def sample(prob, region: Region, x, y, z, outside, nearest=False):

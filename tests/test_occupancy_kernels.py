@@ -68,19 +68,27 @@ def test_bof_update_matches_the_reference(seed):
     rng = np.random.default_rng(10 + seed)
     obstacle_map = ObstacleMap()
     obstacle_map.prob[:] = random_map(rng, 0.3)
-    before = obstacle_map.prob.copy()
-    depth = random_depth(rng, obstacle_map.camera, invalid=0.1)
+    obstacle_map.known[:] = rng.uniform(0.0, 1.0, obstacle_map.known.shape)
+    before, known_before = obstacle_map.prob.copy(), obstacle_map.known.copy()
+    depth = random_depth(rng, obstacle_map.camera, invalid=0.1 if seed % 2 else 0.0)
     obstacle_map.update(depth, 0.05, -0.03, 1.0)
     grid, s = obstacle_map.grid_camera, obstacle_map.settings
     R_hc, t_h = obstacle_map.camera.pose_h(0.05, -0.03)
     pooled = np.empty((grid.height, grid.width), np.uint16)
     k.pool_min(depth, 2, pooled)
     block_min, block_valid = ref.block_statistics(pooled, s.block_px)
-    expected, _, _ = ref.bof_update(before, obstacle_map.hits, block_min, block_valid, R_hc.T, t_h, REGION, grid.fx,
-                                    grid.fy, grid.cx, grid.cy, grid.range_min_m, s.block_px,
-                                    obstacle_map._ring_threshold, s.p_detect, s.p_false_alarm, s.eps,  # noqa: SLF001
-                                    s.min_valid_fraction, s.free_margin_m)
+    expected, _, free, known = ref.bof_update(
+        before, obstacle_map.hits, block_min, block_valid, R_hc.T, t_h, REGION, grid.fx, grid.fy, grid.cx, grid.cy,
+        grid.range_min_m, s.block_px, obstacle_map._ring_threshold, s.p_detect, s.p_false_alarm, s.eps,  # noqa: SLF001
+        s.min_valid_fraction, s.free_margin_m, known_before, s.no_return_free_m)
     np.testing.assert_allclose(obstacle_map.prob, expected, rtol=1e-5, atol=1e-7)
+    known = ref.footprint_free(known, REGION, obstacle_map.pose, s.body_radius_m, -s.body_half_height_m,
+                               s.body_half_height_m)
+    np.testing.assert_allclose(obstacle_map.known, known, atol=1e-7)
+    c = REGION.centres_h() - t_h
+    depth_c = (c @ R_hc)[..., 2]
+    if seed % 2 == 0:  # no invalid pixels: the blind cone is seen free in front of the camera too
+        assert np.any(free & (depth_c < grid.range_min_m))
 
 
 def test_pooling_keeps_the_nearest_valid_depth():

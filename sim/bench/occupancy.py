@@ -141,7 +141,7 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         hits = ref.measure(pooled, rays, R_gc, t_g, region, grid.range_min_m, grid.range_max_m,
                            1.0 - s.floor_margin_m + offset[2], -math.inf)
         block_min, block_valid = ref.block_statistics(pooled, s.block_px)
-        prob, _, _ = ref.bof_update(prob, hits, block_min, block_valid, R_gc.T, t_g, region, grid.fx, grid.fy,
+        prob, _, _, _ = ref.bof_update(prob, hits, block_min, block_valid, R_gc.T, t_g, region, grid.fx, grid.fy,
                                     grid.cx, grid.cy, grid.range_min_m, s.block_px, m._ring_threshold,  # noqa: SLF001
                                     s.p_detect, s.p_false_alarm, s.eps, s.min_valid_fraction, s.free_margin_m)
         times.append((time.perf_counter() - started) * 1e3)

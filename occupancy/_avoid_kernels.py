@@ -1,0 +1,296 @@
+"""numba kernels of the avoidance (occupancy/avoidance.py); only @kernel code lives here.
+
+The avoidance works on columns: the bins of one ring and sector of S, summarised over the vertical
+interval the body sweeps for each climb candidate ("slice"). A column row is
+[x, y (H), half (its horizontal half-diagonal), occupied bits, unknown bits, occupied-at-the-end bits],
+bit c for slice c.
+NumPy references: occupancy/reference.py (tests only).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from filters.jit import kernel
+
+C_X, C_Y, C_HALF, C_OCC, C_UNK, C_OCC_END = range(6)
+COLUMN_SIZE = 6
+
+
+@kernel
+def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, f_known, ring_rho, ring_half,
+                   sector_cos, sector_sin, layer_z, out):
+    """Columns within `reach` of the vehicle that hold something that is not known free, per slice.
+
+    Slice c is a row of `slices`: (lo, hi) for obstacles over the whole climb, (lo, hi) for
+    knowledge, (lo, hi) for obstacles at the climb's end height, in H (z down). The column is
+    occupied in slice c when one of its bins in the obstacle interval has p > p_occ (and "occupied
+    at the end" likewise in the end interval: beyond where the climb is done, only that matters), else
+    unknown when one of its bins in the knowledge interval (the body itself, without the margin: the
+    camera cannot see the margin right beside the body) has known < f_known. Bins below `floor_z`
+    (the floor, with its margin) and above `ceiling_z` are not the vehicle's business. Only columns
+    with some bit set are written; returns how many (all of them: `out` has a row per column).
+    """
+    n_rho, n_psi, n_z = prob.shape
+    n_slices = slices.shape[0]
+    offset = math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
+    count = 0
+    for i in range(n_rho):
+        rho = ring_rho[i]
+        if rho - ring_half[i] > reach + offset:
+            break
+        for j in range(n_psi):
+            gx, gy = rho * sector_cos[j] - pose[0], rho * sector_sin[j] - pose[1]
+            hx, hy = pose[3] * gx + pose[4] * gy, -pose[4] * gx + pose[3] * gy
+            if hx * hx + hy * hy > reach * reach:
+                continue
+            occ_bits = 0
+            unk_bits = 0
+            end_bits = 0
+            for c in range(n_slices):
+                lo, hi = max(slices[c, 0], ceiling_z), min(slices[c, 1], floor_z)
+                known_lo, known_hi = max(slices[c, 2], ceiling_z), min(slices[c, 3], floor_z)
+                end_lo, end_hi = max(slices[c, 4], ceiling_z), min(slices[c, 5], floor_z)
+                occupied = False
+                unknown = False
+                for k in range(n_z):
+                    hz = layer_z[k] - pose[2]
+                    if hz < lo or hz > hi:
+                        continue
+                    if prob[i, j, k] > p_occ:
+                        occupied = True
+                        if end_lo <= hz <= end_hi:
+                            end_bits |= 1 << c
+                    elif known_lo <= hz <= known_hi and known[i, j, k] < f_known:
+                        unknown = True
+                if occupied:
+                    occ_bits |= 1 << c
+                elif unknown:
+                    unk_bits |= 1 << c
+            if occ_bits or unk_bits:
+                out[count, C_X] = hx
+                out[count, C_Y] = hy
+                out[count, C_HALF] = ring_half[i]
+                out[count, C_OCC] = occ_bits
+                out[count, C_UNK] = unk_bits
+                out[count, C_OCC_END] = end_bits
+                count += 1
+    return count
+
+
+@kernel
+def _contact(a, lateral, radius):
+    """How far a disc of `radius` moving along +a travels before it touches a point at (a, lateral):
+    inf if it never does; -1 if it is already within `radius` and moving toward it."""
+    if abs(lateral) >= radius:
+        return math.inf
+    run = a - math.sqrt(radius * radius - lateral * lateral)
+    if run >= 0.0:
+        return run
+    return -1.0 if a > 0.0 else math.inf
+
+
+@kernel
+def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, standoff, view_cos, max_run, climb_run,
+          l_free, l_end, l_known):
+    """For every direction d and slice c: how far the body can move straight along d.
+
+    l_free[d, c]: before a disc of r_plan + half touches an occupied column (one it is already within
+    r_plan of may be approached to r_hard + half, so a vehicle a little too close can still slide
+    away along it), and, for an occupied column in the camera's view (cosine of its bearing from X_H
+    above `view_cos`) straight on the path, before coming closer than `standoff` along the path: the
+    camera must keep seeing what the vehicle stopped in front of. l_known[d, c]: before the body's
+    front (r_front ahead of its centre) reaches a column on its centre line (within r_known + half)
+    that is not known free. Both start at `max_run` (the edge of what the map can tell). A column
+    further along the path than climb_run[c] (where slice c's climb is done) counts as occupied only
+    if it is at the end height: a climb goes over what it has risen above by then. l_end[d, c]: the
+    same as l_free for the obstacles at slice c's end height alone (is the way open up there?).
+    """
+    n_dir = dir_cos.shape[0]
+    n_slices = l_free.shape[1]
+    for d in range(n_dir):
+        for c in range(n_slices):
+            l_free[d, c] = max_run
+            l_end[d, c] = max_run
+            l_known[d, c] = max_run
+    for o in range(count):
+        x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
+        occ_bits, unk_bits, end_bits = int(cols[o, C_OCC]), int(cols[o, C_UNK]), int(cols[o, C_OCC_END])
+        dist = math.sqrt(x * x + y * y)
+        in_view = dist > 0.0 and x / dist > view_cos
+        for d in range(n_dir):
+            c_d, s_d = dir_cos[d], dir_sin[d]
+            a = x * c_d + y * s_d
+            if a <= -(r_plan + half):
+                continue  # behind: moving along d only increases the distance
+            lateral = -x * s_d + y * c_d
+            # The body's front reaches a point of the centre line r_front before its centre does.
+            # (A point the front already reaches is where the body is now: not a constraint.)
+            run_known = a - r_front if abs(lateral) < r_known + half and a > r_front else math.inf
+            if occ_bits:
+                run = _contact(a, lateral, r_plan + half)
+                if run < 0.0:
+                    run = _contact(a, lateral, r_hard + half)
+                    run = 0.0 if run < 0.0 else run
+                if in_view and run < math.inf:
+                    run = min(run, max(a - standoff, 0.0))
+                for c in range(n_slices):
+                    if end_bits & (1 << c) and run < l_end[d, c]:
+                        l_end[d, c] = run
+                    bits = end_bits if a - half > climb_run[c] else occ_bits
+                    if bits & (1 << c):
+                        if run < l_free[d, c]:
+                            l_free[d, c] = run
+                        if run_known < l_known[d, c]:
+                            l_known[d, c] = run_known
+            if unk_bits:
+                for c in range(n_slices):
+                    if unk_bits & (1 << c) and run_known < l_known[d, c]:
+                        l_known[d, c] = run_known
+
+
+@kernel
+def _heap_push(heap_cost, heap_node, size, cost, node):
+    i = size
+    heap_cost[i] = cost
+    heap_node[i] = node
+    while i > 0:
+        parent = (i - 1) // 2
+        if heap_cost[parent] <= heap_cost[i]:
+            break
+        heap_cost[parent], heap_cost[i] = heap_cost[i], heap_cost[parent]
+        heap_node[parent], heap_node[i] = heap_node[i], heap_node[parent]
+        i = parent
+    return size + 1
+
+
+@kernel
+def _heap_pop(heap_cost, heap_node, size):
+    cost, node = heap_cost[0], heap_node[0]
+    size -= 1
+    heap_cost[0], heap_node[0] = heap_cost[size], heap_node[size]
+    i = 0
+    while True:
+        left, right, smallest = 2 * i + 1, 2 * i + 2, i
+        if left < size and heap_cost[left] < heap_cost[smallest]:
+            smallest = left
+        if right < size and heap_cost[right] < heap_cost[smallest]:
+            smallest = right
+        if smallest == i:
+            break
+        heap_cost[smallest], heap_cost[i] = heap_cost[i], heap_cost[smallest]
+        heap_node[smallest], heap_node[i] = heap_node[i], heap_node[smallest]
+        i = smallest
+    return cost, node, size
+
+
+@kernel
+def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goal_y, prev_x, prev_y, keep_m,
+         kappa, min_gain_m, lookahead_m, grid, dist, pred, heap_cost, heap_node, out):
+    """The way toward the operator's goal through space the map has seen free (slice 0), on a raster in H.
+
+    A square raster of (2 half_cells + 1)^2 cells of cell_m around the vehicle: a cell within
+    r_hard + half of an occupied column is blocked, within r_soft + half it costs `soft_cost` times
+    its length (the plan keeps its distance where it can); a cell on an unknown column is blocked
+    too: a passage is one the map holds, not a hope. Dijkstra from the vehicle's cell, then
+    the target: the reachable cell with the least |cell - goal| + kappa * path length; the previous
+    target (prev_x, prev_y; NaN for none) is kept while it is reachable and no more than keep_m
+    worse, so the side chosen around an obstacle does not flip. out = [found, target x, y, lookahead
+    x, y, gain]: found is 0 when no reachable cell comes min_gain_m closer to the goal than the
+    vehicle is (no way). The lookahead point is the first point of the path lookahead_m from the vehicle.
+    """
+    n = 2 * half_cells + 1
+    for a in range(n):
+        for b in range(n):
+            grid[a, b] = 0
+    span = half_cells * cell_m
+    for o in range(count):
+        x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
+        if not int(cols[o, C_OCC]) & 1:
+            if int(cols[o, C_UNK]) & 1:  # unknown: the cells the column covers are not a way
+                reach = half + 0.5 * cell_m
+                lo_a = max(int(math.ceil((x - reach) / cell_m)) + half_cells, 0)
+                hi_a = min(int(math.floor((x + reach) / cell_m)) + half_cells, n - 1)
+                lo_b = max(int(math.ceil((y - reach) / cell_m)) + half_cells, 0)
+                hi_b = min(int(math.floor((y + reach) / cell_m)) + half_cells, n - 1)
+                for a in range(lo_a, hi_a + 1):
+                    for b in range(lo_b, hi_b + 1):
+                        grid[a, b] = 2
+            continue
+        outer = r_soft + half
+        if abs(x) > span + outer or abs(y) > span + outer:
+            continue
+        hard2 = (r_hard + half) ** 2
+        lo_a = max(int(math.floor((x - outer) / cell_m)) + half_cells, 0)
+        hi_a = min(int(math.ceil((x + outer) / cell_m)) + half_cells, n - 1)
+        lo_b = max(int(math.floor((y - outer) / cell_m)) + half_cells, 0)
+        hi_b = min(int(math.ceil((y + outer) / cell_m)) + half_cells, n - 1)
+        for a in range(lo_a, hi_a + 1):
+            cx = (a - half_cells) * cell_m - x
+            for b in range(lo_b, hi_b + 1):
+                cy = (b - half_cells) * cell_m - y
+                d2 = cx * cx + cy * cy
+                if d2 < hard2:
+                    grid[a, b] = 2
+                elif d2 < outer * outer and grid[a, b] == 0:
+                    grid[a, b] = 1
+    for a in range(n):
+        for b in range(n):
+            dist[a, b] = math.inf
+            pred[a, b] = -1
+    start = half_cells * n + half_cells
+    dist[half_cells, half_cells] = 0.0
+    grid[half_cells, half_cells] = 0  # the vehicle is where it is
+    size = _heap_push(heap_cost, heap_node, 0, 0.0, start)
+    diagonal = math.sqrt(2.0) * cell_m
+    while size > 0:
+        cost, node, size = _heap_pop(heap_cost, heap_node, size)
+        a, b = node // n, node % n
+        if cost > dist[a, b]:
+            continue
+        for da in range(-1, 2):
+            for db in range(-1, 2):
+                if da == 0 and db == 0:
+                    continue
+                na, nb = a + da, b + db
+                if na < 0 or nb < 0 or na >= n or nb >= n or grid[na, nb] == 2:
+                    continue
+                length = diagonal if da != 0 and db != 0 else cell_m
+                if grid[na, nb] == 1:
+                    length *= soft_cost
+                new = cost + length
+                if new < dist[na, nb]:
+                    dist[na, nb] = new
+                    pred[na, nb] = node
+                    size = _heap_push(heap_cost, heap_node, size, new, na * n + nb)
+    best, best_score = start, math.inf
+    for a in range(n):
+        for b in range(n):
+            if dist[a, b] < math.inf:
+                gx, gy = (a - half_cells) * cell_m - goal_x, (b - half_cells) * cell_m - goal_y
+                score = math.sqrt(gx * gx + gy * gy) + kappa * dist[a, b]
+                if score < best_score:
+                    best, best_score = a * n + b, score
+    if not math.isnan(prev_x):
+        pa, pb = int(round(prev_x / cell_m)) + half_cells, int(round(prev_y / cell_m)) + half_cells
+        if 0 <= pa < n and 0 <= pb < n and dist[pa, pb] < math.inf:
+            gx, gy = (pa - half_cells) * cell_m - goal_x, (pb - half_cells) * cell_m - goal_y
+            if math.sqrt(gx * gx + gy * gy) + kappa * dist[pa, pb] <= best_score + keep_m:
+                best = pa * n + pb
+    ta, tb = best // n, best % n
+    tx, ty = (ta - half_cells) * cell_m, (tb - half_cells) * cell_m
+    gain = math.sqrt(goal_x * goal_x + goal_y * goal_y) - math.sqrt((tx - goal_x) ** 2 + (ty - goal_y) ** 2)
+    out[0] = 1.0 if gain >= min_gain_m else 0.0
+    out[1], out[2], out[5] = tx, ty, gain
+    # Walk back from the target; the lookahead point is the path's first cell lookahead_m away.
+    node = best
+    look = best
+    while node != start and node >= 0:
+        a, b = node // n, node % n
+        if dist[a, b] >= lookahead_m:
+            look = node
+        node = pred[a, b]
+    la, lb = look // n, look % n
+    out[3], out[4] = (la - half_cells) * cell_m, (lb - half_cells) * cell_m

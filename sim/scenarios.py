@@ -1,0 +1,209 @@
+"""The scenario suite's runner: fly every scene over several seeds, with and without its obstacles, and report.
+
+    python -m sim.scenarios run [--seeds N] [--jobs J] [--out FILE.md] [PATH ...]
+
+PATH: scene files or folders of them (default: every scenarios/*.toml). Each scene is flown over
+seeds scene.seed + k, k < N (5 by default), through sim/flight.py, once with its obstacles and
+once without (same seed, same disturbances: the reference time). One progress line per flight;
+then a table per scene (docs/scenarios.md says what each column means), written to FILE.md too.
+
+Exit codes: 0 all held; 1 a collision (obstacle, ceiling or floor), an error inside the product,
+or a completion missed in a scene that expects one; 78 a scene file is invalid (one line per
+problem, naming the dotted field), like the daemon's configuration.
+"""
+
+from __future__ import annotations
+
+import argparse
+import multiprocessing
+import os
+import statistics
+import sys
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+from companiond.config import EX_CONFIG
+from sim.flight import IDEAL, FlightResult, Realism, fly_scene
+from sim.scene import Scene, SceneError, load_scene
+
+DEFAULT_FOLDER = Path(__file__).resolve().parent.parent / "scenarios"
+DEFAULT_SEEDS = 5
+
+
+@dataclass(frozen=True, slots=True)
+class Job:
+    scene: Scene
+    seed: int
+    with_obstacles: bool
+    realism: Realism
+
+
+def scene_paths(paths: Iterable[str | Path]) -> list[Path]:
+    """Scene files named, or found in the folders named (sorted *.toml); the default folder if none."""
+    found: list[Path] = []
+    for entry in [Path(p) for p in paths] or [DEFAULT_FOLDER]:
+        found.extend(sorted(entry.glob("*.toml")) if entry.is_dir() else [entry])
+    return found
+
+
+def load_scenes(paths: Iterable[Path]) -> list[Scene]:
+    """Every scene, or SceneError listing the problems of every bad file (and duplicate names) at once."""
+    scenes, problems = [], []
+    for path in paths:
+        try:
+            scenes.append(load_scene(path))
+        except SceneError as exc:
+            problems.extend(f"{exc.source}: {line}" if not line.startswith(exc.source) else line
+                            for line in exc.problems)
+    names = [s.name for s in scenes]
+    problems.extend(f"scene name {name!r} is used by more than one file" for name in sorted(set(names))
+                    if names.count(name) > 1)
+    if problems:
+        raise SceneError("scenarios", problems)
+    return scenes
+
+
+def _fly(job: Job) -> FlightResult:
+    return fly_scene(job.scene, job.seed, job.with_obstacles, realism=job.realism)
+
+
+def fly_all(scenes: list[Scene], seeds: int, jobs: int = 1, progress: bool = False,
+            realism: Realism = Realism()) -> list[FlightResult]:
+    """Every flight (obstacles and obstacle-free reference) of every scene; in `jobs` processes if > 1."""
+    work = [Job(scene, scene.seed + k, with_obstacles, realism) for scene in scenes for k in range(seeds)
+            for with_obstacles in (True, False)]
+    results: list[FlightResult] = []
+    started = time.perf_counter()
+    if jobs > 1:
+        with multiprocessing.get_context("spawn").Pool(jobs) as pool:
+            for result in pool.imap_unordered(_fly, work):
+                results.append(result)
+                if progress:
+                    _progress(result, len(results), len(work), started)
+    else:
+        for job in work:
+            results.append(_fly(job))
+            if progress:
+                _progress(results[-1], len(results), len(work), started)
+    order = {(j.scene.name, j.seed, j.with_obstacles): i for i, j in enumerate(work)}
+    return sorted(results, key=lambda r: order[(r.scene, r.seed, r.with_obstacles)])
+
+
+def _progress(r: FlightResult, done: int, total: int, started: float) -> None:
+    kind = "obstacles" if r.with_obstacles else "free     "
+    outcome = ("ERROR " + (r.error or "")) if r.error else (
+        f"completed {r.time_s:5.1f} s" if r.completed else f"not completed ({r.waypoints_reached} wp)")
+    print(f"[scenarios {done:3d}/{total} {time.perf_counter() - started:6.0f} s] {r.scene:24s} seed {r.seed:3d} "
+          f"{kind} {outcome}, clearance {r.min_clearance_m:+.2f} m, stall {r.longest_stall_s:4.1f} s "
+          f"({r.frames} frames in {r.wall_s:.1f} s)", flush=True)
+
+
+@dataclass(frozen=True, slots=True)
+class SceneSummary:
+    scene: Scene
+    flights: list[FlightResult]
+    references: list[FlightResult]
+
+    @property
+    def collisions(self) -> int:
+        return sum(f.collided or f.floor_contact for f in self.flights)
+
+    @property
+    def errors(self) -> int:
+        return sum(f.error is not None for f in self.flights)
+
+    @property
+    def completed(self) -> int:
+        return sum(f.completed for f in self.flights)
+
+    @property
+    def failed(self) -> bool:
+        missed = self.scene.expect_complete and self.completed < len(self.flights)
+        return bool(self.collisions or self.errors or missed)
+
+    def time_ratio(self) -> float | None:
+        """Median over the seeds completed both ways of time with obstacles / time without."""
+        free = {r.seed: r.time_s for r in self.references}
+        ratios = [f.time_s / t for f in self.flights if f.time_s is not None and (t := free.get(f.seed))]
+        return statistics.median(ratios) if ratios else None
+
+
+def summarise(scenes: list[Scene], results: list[FlightResult]) -> list[SceneSummary]:
+    return [SceneSummary(s, [r for r in results if r.scene == s.name and r.with_obstacles],
+                         [r for r in results if r.scene == s.name and not r.with_obstacles]) for s in scenes]
+
+
+def table(summaries: list[SceneSummary]) -> str:
+    """The report's Markdown table, one row per scene."""
+    lines = ["| scene | expect | seeds | collisions | completed | time / free (median) | min clearance | "
+             "min floor | longest stall | errors |", "|---|---|---|---|---|---|---|---|---|---|"]
+    for s in summaries:
+        n = len(s.flights)
+        ratio = s.time_ratio()
+        floors = [f.min_floor_m for f in s.flights if f.min_floor_m is not None]
+        completed = f"{s.completed}/{n}" if s.scene.expect_complete else f"({s.completed}/{n})"
+        lines.append(
+            f"| {s.scene.name} | {'complete' if s.scene.expect_complete else 'trap'} | {n} | {s.collisions} | "
+            f"{completed} | {'-' if ratio is None else f'{ratio:.2f}'} | "
+            f"{min(f.min_clearance_m for f in s.flights):+.2f} m | "
+            f"{f'{min(floors):.2f} m' if floors else '-'} | {max(f.longest_stall_s for f in s.flights):.1f} s | "
+            f"{s.errors} |")
+    return "\n".join(lines)
+
+
+def failures(summaries: list[SceneSummary]) -> list[str]:
+    """One line per failed flight: what went wrong, when and where (scene frame)."""
+    lines = []
+    for s in summaries:
+        for f in s.flights:
+            what = [w for w, bad in (("collision", f.collided), ("floor contact", f.floor_contact),
+                                     (f"error: {f.error}", f.error is not None),
+                                     ("not completed", s.scene.expect_complete and not f.completed)) if bad]
+            if what:
+                x, y, z = f.min_clearance_at_m
+                lines.append(f"- {s.scene.name} seed {f.seed}: {', '.join(what)}; min clearance "
+                             f"{f.min_clearance_m:+.2f} m at t = {f.min_clearance_at_s:.1f} s, ({x:.2f}, {y:.2f}, "
+                             f"{z:.2f}) m; {f.waypoints_reached}/{len(s.scene.operator.waypoints_m)} waypoints")
+    return lines
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sim.scenarios", description=__doc__.split("\n")[0])
+    commands = parser.add_subparsers(dest="command", required=True)
+    run = commands.add_parser("run", help="fly the scenes and print the table")
+    run.add_argument("paths", nargs="*", help="scene files or folders (default: scenarios/)")
+    run.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per scene (default 5)")
+    run.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
+    run.add_argument("--out", type=Path, help="also write the report (Markdown) here")
+    run.add_argument("--realism", choices=("default", "ideal"), default="default",
+                     help="ideal: perfect estimates and camera, instant response (to tell method from robustness)")
+    args = parser.parse_args(argv)
+    if args.seeds < 1 or args.jobs < 1:
+        parser.error("--seeds and --jobs must be at least 1")
+    try:
+        scenes = load_scenes(scene_paths(args.paths))
+    except SceneError as exc:
+        print("\n".join(exc.problems), file=sys.stderr)
+        return EX_CONFIG
+    started = time.perf_counter()
+    realism = IDEAL if args.realism == "ideal" else Realism()
+    results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=realism)
+    wall = time.perf_counter() - started
+    summaries = summarise(scenes, results)
+    flown = sum(r.flown_s for r in results)
+    frames = sum(r.frames for r in results)
+    report = "\n".join([table(summaries), "",
+                        f"{len(results)} flights ({len(scenes)} scenes x {args.seeds} seeds, with and without "
+                        f"obstacles, {args.realism} realism), {flown:.0f} s simulated in {wall:.0f} s of wall time with {args.jobs} "
+                        f"process(es); {1000.0 * sum(r.wall_s for r in results) / frames:.1f} ms per frame.",
+                        *(["", "Failures:", *failures(summaries)] if any(s.failed for s in summaries) else [])])
+    print(report)
+    if args.out is not None:
+        args.out.write_text(report + "\n", encoding="utf-8")
+    return 1 if any(s.failed for s in summaries) else 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
