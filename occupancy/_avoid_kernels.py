@@ -11,8 +11,6 @@ from __future__ import annotations
 
 import math
 
-import numpy as np
-
 from filters.jit import kernel
 
 C_X, C_Y, C_HALF, C_OCC, C_UNK, C_OCC_END = range(6)

@@ -421,62 +421,6 @@ def collision_probability(prob, pose, restricted_rho, z_lo, z_hi, ring_rho, sect
 
 
 @kernel
-def near_obstacles(prob, pose, p_min, reach_rho, z_lo, z_hi, ring_rho, sector_cos, sector_sin, layer_z, out):
-    """Bins with p > p_min within reach of the vehicle: rows (x, y, z in H, log(1 - p)).
-
-    Returns how many bins qualify, all of them, even when `out` has fewer rows (those beyond are not
-    written): the caller compares the count with its buffer, so an obstacle is never left out unnoticed.
-    """
-    n_rho, n_psi, n_z = prob.shape
-    limit = reach_rho + math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
-    count = 0
-    for i in range(n_rho):
-        rho = ring_rho[i]
-        if rho > limit:
-            break
-        for j in range(n_psi):
-            hx, hy, _ = _to_h(pose, rho * sector_cos[j], rho * sector_sin[j], 0.0)
-            if hx * hx + hy * hy > reach_rho * reach_rho:
-                continue
-            for k in range(n_z):
-                p = prob[i, j, k]
-                hz = layer_z[k] - pose[2]
-                if p > p_min and z_lo <= hz <= z_hi:
-                    if count < out.shape[0]:
-                        out[count, 0] = hx
-                        out[count, 1] = hy
-                        out[count, 2] = hz
-                        out[count, 3] = math.log1p(-p)
-                    count += 1
-    return count
-
-
-@kernel
-def candidate_costs(obstacles, count, displacements, restricted_rho, z_min, z_max, w_t, costs):
-    """Paper (21), collision part: sum over steps of w_t (1 - prod over S_R of (1 - p)).
-
-    displacements: (n_candidates, n_steps, 3) vehicle displacement at each step; an obstacle bin at
-    c enters S_R after a displacement delta when |c_xy - delta_xy| < restricted_rho and
-    z_min < c_z - delta_z < z_max. Adds into costs[n_candidates].
-    """
-    n_candidates, n_steps, _ = displacements.shape
-    r2 = restricted_rho * restricted_rho
-    for a in range(n_candidates):
-        total = 0.0
-        for t in range(n_steps):
-            dx, dy, dz = displacements[a, t, 0], displacements[a, t, 1], displacements[a, t, 2]
-            log_free = 0.0
-            for o in range(count):
-                ex = obstacles[o, 0] - dx
-                ey = obstacles[o, 1] - dy
-                ez = obstacles[o, 2] - dz
-                if ex * ex + ey * ey < r2 and z_min < ez < z_max:
-                    log_free += obstacles[o, 3]
-            total += w_t * -math.expm1(log_free)
-        costs[a] += total
-
-
-@kernel
 def repulsion(prob, pose, restricted_rho, width, z_lo, z_hi, p_min, gain, ring_rho, sector_cos, sector_sin, layer_z):
     """Paper (22): u_A = sum over S_O of -a p_i / (1 - prod(1 - p)) x_i / |x_i|, S_O = S_Rb bins with p > p_min.
 

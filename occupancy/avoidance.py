@@ -91,6 +91,9 @@ class AvoidanceSettings:
     floor_margin_m: float = 0.15
     """Bins within this of the floor (from the estimated ground distance) are the floor, not obstacles."""
     goal_distance_m: float = 2.5
+    open_run_m: float = 2.0
+    """The operator's direction is followed as it is while it is free of obstacles this far; closer,
+    the way planner decides (toward a passage seen early, not at the wall)."""
     plan_cell_m: float = 0.1
     plan_half_cells: int = 30
     soft_cost: float = 3.0
@@ -150,8 +153,13 @@ def stopping_speed(distance_m: np.ndarray, latency_s: float, brake_mps2: float) 
     return brake_mps2 * (np.sqrt(latency_s * latency_s + 2.0 * d / brake_mps2) - latency_s)
 
 
-def _wrap(angle: np.ndarray | float) -> np.ndarray | float:
-    return (np.asarray(angle) + math.pi) % (2.0 * math.pi) - math.pi
+def _wrap(angle: np.ndarray) -> np.ndarray:
+    """Angles into [-pi, pi)."""
+    return np.asarray((angle + math.pi) % (2.0 * math.pi) - math.pi)
+
+
+def _wrap_angle(angle: float) -> float:
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Avoidance:
@@ -266,7 +274,7 @@ class Avoidance:
         # The operator's direction is followed while obstacles let it be flown at the commanded speed;
         # otherwise the way the plan found (through space seen free) becomes the reference.
         command_dir = int(np.argmin(np.abs(_wrap(self._directions - heading))))
-        command_open = speed <= float(stopping_speed(self._l_free[command_dir, 0], s.latency_s, s.brake_mps2))
+        command_open = self._l_free[command_dir, 0] >= s.open_run_m
         if speed > 0.0 and not command_open:
             way, open_way = self._way(count, heading)
         else:
@@ -294,13 +302,15 @@ class Avoidance:
         # direction is open at the height it leads to: then the vehicle goes over or under.
         stop_base = s.w_rho if open_way else s.w_rho_blocked
         stop_vz = np.append(vz, 0.0)
-        opens = self._l_end[command_dir] >= float(stop_distance(speed, s.latency_s, s.brake_mps2))
-        climb_cost = np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base) + s.w_z * np.abs(self._climbs)
+        opens = self._l_end[command_dir] >= stop_distance(speed, s.latency_s, s.brake_mps2)
+        climb_cost = (np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base)
+                      + s.w_z * np.abs(self._climbs))
         climb_cost[0] = stop_base
-        stop_cost = np.append(np.where(self._vertical_clear(count), climb_cost, np.inf), stop_base + s.w_z * abs(command[2]))
+        stop_cost = np.append(np.where(self._vertical_clear(count), climb_cost, np.inf),
+                              stop_base + s.w_z * abs(command[2]))
         best_flat = int(np.argmin(cost))
         best_stop = int(np.argmin(stop_cost))
-        info = {"way": float(_wrap(way - heading)), "blocked": 0.0 if open_way else 1.0}
+        info = {"way": _wrap_angle(way - heading), "blocked": 0.0 if open_way else 1.0}
         if cost.flat[best_flat] < stop_cost[best_stop]:
             d, sc, c = np.unravel_index(best_flat, cost.shape)
             v = float(speeds[d, sc, c])

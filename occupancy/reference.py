@@ -149,9 +149,111 @@ def repulsion(prob, region, pose, p_min, gain):
     return tuple(-gain * (p[:, None] * unit).sum(axis=0) / joint)
 
 
-def candidate_costs(obstacles, displacements, restricted_rho, z_min, z_max, w_t):
-    """obstacles: (N, 4) rows (x, y, z, log(1 - p)); displacements (C, T, 3)."""
-    e = obstacles[None, None, :, :3] - displacements[:, :, None, :]
-    inside = (e[..., 0] ** 2 + e[..., 1] ** 2 < restricted_rho ** 2) & (e[..., 2] > z_min) & (e[..., 2] < z_max)
-    log_free = np.where(inside, obstacles[None, None, :, 3], 0.0).sum(axis=2)
-    return (w_t * -np.expm1(log_free)).sum(axis=1)
+def column_summary(prob, known, region, pose, reach, slices, floor_z, ceiling_z, p_occ, f_known, ring_half):
+    """The kernel's column rows (x, y, half, occupied bits, unknown bits, occupied-at-the-end bits),
+    in its scan order (ring, sector), vectorised over the layers."""
+    h = to_h(region, pose)
+    rows = []
+    z = h[0, 0, :, 2]
+    for i in range(region.n_rho):
+        for j in range(region.n_psi):
+            x, y = h[i, j, 0, 0], h[i, j, 0, 1]
+            if x * x + y * y > reach * reach:
+                continue
+            occ = unk = end = 0
+            for c, (lo, hi, klo, khi, elo, ehi) in enumerate(slices):
+                lo, hi, klo, khi = max(lo, ceiling_z), min(hi, floor_z), max(klo, ceiling_z), min(khi, floor_z)
+                elo, ehi = max(elo, ceiling_z), min(ehi, floor_z)
+                band = (z >= lo) & (z <= hi)
+                occupied = band & (prob[i, j] > p_occ)
+                if occupied.any():
+                    occ |= 1 << c
+                    if (occupied & (z >= elo) & (z <= ehi)).any():
+                        end |= 1 << c
+                elif (band & (z >= klo) & (z <= khi) & (known[i, j] < f_known)).any():
+                    unk |= 1 << c
+            if occ or unk:
+                rows.append((x, y, ring_half[i], occ, unk, end))
+    return np.array(rows).reshape(-1, 6)
+
+
+def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, standoff, view_cos, max_run, climb_run):
+    """(l_free, l_end, l_known): the kernel's straight-line runs, written point by point for clarity."""
+    n = len(directions)
+    l_free, l_end, l_known = (np.full((n, n_slices), float(max_run)) for _ in range(3))
+
+    def contact(a, lateral, radius):
+        if abs(lateral) >= radius:
+            return math.inf
+        run = a - math.sqrt(radius * radius - lateral * lateral)
+        return run if run >= 0 else (-1.0 if a > 0 else math.inf)
+
+    for x, y, half, occ, unk, end in cols:
+        occ, unk, end = int(occ), int(unk), int(end)
+        dist = math.hypot(x, y)
+        in_view = dist > 0 and x / dist > view_cos
+        for d, psi in enumerate(directions):
+            a = x * math.cos(psi) + y * math.sin(psi)
+            if a <= -(r_plan + half):
+                continue
+            lateral = -x * math.sin(psi) + y * math.cos(psi)
+            run_known = a - r_front if abs(lateral) < r_known + half and a > r_front else math.inf
+            run = math.inf
+            if occ:
+                run = contact(a, lateral, r_plan + half)
+                if run < 0:
+                    run = max(contact(a, lateral, r_hard + half), 0.0)
+                if in_view and run < math.inf:
+                    run = min(run, max(a - standoff, 0.0))
+            for c in range(n_slices):
+                bit = 1 << c
+                if end & bit:
+                    l_end[d, c] = min(l_end[d, c], run)
+                if (end if a - half > climb_run[c] else occ) & bit:
+                    l_free[d, c] = min(l_free[d, c], run)
+                    l_known[d, c] = min(l_known[d, c], run_known)
+                if unk & bit:
+                    l_known[d, c] = min(l_known[d, c], run_known)
+    return l_free, l_end, l_known
+
+
+def plan_raster(cols, cell_m, half_cells, r_hard, r_soft):
+    """The plan's raster: 2 blocked (an occupied column's hard zone, or an unknown column), 1 soft
+    (within r_soft of an occupied column), 0 free; the vehicle's own cell is free."""
+    n = 2 * half_cells + 1
+    a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
+    cx, cy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
+    grid = np.zeros((n, n), dtype=np.int8)
+    for x, y, half, occ, unk, _ in cols:
+        if int(occ) & 1:
+            d2 = (cx - x) ** 2 + (cy - y) ** 2
+            grid = np.where(d2 < (r_hard + half) ** 2, 2, np.where((d2 < (r_soft + half) ** 2) & (grid == 0), 1, grid))
+        elif int(unk) & 1:
+            reach = half + 0.5 * cell_m
+            grid = np.where((np.abs(cx - x) <= reach + 1e-12) & (np.abs(cy - y) <= reach + 1e-12), 2, grid)
+    grid[half_cells, half_cells] = 0
+    return grid
+
+
+def plan_distances(grid, cell_m, soft_cost):
+    """Dijkstra from the centre cell over 8 neighbours (heapq): the path cost to every cell (inf: unreachable)."""
+    import heapq
+
+    n = grid.shape[0]
+    c = n // 2
+    dist = np.full((n, n), math.inf)
+    dist[c, c] = 0.0
+    queue = [(0.0, c, c)]
+    while queue:
+        cost, a, b = heapq.heappop(queue)
+        if cost > dist[a, b]:
+            continue
+        for da in (-1, 0, 1):
+            for db in (-1, 0, 1):
+                na, nb = a + da, b + db
+                if (da or db) and 0 <= na < n and 0 <= nb < n and grid[na, nb] != 2:
+                    step = (math.sqrt(2.0) if da and db else 1.0) * cell_m * (soft_cost if grid[na, nb] == 1 else 1.0)
+                    if cost + step < dist[na, nb]:
+                        dist[na, nb] = cost + step
+                        heapq.heappush(queue, (cost + step, na, nb))
+    return dist

@@ -82,8 +82,8 @@ def test_bof_update_matches_the_reference(seed):
         grid.range_min_m, s.block_px, obstacle_map._ring_threshold, s.p_detect, s.p_false_alarm, s.eps,  # noqa: SLF001
         s.min_valid_fraction, s.free_margin_m, known_before, s.no_return_free_m)
     np.testing.assert_allclose(obstacle_map.prob, expected, rtol=1e-5, atol=1e-7)
-    known = ref.footprint_free(known, REGION, obstacle_map.pose, s.body_radius_m, -s.body_half_height_m,
-                               s.body_half_height_m)
+    reach = s.body_half_height_m + 0.5 * REGION.d_z_m  # every layer the body reaches into
+    known = ref.footprint_free(known, REGION, obstacle_map.pose, s.body_radius_m, -reach, reach)
     np.testing.assert_allclose(obstacle_map.known, known, atol=1e-7)
     c = REGION.centres_h() - t_h
     depth_c = (c @ R_hc)[..., 2]
@@ -140,16 +140,6 @@ def test_pose_aware_collision_and_repulsion_match_the_reference(seed):
     assert got == pytest.approx(ref.collision_probability(prob, REGION, pose), rel=1e-9)
     ax, ay = k.repulsion(prob, pose, 0.5, 0.1, -0.3, 0.2, 0.1, 0.3, m.ring_rho, m.sector_cos, m.sector_sin, m.layer_z)
     assert (ax, ay) == pytest.approx(ref.repulsion(prob, REGION, pose, 0.1, 0.3), rel=1e-6, abs=1e-12)
-
-
-def test_candidate_costs_match_the_reference():
-    rng = np.random.default_rng(40)
-    obstacles = np.column_stack([rng.uniform(-1.5, 1.5, (300, 2)), rng.uniform(-0.6, 0.6, 300),
-                                 np.log1p(-rng.uniform(0.05, 0.99, 300))])
-    displacements = rng.uniform(-0.8, 0.8, (40, 5, 3))
-    costs = np.zeros(40)
-    k.candidate_costs(obstacles, len(obstacles), displacements, 0.5, -0.3, 0.2, 10.0, costs)
-    np.testing.assert_allclose(costs, ref.candidate_costs(obstacles, displacements, 0.5, -0.3, 0.2, 10.0), rtol=1e-9)
 
 
 def test_wrappers_refuse_bad_input():

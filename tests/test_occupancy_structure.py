@@ -1,10 +1,11 @@
-"""Structure of occupancy/: no import circles, and the avoidance considers every obstacle bin.
+"""Structure of occupancy/: no import circles, and the avoidance's kernels against their NumPy references.
 
 Why: a module that imports one that imports it back works or fails depending on which is imported
 first (and hides a dependency the design forbids: the map must not know the avoidance). And an
-obstacle that the avoidance leaves out of (21) is flown into as if it were free space, so the
-gathering of obstacles near the vehicle must be complete however dense the map is; the old fixed
-buffer of 8192 rows dropped, silently, every bin past the 8192nd in scan order (the outer rings).
+obstacle that the avoidance leaves out is flown into as if it were free space, so the gathering of
+columns near the vehicle must be complete however dense the map is (an old fixed buffer of 8192
+rows dropped, silently, every bin past the 8192nd in scan order); the column buffer now has a row
+per column of S, and the kernels agree with plain NumPy on dense random maps.
 """
 
 from __future__ import annotations
@@ -19,15 +20,13 @@ import numpy as np
 import pytest
 
 from companiond.kernels import KERNEL_MODULES
-from occupancy import _kernels as k
+from occupancy import _avoid_kernels as ak
 from occupancy import reference as ref
-from occupancy.avoidance import Avoidance, AvoidanceResult, AvoidanceSettings, OperatorCommand
+from occupancy.avoidance import Avoidance, AvoidanceSettings, OperatorCommand
 from occupancy.geometry import Region
 from occupancy.map import ObstacleMap
 
 PACKAGE = Path(__file__).resolve().parent.parent / "occupancy"
-OLD_CAP = 8192
-"""The fixed number of obstacle rows the avoidance used to gather (AvoidanceSettings.max_obstacles)."""
 
 
 def module_name(path: Path) -> str:
@@ -96,119 +95,120 @@ def test_warming_up_the_map_does_not_load_the_avoidance() -> None:
     assert {"occupancy.map", "occupancy.avoidance"} <= set(KERNEL_MODULES)
 
 
-# --- every obstacle bin within reach is gathered -------------------------------------------------
+# --- the avoidance's kernels against their references -----------------------------------------
 
-def near_mask(prob: np.ndarray, region: Region, pose: np.ndarray, p_min: float, reach_m: float, z_lo: float,
-              z_hi: float) -> np.ndarray:
-    """Plain NumPy: which bins have p > p_min, lie within reach_m of the vehicle (horizontally, in H)
-    and have z in [z_lo, z_hi]."""
-    h = ref.to_h(region, pose)
-    within = h[..., 0] ** 2 + h[..., 1] ** 2 <= reach_m ** 2
-    return (prob > p_min) & within & (h[..., 2] >= z_lo) & (h[..., 2] <= z_hi)
-
-
-def near_obstacles_numpy(prob: np.ndarray, region: Region, pose: np.ndarray, p_min: float, reach_m: float,
-                         z_lo: float, z_hi: float) -> np.ndarray:
-    """The rows near_obstacles must produce: (x, y, z in H, log(1 - p)) of every bin of near_mask, in
-    the kernel's scan order (ring, sector, layer: C order)."""
-    keep = near_mask(prob, region, pose, p_min, reach_m, z_lo, z_hi)
-    return np.column_stack([ref.to_h(region, pose)[keep], np.log1p(-prob[keep].astype(np.float64))])
-
-
-def dense_map(rng: np.random.Generator, region: Region, density: float) -> np.ndarray:
+def random_state(rng: np.random.Generator, region: Region, density: float) -> tuple[np.ndarray, np.ndarray]:
     prob = np.full(region.shape, 1e-6, dtype=np.float32)
     mask = rng.random(region.shape) < density
-    prob[mask] = rng.uniform(0.3, 0.99, int(mask.sum())).astype(np.float32)
-    return prob
+    prob[mask] = rng.uniform(0.05, 0.99, int(mask.sum())).astype(np.float32)
+    known = rng.uniform(0.0, 1.0, region.shape).astype(np.float32)
+    return prob, known
+
+
+def random_pose(rng: np.random.Generator) -> np.ndarray:
+    heading = float(rng.uniform(-math.pi, math.pi))
+    return np.array([*rng.uniform(-0.25, 0.25, 2), float(rng.uniform(-0.2, 0.2)), math.cos(heading), math.sin(heading)])
+
+
+SLICES = np.array([[-0.25, 0.25, -0.1, 0.1, -0.25, 0.25], [-0.9, 0.25, -0.1, 0.1, -0.9, -0.4],
+                   [-0.25, 0.9, -0.1, 0.1, 0.4, 0.9]])
 
 
 @pytest.mark.parametrize("seed", range(3))
-def test_near_obstacles_gathers_every_bin_of_a_dense_map(seed: int) -> None:
+def test_column_summary_gathers_every_column_of_a_dense_map_like_numpy(seed: int) -> None:
     rng = np.random.default_rng(50 + seed)
     region = Region()
     m = ObstacleMap(region)
-    prob = dense_map(rng, region, 0.8)
-    heading = float(rng.uniform(-math.pi, math.pi))
-    pose = np.array([*rng.uniform(-0.25, 0.25, 2), float(rng.uniform(-0.2, 0.2)), math.cos(heading), math.sin(heading)])
-    reach, z_lo, z_hi = 1.85, -1.025, 0.925  # a 1 m/s command: 0.5 + 1.25 + 0.1 m, z +- 0.725 m around S_R
-    out = Avoidance(m)._obstacles  # the buffer the avoidance gathers into
-    count = k.near_obstacles(prob, pose, 0.25, reach, z_lo, z_hi, m.ring_rho, m.sector_cos, m.sector_sin,
-                             m.layer_z, out)
-    expected = near_obstacles_numpy(prob, region, pose, 0.25, reach, z_lo, z_hi)
-    assert count == len(expected) > OLD_CAP
-    np.testing.assert_allclose(out[:count, :3], expected[:, :3], rtol=1e-12, atol=1e-12)
-    np.testing.assert_allclose(out[:count, 3], expected[:, 3], rtol=1e-6)  # log1p of a float32 in the kernel
-    # Into a smaller buffer the kernel still counts every bin, so the caller can tell.
-    small = np.empty((OLD_CAP, 4))
-    assert k.near_obstacles(prob, pose, 0.25, reach, z_lo, z_hi, m.ring_rho, m.sector_cos, m.sector_sin,
-                            m.layer_z, small) == count
-    np.testing.assert_array_equal(small, out[:OLD_CAP])
+    prob, known = random_state(rng, region, 0.3)
+    pose = random_pose(rng)
+    avoidance = Avoidance(m)
+    ring_half = avoidance._ring_half
+    out = avoidance._columns  # one row per column of S: nothing can be left out
+    assert len(out) == region.n_rho * region.n_psi
+    floor_z = 0.6
+    count = ak.column_summary(prob, known, pose, 3.5, SLICES, floor_z, -math.inf, 0.25, 0.3, m.ring_rho, ring_half,
+                              m.sector_cos, m.sector_sin, m.layer_z, out)
+    expected = ref.column_summary(prob, known, region, pose, 3.5, SLICES, floor_z, -math.inf, 0.25, 0.3, ring_half)
+    assert count == len(expected) > 1000
+    np.testing.assert_allclose(out[:count], expected, rtol=1e-12, atol=1e-12)
 
 
-def test_the_chosen_candidates_collision_cost_counts_every_bin() -> None:
-    """The collision part of (21) for the candidate chosen over a map crowded with bins that come first
-    in scan order, recomputed in plain NumPy over every bin of S (no reach pre-selection at all)."""
-    rng = np.random.default_rng(60)
-    region = Region(n_psi=180)
-    obstacle_map = ObstacleMap(region)
-    obstacle_map.prob[:] = dense_map(rng, region, 0.02)
-    obstacle_map.prob[clutter_no_candidate_reaches(region)] = 0.9
+@pytest.mark.parametrize("seed", range(3))
+def test_sweep_matches_the_reference(seed: int) -> None:
+    rng = np.random.default_rng(70 + seed)
+    n = 400
+    cols = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.05, 0.16, n), rng.integers(0, 8, n),
+                            rng.integers(0, 8, n), rng.integers(0, 8, n)]).astype(np.float64)
+    cols[:, 5] = cols[:, 5].astype(int) & cols[:, 3].astype(int)  # at the end height only where occupied
+    directions = np.linspace(-math.pi, math.pi, 37)[:-1]
+    climb_run = np.array([0.0, 0.6, 0.6])
+    got = [np.empty((len(directions), 3)) for _ in range(3)]
+    ak.sweep(cols, n, np.cos(directions), np.sin(directions), 0.45, 0.38, 0.1, 0.35, 0.67, math.cos(0.5), 3.0,
+             climb_run, *got)
+    expected = ref.sweep(cols, directions, 3, 0.45, 0.38, 0.1, 0.35, 0.67, math.cos(0.5), 3.0, climb_run)
+    for kernel_run, reference_run in zip(got, expected, strict=True):
+        np.testing.assert_allclose(kernel_run, reference_run, rtol=1e-12, atol=1e-12)
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_the_way_planner_matches_a_plain_dijkstra(seed: int) -> None:
+    rng = np.random.default_rng(90 + seed)
+    n = 120
+    cols = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.05, 0.16, n), rng.integers(0, 2, n),
+                            rng.integers(0, 2, n), np.zeros(n)]).astype(np.float64)
+    cols = cols[np.hypot(cols[:, 0], cols[:, 1]) > 0.6]  # a free start
     s = AvoidanceSettings()
-    result = Avoidance(obstacle_map, s).step(OperatorCommand((1.0, 0.0, 0.0), 0.0), 0.033)
-    everything = near_obstacles_numpy(obstacle_map.prob, obstacle_map.region, obstacle_map.pose, s.p_min, math.inf,
-                                      -math.inf, math.inf)
-    times = np.arange(1, s.steps + 1) * (s.horizon_s / s.steps)
-    displacements = np.asarray(result.passive_h_mps)[None, None, :] * times[None, :, None]
-    r = region
-    expected = ref.candidate_costs(everything, displacements, r.restricted_rho_m, r.restricted_z_min_m,
-                                   r.restricted_z_max_m, s.w_t)[0]
-    assert near_mask(obstacle_map.prob, region, obstacle_map.pose, s.p_min, 1.85, -1.025, 0.925).sum() > OLD_CAP
-    assert result.collision_cost > 0.0  # the random obstacles do cost something
-    assert result.collision_cost == pytest.approx(expected, rel=1e-9)
+    avoidance = Avoidance(ObstacleMap())
+    out = np.empty(6)
+    ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, 2.5, 0.0, math.nan, math.nan,
+            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, avoidance._grid, avoidance._dist, avoidance._pred,
+            avoidance._heap_cost, avoidance._heap_node, out)
+    grid = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45)
+    np.testing.assert_array_equal(avoidance._grid, grid)
+    dist = ref.plan_distances(grid, s.plan_cell_m, s.soft_cost)
+    reachable = np.isfinite(dist)
+    np.testing.assert_allclose(np.where(reachable, avoidance._dist, 0.0), np.where(reachable, dist, 0.0),
+                               rtol=1e-9, atol=1e-9)
+    assert np.array_equal(np.isfinite(avoidance._dist), np.isfinite(dist))
+    # The target is the reachable cell nearest the goal (with the path-length term), and reachable.
+    half = s.plan_half_cells
+    ta, tb = round(out[1] / s.plan_cell_m) + half, round(out[2] / s.plan_cell_m) + half
+    assert np.isfinite(dist[ta, tb])
+    a, b = np.meshgrid(np.arange(grid.shape[0]), np.arange(grid.shape[0]), indexing="ij")
+    score = np.hypot((a - half) * s.plan_cell_m - 2.5, (b - half) * s.plan_cell_m) + s.kappa * dist
+    assert score[ta, tb] == pytest.approx(np.min(score), abs=1e-9)
 
 
-def wall_ahead(region: Region) -> np.ndarray:
-    """A wall 1.45 m ahead (ring 14), 30 degrees wide, higher and lower than any climb reaches: the
-    straight, full-speed candidate would have it in S_R after 1 s, climbing or not."""
+def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
+    """A wall 1.5 m ahead with a 1.4 m gap to the left and known free space: the way turns to the gap."""
+    region = Region()
+    obstacle_map = ObstacleMap(region)
     c = region.centres_h()
-    rho, psi = np.hypot(c[..., 0], c[..., 1]), np.arctan2(c[..., 1], c[..., 0])
-    return (np.abs(rho - 1.45) < 0.01) & (np.abs(psi) < math.radians(15.0)) & (c[..., 2] > -0.9) & (c[..., 2] < 0.8)
+    wall = (np.abs(c[..., 0] - 1.5) < 0.06) & ((c[..., 1] > -2.5) & (c[..., 1] < 0.3) | (c[..., 1] > 1.7)) \
+        & (np.abs(c[..., 2]) < 1.0)
+    obstacle_map.prob[wall] = 0.95
+    obstacle_map.known[~wall] = 1.0
+    result = Avoidance(obstacle_map).step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 0.033, 1.0)
+    assert not result.blocked and result.way_offset_rad > math.radians(10)  # toward +y: the gap
+    assert result.passive_h_mps[1] > 0.0
 
 
-def clutter_no_candidate_reaches(region: Region) -> np.ndarray:
-    """Bins within near_obstacles' reach that no candidate can bring into S_R: behind the vehicle
-    (every candidate moves forward or sideways), and in the two layers just beyond the largest climb."""
-    c = region.centres_h()
-    behind = c[..., 0] < -0.6
-    out_of_climb = (np.abs(c[..., 2] + 0.95) < 0.01) | (np.abs(c[..., 2] - 0.85) < 0.01)
-    return (behind & (c[..., 2] > -1.0) & (c[..., 2] < 0.9)) | out_of_climb
-
-
-def test_a_wall_past_the_old_8192_bins_in_scan_order_is_avoided_as_without_the_clutter() -> None:
-    region = Region(n_psi=180)  # a finer map: 180 sectors of 2 degrees
-    wall, clutter = wall_ahead(region), clutter_no_candidate_reaches(region)
-    command = OperatorCommand((1.0, 0.0, 0.0), 0.0)
-
-    def step(occupied: np.ndarray) -> tuple[AvoidanceResult, np.ndarray]:
-        obstacle_map = ObstacleMap(region)
-        obstacle_map.prob[occupied] = 0.9
-        return Avoidance(obstacle_map).step(command, 0.033), obstacle_map.prob
-
-    alone, _ = step(wall)
-    cluttered, prob = step(wall | clutter)
-    # The scene is the one the old buffer got wrong: the wall's first bin comes after the 9000th.
-    gathered = near_mask(prob, region, np.array([0.0, 0.0, 0.0, 1.0, 0.0]), 0.25, 1.85, -1.025, 0.925)
-    scan_position = np.cumsum(gathered.ravel()).reshape(gathered.shape) - 1
-    assert gathered.sum() > OLD_CAP and scan_position[wall & gathered].min() > 9000
-    # The wall is seen (no straight full-speed flight into it), and the clutter changes nothing.
-    assert (alone.direction_offset_rad, alone.speed_scale) != (0.0, 1.0), alone
-    assert cluttered == alone
-
-
-def test_a_buffer_too_small_fails_loudly() -> None:
+def test_unknown_space_is_not_free_and_seen_free_space_is_not_slowed() -> None:
     obstacle_map = ObstacleMap()
-    obstacle_map.prob[wall_ahead(obstacle_map.region)] = 0.9
     avoidance = Avoidance(obstacle_map)
-    avoidance._obstacles = np.empty((3, 4))  # what a wrong bound would do
-    with pytest.raises(RuntimeError, match="buffer holds 3"):
-        avoidance.step(OperatorCommand((1.0, 0.0, 0.0), 0.0), 0.033)
+    obstacle_map.mark_footprint_free()
+    sideways = avoidance.step(OperatorCommand((0.0, 0.5, 0.0), 0.0), 0.033, 1.0)  # nothing was ever seen
+    assert sideways.passive_h_mps[:2] == (0.0, 0.0)
+    obstacle_map.known[:] = 1.0
+    avoidance.reset()
+    seen = avoidance.step(OperatorCommand((0.0, 0.5, 0.0), 0.0), 0.033, 1.0)
+    assert seen.passive_h_mps[:2] == pytest.approx((0.0, 0.5)) and seen.speed_scale == pytest.approx(1.0)
+
+
+def test_the_column_buffer_holds_every_column_of_s() -> None:
+    for region in (Region(), Region(n_psi=180), Region(rho_max_m=5.0, d_rho_m=0.05)):
+        obstacle_map = ObstacleMap(region)
+        obstacle_map.prob[:] = 0.9  # everything occupied: every column qualifies
+        avoidance = Avoidance(obstacle_map)
+        count = avoidance._summarise(np.zeros(len(AvoidanceSettings().climb_offsets_mps)), math.inf)
+        assert count <= len(avoidance._columns) == region.n_rho * region.n_psi
