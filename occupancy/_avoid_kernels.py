@@ -11,6 +11,8 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from filters.jit import kernel
 
 C_X, C_Y, C_HALF, C_OCC, C_UNK, C_OCC_END = range(6)
@@ -35,6 +37,23 @@ def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, 
     n_slices = slices.shape[0]
     offset = math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
     count = 0
+    # Each slice's three intervals as masks of layers (n_z <= 62), and the layers any of them reaches.
+    band_mask = np.zeros(n_slices, dtype=np.int64)
+    known_mask = np.zeros(n_slices, dtype=np.int64)
+    end_mask = np.zeros(n_slices, dtype=np.int64)
+    k_first, k_last = n_z, -1
+    for k in range(n_z):
+        hz = layer_z[k] - pose[2]
+        for c in range(n_slices):
+            inside_room = ceiling_z <= hz <= floor_z
+            if inside_room and slices[c, 0] <= hz <= slices[c, 1]:
+                band_mask[c] |= np.int64(1) << k
+                k_first, k_last = min(k_first, k), max(k_last, k)
+            if inside_room and slices[c, 2] <= hz <= slices[c, 3]:
+                known_mask[c] |= np.int64(1) << k
+                k_first, k_last = min(k_first, k), max(k_last, k)
+            if inside_room and slices[c, 4] <= hz <= slices[c, 5]:
+                end_mask[c] |= np.int64(1) << k
     for i in range(n_rho):
         rho = ring_rho[i]
         if rho - ring_half[i] > reach + offset:
@@ -44,28 +63,25 @@ def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, 
             hx, hy = pose[3] * gx + pose[4] * gy, -pose[4] * gx + pose[3] * gy
             if hx * hx + hy * hy > reach * reach:
                 continue
+            # One pass over the layers any slice reaches: which are occupied, which unknown (bit k).
+            occ_layers = 0
+            unk_layers = 0
+            for k in range(k_first, k_last + 1):
+                if prob[i, j, k] > p_occ:
+                    occ_layers |= 1 << k
+                elif known[i, j, k] < f_known:
+                    unk_layers |= 1 << k
+            if occ_layers == 0 and unk_layers == 0:
+                continue
             occ_bits = 0
             unk_bits = 0
             end_bits = 0
             for c in range(n_slices):
-                lo, hi = max(slices[c, 0], ceiling_z), min(slices[c, 1], floor_z)
-                known_lo, known_hi = max(slices[c, 2], ceiling_z), min(slices[c, 3], floor_z)
-                end_lo, end_hi = max(slices[c, 4], ceiling_z), min(slices[c, 5], floor_z)
-                occupied = False
-                unknown = False
-                for k in range(n_z):
-                    hz = layer_z[k] - pose[2]
-                    if hz < lo or hz > hi:
-                        continue
-                    if prob[i, j, k] > p_occ:
-                        occupied = True
-                        if end_lo <= hz <= end_hi:
-                            end_bits |= 1 << c
-                    elif known_lo <= hz <= known_hi and known[i, j, k] < f_known:
-                        unknown = True
-                if occupied:
+                if occ_layers & band_mask[c]:
                     occ_bits |= 1 << c
-                elif unknown:
+                    if occ_layers & end_mask[c]:
+                        end_bits |= 1 << c
+                elif unk_layers & known_mask[c]:
                     unk_bits |= 1 << c
             if occ_bits or unk_bits:
                 out[count, C_X] = hx
@@ -118,15 +134,18 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, stand
         occ_bits, unk_bits, end_bits = int(cols[o, C_OCC]), int(cols[o, C_UNK]), int(cols[o, C_OCC_END])
         dist = math.sqrt(x * x + y * y)
         in_view = dist > 0.0 and x / dist > view_cos
+        reach = r_plan + half
         for d in range(n_dir):
             c_d, s_d = dir_cos[d], dir_sin[d]
             a = x * c_d + y * s_d
-            if a <= -(r_plan + half):
+            if a <= -reach:
                 continue  # behind: moving along d only increases the distance
             lateral = -x * s_d + y * c_d
             # The body's front reaches a point of the centre line r_front before its centre does.
             # (A point the front already reaches is where the body is now: not a constraint.)
             run_known = a - r_front if abs(lateral) < r_known + half and a > r_front else math.inf
+            if run_known == math.inf and (not occ_bits or abs(lateral) >= reach):
+                continue  # this direction passes the column by
             if occ_bits:
                 run = _contact(a, lateral, r_plan + half)
                 if run < 0.0:

@@ -111,10 +111,14 @@ def _time_kernels(camera: DepthCamera, frames) -> tuple[list[float], ObstacleMap
 
 
 def _time_numpy(camera: DepthCamera, frames) -> list[float]:
-    """The reference pipeline: pool, measure, block statistics, update, decay, and re-centring."""
+    """The reference pipeline, the same work as the kernels': pool, measure, block statistics, update of
+    occupancy and knowledge, the body's footprint, decay of both, and re-centring."""
     m = ObstacleMap(camera=camera)
     s, grid, region = m.settings, m.grid_camera, m.region
     prob = m.prob.astype(np.float64)
+    known = m.known.astype(np.float64)
+    known_survival = s.known_survival_per_s ** (1.0 / RATE_HZ)
+    body = s.body_half_height_m + 0.5 * region.d_z_m
     rays = grid.rays_c()
     factor = camera.width // grid.width
     offset, heading = np.zeros(3), 0.0
@@ -127,9 +131,11 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         heading += 0.3 / RATE_HZ
         blind = np.hypot(centres[..., 0] - offset[0], centres[..., 1] - offset[1]) < m._blind_rho  # noqa: SLF001
         prob = np.where(blind, prob, np.clip(survival * prob, s.eps, 1 - s.eps))
+        known = np.where(blind, known, known_survival * known)
         if math.hypot(offset[0], offset[1]) > s.recentre_m:
             dx, dy, dz = offset
             prob = ref.recentre(prob, region, dx, dy, dz, heading, s.prior, s.eps, s.recentre_nearest)
+            known = ref.recentre(known, region, dx, dy, dz, heading, 0.0, 0.0, s.recentre_nearest)
             offset, heading = np.zeros(3), 0.0
         tiles = (depth.reshape(grid.height, factor, grid.width, factor).swapaxes(1, 2)
                  .reshape(grid.height, grid.width, -1))
@@ -141,9 +147,12 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         hits = ref.measure(pooled, rays, R_gc, t_g, region, grid.range_min_m, grid.range_max_m,
                            1.0 - s.floor_margin_m + offset[2], -math.inf)
         block_min, block_valid = ref.block_statistics(pooled, s.block_px)
-        prob, _, _, _ = ref.bof_update(prob, hits, block_min, block_valid, R_gc.T, t_g, region, grid.fx, grid.fy,
-                                    grid.cx, grid.cy, grid.range_min_m, s.block_px, m._ring_threshold,  # noqa: SLF001
-                                    s.p_detect, s.p_false_alarm, s.eps, s.min_valid_fraction, s.free_margin_m)
+        prob, _, _, known = ref.bof_update(
+            prob, hits, block_min, block_valid, R_gc.T, t_g, region, grid.fx, grid.fy, grid.cx, grid.cy,
+            grid.range_min_m, s.block_px, m._ring_threshold, s.p_detect, s.p_false_alarm, s.eps,  # noqa: SLF001
+            s.min_valid_fraction, s.free_margin_m, known, s.no_return_free_m)
+        pose = np.array([offset[0], offset[1], offset[2], math.cos(heading), math.sin(heading)])
+        known = ref.footprint_free(known, region, pose, s.body_radius_m, -body, body)
         times.append((time.perf_counter() - started) * 1e3)
     return times
 
