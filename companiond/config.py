@@ -278,8 +278,22 @@ class OccupancyConfig(Section):
     recentre_m: float = setting(_BOF.recentre_m, "Distance from the grid's centre at which it is resampled "
                                 "around the vehicle.", "m", gt=0.0, le=2.0)
     known_survival_per_s: float = setting(_BOF.known_survival_per_s, "Knowledge of free space kept per second "
-                                          "where the camera does not look (outside the blind range): free space "
-                                          "not confirmed for long becomes unknown.", "1/s", gt=0.0, le=1.0)
+                                          "where the camera does not renew it: free space not confirmed for long "
+                                          "becomes unknown.", "1/s", gt=0.0, le=1.0)
+    known_erosion_mps: float = setting(_BOF.known_erosion_mps, "Speed at which known free space not renewed by "
+                                       "the camera is eroded from its edges: at least the velocity estimate's "
+                                       "largest bias (the map's drift against the world); 0 disables it.", "m/s",
+                                       ge=0.0, le=1.0)
+    known_erosion_after_s: float = setting(_BOF.known_erosion_after_s, "Knowledge younger than this is not "
+                                           "eroded (its drift is inside the avoidance's margin).", "s", ge=0.0,
+                                           le=60.0)
+    height_anchor_s: float = setting(_BOF.height_anchor_s, "Time constant with which the vehicle's height in "
+                                     "the map follows the floor (the ground distance), against the vertical "
+                                     "velocity's bias; 0 integrates the vertical velocity alone.", "s", ge=0.0,
+                                     le=60.0)
+    floor_step_m: float = setting(_BOF.floor_step_m, "A disagreement between the floor and the integrated "
+                                  "height larger than this is a step of the floor, not drift.", "m", gt=0.0,
+                                  le=2.0)
     no_return_free_m: float = setting(_BOF.no_return_free_m, "Pixels without a return count as knowledge of free "
                                       "space up to this depth (never as occupancy evidence); 0 keeps such space "
                                       "unknown.", "m", ge=0.0, le=10.0)

@@ -2,8 +2,8 @@
 
 The avoidance works on columns: the bins of one ring and sector of S, summarised over the vertical
 interval the body sweeps for each climb candidate ("slice"). A column row is
-[x, y (H), half (its horizontal half-diagonal), occupied bits, unknown bits, occupied-at-the-end bits],
-bit c for slice c.
+[x, y (H), half (its horizontal half-diagonal), occupied bits, unknown bits, occupied-at-the-end bits,
+unknown-at-the-end bits, occupied-on-the-way-up-or-down bits], bit c for slice c.
 NumPy references: occupancy/reference.py (tests only).
 """
 
@@ -15,8 +15,8 @@ import numpy as np
 
 from filters.jit import kernel
 
-C_X, C_Y, C_HALF, C_OCC, C_UNK, C_OCC_END = range(6)
-COLUMN_SIZE = 6
+C_X, C_Y, C_HALF, C_OCC, C_UNK, C_OCC_END, C_UNK_END, C_OCC_VERT = range(8)
+COLUMN_SIZE = 8
 
 
 @kernel
@@ -25,11 +25,13 @@ def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, 
     """Columns within `reach` of the vehicle that hold something that is not known free, per slice.
 
     Slice c is a row of `slices`: (lo, hi) for obstacles over the whole climb, (lo, hi) for
-    knowledge, (lo, hi) for obstacles at the climb's end height, in H (z down). The column is
-    occupied in slice c when one of its bins in the obstacle interval has p > p_occ (and "occupied
-    at the end" likewise in the end interval: beyond where the climb is done, only that matters), else
-    unknown when one of its bins in the knowledge interval (the body itself, without the margin: the
-    camera cannot see the margin right beside the body) has known < f_known. Bins below `floor_z`
+    knowledge at the current height, (lo, hi) for obstacles and (lo, hi) for knowledge at the climb's
+    end height, in H (z down). The column is occupied in slice c when one of its bins in the obstacle
+    interval has p > p_occ (and "occupied at the end" likewise in the end interval: beyond where the
+    climb is done, only that matters), else unknown when one of its bins in the knowledge interval
+    (the body itself, without the margin: the camera cannot see the margin right beside the body) has
+    known < f_known; "unknown at the end" likewise at the end height (not occupied there); "occupied
+    on the way" in (lo, hi) of columns 8-9: what a climb in place passes through beyond the body. Bins below `floor_z`
     (the floor, with its margin) and above `ceiling_z` are not the vehicle's business. Only columns
     with some bit set are written; returns how many (all of them: `out` has a row per column).
     """
@@ -41,6 +43,8 @@ def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, 
     band_mask = np.zeros(n_slices, dtype=np.int64)
     known_mask = np.zeros(n_slices, dtype=np.int64)
     end_mask = np.zeros(n_slices, dtype=np.int64)
+    end_known_mask = np.zeros(n_slices, dtype=np.int64)
+    vert_mask = np.zeros(n_slices, dtype=np.int64)
     k_first, k_last = n_z, -1
     for k in range(n_z):
         hz = layer_z[k] - pose[2]
@@ -54,6 +58,12 @@ def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, 
                 k_first, k_last = min(k_first, k), max(k_last, k)
             if inside_room and slices[c, 4] <= hz <= slices[c, 5]:
                 end_mask[c] |= np.int64(1) << k
+            if inside_room and slices[c, 6] <= hz <= slices[c, 7]:
+                end_known_mask[c] |= np.int64(1) << k
+                k_first, k_last = min(k_first, k), max(k_last, k)
+            if inside_room and slices[c, 8] <= hz <= slices[c, 9]:
+                vert_mask[c] |= np.int64(1) << k
+                k_first, k_last = min(k_first, k), max(k_last, k)
     for i in range(n_rho):
         rho = ring_rho[i]
         if rho - ring_half[i] > reach + offset:
@@ -76,20 +86,28 @@ def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, 
             occ_bits = 0
             unk_bits = 0
             end_bits = 0
+            unk_end_bits = 0
+            vert_bits = 0
             for c in range(n_slices):
+                if occ_layers & vert_mask[c]:
+                    vert_bits |= 1 << c
                 if occ_layers & band_mask[c]:
                     occ_bits |= 1 << c
-                    if occ_layers & end_mask[c]:
-                        end_bits |= 1 << c
                 elif unk_layers & known_mask[c]:
                     unk_bits |= 1 << c
-            if occ_bits or unk_bits:
+                if occ_layers & end_mask[c]:
+                    end_bits |= 1 << c
+                elif unk_layers & end_known_mask[c]:
+                    unk_end_bits |= 1 << c
+            if occ_bits or unk_bits or unk_end_bits or vert_bits:
                 out[count, C_X] = hx
                 out[count, C_Y] = hy
                 out[count, C_HALF] = ring_half[i]
                 out[count, C_OCC] = occ_bits
                 out[count, C_UNK] = unk_bits
                 out[count, C_OCC_END] = end_bits
+                out[count, C_UNK_END] = unk_end_bits
+                out[count, C_OCC_VERT] = vert_bits
                 count += 1
     return count
 
@@ -107,8 +125,8 @@ def _contact(a, lateral, radius):
 
 
 @kernel
-def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, standoff, view_cos, max_run, climb_run,
-          l_free, l_end, l_known):
+def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, r_body, standoff, view_cos, max_run,
+          climb_run, l_free, l_end, l_known):
     """For every direction d and slice c: how far the body can move straight along d.
 
     l_free[d, c]: before a disc of r_plan + half touches an occupied column (one it is already within
@@ -119,8 +137,9 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, stand
     front (r_front ahead of its centre) reaches a column on its centre line (within r_known + half)
     that is not known free. Both start at `max_run` (the edge of what the map can tell). A column
     further along the path than climb_run[c] (where slice c's climb is done) counts as occupied only
-    if it is at the end height: a climb goes over what it has risen above by then. l_end[d, c]: the
-    same as l_free for the obstacles at slice c's end height alone (is the way open up there?).
+    if it is at the end height (and must be known free at the end height): a climb goes over what it
+    has risen above by then. l_end[d, c]: how far the way is open at slice c's end height alone,
+    obstacles and knowledge (beyond `standoff`) both: is there a way up there, seen free?
     """
     n_dir = dir_cos.shape[0]
     n_slices = l_free.shape[1]
@@ -132,6 +151,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, stand
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         occ_bits, unk_bits, end_bits = int(cols[o, C_OCC]), int(cols[o, C_UNK]), int(cols[o, C_OCC_END])
+        unk_end_bits = int(cols[o, C_UNK_END])
         dist = math.sqrt(x * x + y * y)
         in_view = dist > 0.0 and x / dist > view_cos
         reach = r_plan + half
@@ -141,9 +161,15 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, stand
             if a <= -reach:
                 continue  # behind: moving along d only increases the distance
             lateral = -x * s_d + y * c_d
-            # The body's front reaches a point of the centre line r_front before its centre does.
-            # (A point the front already reaches is where the body is now: not a constraint.)
-            run_known = a - r_front if abs(lateral) < r_known + half and a > r_front else math.inf
+            # The body's front reaches a point of the centre line r_front before its centre does. A
+            # point inside the body is where the body is (not a constraint); one between the body and
+            # the front, ahead, stops the motion now.
+            run_known = math.inf
+            if abs(lateral) < r_known + half:
+                if a > r_front:
+                    run_known = a - r_front
+                elif a > 0.0 and dist > r_body:
+                    run_known = 0.0
             if run_known == math.inf and (not occ_bits or abs(lateral) >= reach):
                 continue  # this direction passes the column by
             if occ_bits:
@@ -162,10 +188,16 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, stand
                             l_free[d, c] = run
                         if run_known < l_known[d, c]:
                             l_known[d, c] = run_known
-            if unk_bits:
+            if unk_bits or unk_end_bits:
                 for c in range(n_slices):
-                    if unk_bits & (1 << c) and run_known < l_known[d, c]:
+                    beyond = a - half > climb_run[c]
+                    if (unk_end_bits if beyond else unk_bits) & (1 << c) and run_known < l_known[d, c]:
                         l_known[d, c] = run_known
+                    # Whether a way is open up there is judged on what the camera saw of it from
+                    # further back: just ahead at the end height is too steep for it, and gets seen
+                    # (or refuses the motion) once the vehicle is up.
+                    if unk_end_bits & (1 << c) and a > standoff and run_known < l_end[d, c]:
+                        l_end[d, c] = run_known
 
 
 @kernel

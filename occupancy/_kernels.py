@@ -190,6 +190,14 @@ def bof_update(prob, known, hits, block_min, block_valid, R_ch, t_h, geo, meas, 
     detections = 0
     free = 0
     observed[:] = 0
+    # Per column of blocks, the lowest block (largest row) with any return: a block above it that
+    # returns nothing looks past a visible floor or wall into open space, not at an object that fills
+    # the camera's view (that one leaves the whole column without returns).
+    lowest_return = np.full(n_bu, -1, dtype=np.int64)
+    for bu in range(n_bu):
+        for bv in range(n_bv):
+            if block_valid[bv, bu] > 0:
+                lowest_return[bu] = bv
     for i in range(n_rho):
         rho = ring_rho[i]
         threshold = ring_threshold[i]
@@ -233,10 +241,11 @@ def bof_update(prob, known, hits, block_min, block_valid, R_ch, t_h, geo, meas, 
                     if valid < (min_valid if zc >= range_min else all_valid):
                         # Too few returns for the filter. As knowledge only, in front of every return
                         # the block has, rays without a return count as free up to no_return_m: open
-                        # space beyond the sensor's reach would otherwise stay unknown for ever, and
-                        # the vehicle could not fly where nothing is in range. A near object returns
-                        # nothing too, but one the map has seen stays occupied (p is not touched).
-                        if zc <= no_return:
+                        # space beyond the sensor's reach would otherwise stay unknown for ever. Inside
+                        # the minimum range an object returns nothing either, so there only a block
+                        # above a block with returns (the view goes past the floor into open space)
+                        # counts; a near object blanks the whole column of blocks below it too.
+                        if zc <= no_return and (zc >= range_min or bv < lowest_return[bu]):
                             known[i, j, k] = 1.0
                         continue
                     p = (1.0 - p_d) * p / ((1.0 - p_d) * p + (1.0 - p_fa) * (1.0 - p))
@@ -345,6 +354,38 @@ def predict(prob, out, geo, vx_dt, vy_dt, vz_dt, yaw_dt, spread_m, survival, bir
             for k in range(n_z):
                 p = survival * column[k] + birth * (1.0 - column[k])
                 out[i, j, k] = min(max(p, eps), 1.0 - eps)
+
+
+@kernel
+def erode_known(known, prob, threshold, p_occ, fresh, scratch):
+    """One step of erosion of the knowledge of free space: a bin whose ring- or sector-neighbour is
+    unknown (knowledge below `threshold` and not occupied: an obstacle is known, not unknown) becomes
+    unknown, unless it was seen recently (knowledge above `fresh`: its drift is still within the
+    avoidance's margin). The velocity estimate's bias drifts the map
+    against the world where nothing is seen; eroding known space from its edges at least as fast as
+    that drift keeps the edge of what the map calls seen free from moving out into what the camera
+    never saw (a vehicle pushing at that edge would otherwise creep into it at the bias's speed).
+    Bins the camera sees, and the body's footprint, are restored every frame. `scratch` as `known`.
+    """
+    n_rho, n_psi, n_z = known.shape
+    for i in range(n_rho):
+        for j in range(n_psi):
+            for k in range(n_z):
+                # 1 where unknown: the sources of the erosion
+                scratch[i, j, k] = 1.0 if known[i, j, k] < threshold and prob[i, j, k] <= p_occ else 0.0
+    for i in range(n_rho):
+        for j in range(n_psi):
+            jm, jp = (j - 1) % n_psi, (j + 1) % n_psi
+            for k in range(n_z):
+                if known[i, j, k] < threshold or known[i, j, k] > fresh:
+                    continue
+                low = scratch[i, jm, k] > 0.5 or scratch[i, jp, k] > 0.5
+                if i > 0:
+                    low = low or scratch[i - 1, j, k] > 0.5
+                if i + 1 < n_rho:
+                    low = low or scratch[i + 1, j, k] > 0.5
+                if low:
+                    known[i, j, k] = 0.0
 
 
 @kernel

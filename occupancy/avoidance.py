@@ -178,7 +178,7 @@ class Avoidance:
             raise ValueError("climb_offsets_mps must start with 0.0 (the operator's own vertical speed)")
         if n_slices > 30:
             raise ValueError("at most 30 climb offsets (one bit each in a column summary)")
-        self._slices = np.empty((n_slices, 6))
+        self._slices = np.empty((n_slices, 10))
         self._climb_run = np.zeros(n_slices)
         self._columns = np.empty((region.n_rho * region.n_psi, ak.COLUMN_SIZE))
         self._ring_half = 0.5 * np.hypot(region.d_rho_m, obstacle_map.ring_rho * region.d_psi_rad)
@@ -201,6 +201,9 @@ class Avoidance:
         # bottom layer, straddling its edge, cannot be seen just ahead of it (vertical field of view).
         self._known_half_m = max(s.body_half_height_m - 0.5 * region.d_z_m, 0.25 * region.d_z_m)
         self._r_hard = s.body_radius_m + s.hard_margin_m
+        # The body's front stops a bin short of space not seen free: the map marks the body's own
+        # footprint free, and a front allowed up to unknown space would ratchet into it bin by bin.
+        self._r_front = s.body_radius_m + region.d_rho_m
         self._max_run = region.rho_max_m
         self._previous_offset = 0.0
         self._previous_output = np.zeros(3)
@@ -226,6 +229,15 @@ class Avoidance:
             self._slices[c, 3] = self._known_half_m
             self._slices[c, 4] = travel - s.body_half_height_m - s.vertical_margin_m
             self._slices[c, 5] = travel + s.body_half_height_m + s.vertical_margin_m
+            self._slices[c, 6] = travel - self._known_half_m
+            self._slices[c, 7] = travel + self._known_half_m
+            # A climb in place passes through what lies beyond the body's top (or bottom) up to the end.
+            above = travel < 0.0
+            edge = s.body_half_height_m
+            self._slices[c, 8] = travel - edge - s.vertical_margin_m if above else edge + 1e-6
+            self._slices[c, 9] = -edge - 1e-6 if above else travel + edge + s.vertical_margin_m
+            if travel == 0.0:
+                self._slices[c, 8], self._slices[c, 9] = math.inf, -math.inf  # no vertical motion
         floor_z = ground_distance_m - s.floor_margin_m if math.isfinite(ground_distance_m) else math.inf
         return int(ak.column_summary(m.prob, m.known, m.pose, reach, self._slices, floor_z, -math.inf, s.p_min,
                                      s.known_min, m.ring_rho, self._ring_half, m.sector_cos, m.sector_sin,
@@ -269,7 +281,8 @@ class Avoidance:
         # beyond that only the end height is in the way.
         self._climb_run[:] = np.where(self._climbs == 0.0, 0.0, speed * s.horizon_s)
         ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard,
-                 s.centre_line_m, s.body_radius_m, self._standoff, self._view_cos, self._max_run, self._climb_run,
+                 s.centre_line_m, self._r_front, s.body_radius_m, self._standoff, self._view_cos, self._max_run,
+                 self._climb_run,
                  self._l_free, self._l_end, self._l_known)
         # The operator's direction is followed while obstacles let it be flown at the commanded speed;
         # otherwise the way the plan found (through space seen free) becomes the reference.
@@ -302,7 +315,10 @@ class Avoidance:
         # direction is open at the height it leads to: then the vehicle goes over or under.
         stop_base = s.w_rho if open_way else s.w_rho_blocked
         stop_vz = np.append(vz, 0.0)
-        opens = self._l_end[command_dir] >= stop_distance(speed, s.latency_s, s.brake_mps2)
+        # Only an obstacle at this height makes a climb worth it (not this height's lack of knowledge:
+        # the camera sees no more from higher up), and only toward a way open up there.
+        needed = stop_distance(speed, s.latency_s, s.brake_mps2)
+        opens = (self._l_end[command_dir] >= needed) & (self._l_free[command_dir, 0] < needed)
         climb_cost = (np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base)
                       + s.w_z * np.abs(self._climbs))
         climb_cost[0] = stop_base
@@ -325,10 +341,11 @@ class Avoidance:
         return np.array([0.0, 0.0, float(stop_vz[best_stop])]), info
 
     def _vertical_clear(self, count: int) -> np.ndarray:
-        """Per slice: no occupied column within the hard radius of the vehicle (a climb in place is safe)."""
+        """Per slice: nothing occupied within the hard radius that a climb in place would rise (or sink)
+        into beyond the body: a climb away from an obstacle under (or over) the body is allowed."""
         cols = self._columns[:count]
         near = np.hypot(cols[:, ak.C_X], cols[:, ak.C_Y]) < self._r_hard + cols[:, ak.C_HALF]
-        bits = cols[near, ak.C_OCC].astype(np.int64)
+        bits = cols[near, ak.C_OCC_VERT].astype(np.int64)
         return np.array([not np.any(bits & (1 << c)) for c in range(len(self._climbs))])
 
     # ---------------------------------------------------------------- one step

@@ -55,9 +55,24 @@ class BofSettings:
     """Re-centre by nearest bin (moves each value by at most half a bin, never invents intermediate
     values) rather than trilinear interpolation (whose tails, next to a wall the vehicle stopped at,
     land in the blind range where nothing clears them)."""
-    known_survival_per_s: float = 0.85
+    known_erosion_mps: float = 0.06
+    """Speed at which known free space is eroded from its edges where the camera does not renew it: at
+    least the velocity estimate's largest bias, so the map's drift cannot carry the edge of what it
+    calls seen free out into space never seen. 0 disables the erosion."""
+    known_erosion_min_known: float = 0.3
+    """Below this a bin counts as unknown for the erosion (the avoidance's known_min) ..."""
+    known_erosion_p_occupied: float = 0.25
+    """... unless its occupancy is above this (the avoidance's p_min): an obstacle is not unknown."""
+    known_erosion_after_s: float = 3.0
+    """Knowledge younger than this is not eroded: its drift is still inside the avoidance's margin."""
+    known_survival_per_s: float = 0.9
     """Fraction of the knowledge of free space (`known`) kept per second where the camera does not
-    look, outside the blind range: free space not confirmed for long becomes unknown, never free."""
+    renew it: free space not confirmed for long becomes unknown, never free (0.3 after 11 s)."""
+    height_anchor_s: float = 1.0
+    """Time constant with which the vehicle's height in the grid follows the floor (ground distance);
+    0 integrates the vertical velocity alone."""
+    floor_step_m: float = 0.15
+    """A disagreement between the floor and the integrated height larger than this is a step of the floor."""
     no_return_free_m: float = 2.0
     """Pixels without a return (open space beyond the sensor's reach, or a surface it cannot see)
     count as knowledge of free space up to this depth, beyond the minimum range; they never change
@@ -123,11 +138,15 @@ class ObstacleMap:
         self._heading = 0.0
         self._spread_var = 0.0
         self.recentres = 0
+        self._ground_origin_m: float | None = None
+        self._frame_dt_s = 1.0 / 30.0
+        self._erosion_s = 0.0
         self.odometry = np.zeros(3)
         """(x, y, yaw) of the vehicle in the map's own world frame (H when the map was created), from
         the same estimated motion as the map: where a consumer stores a place it wants to remember."""
 
     def reset(self) -> None:
+        self._ground_origin_m = None
         self.prob.fill(self.settings.prior)
         self.known.fill(0.0)
         self.odometry[:] = 0.0
@@ -156,6 +175,7 @@ class ObstacleMap:
             raise ValueError(f"depth frame must be uint16 {c.height}x{c.width}, got {depth_mm.dtype} {depth_mm.shape}")
         if not (math.isfinite(roll_rad) and math.isfinite(pitch_rad)):
             raise ValueError("roll and pitch must be finite")
+        self._anchor_height(ground_distance_m)
         R_hc, t_h = c.pose_h(roll_rad, pitch_rad)
         R_gh = self._grid_from_h()
         R_gc, t_g = R_gh @ R_hc, R_gh @ t_h + self.pose[:3]
@@ -171,6 +191,25 @@ class ObstacleMap:
                                         self.observed)
         self.mark_footprint_free()
         return UpdateStats(int(detections), int(free), int(self._block_valid.sum()))
+
+    def _anchor_height(self, ground_distance_m: float) -> None:
+        """Pull the vehicle's height in the grid toward what the floor says, so the vertical velocity
+        estimate's bias does not drift the map up or down (a beam remembered at the wrong height).
+
+        The floor is a reference integration is not: height in the grid = the ground distance at the
+        grid's origin minus the ground distance now. A jump larger than `floor_step_m` between what the
+        two say is a step of the floor (a table below), not drift: the reference moves with it.
+        """
+        s = self.settings
+        if not (math.isfinite(ground_distance_m) and ground_distance_m > 0.0) or s.height_anchor_s <= 0.0:
+            return
+        if self._ground_origin_m is None:
+            self._ground_origin_m = ground_distance_m + self.pose[2]
+        error = (self._ground_origin_m - ground_distance_m) - self.pose[2]
+        if abs(error) > s.floor_step_m:
+            self._ground_origin_m -= error
+        else:
+            self.pose[2] += error * min(1.0, self._frame_dt_s / s.height_anchor_s)
 
     def mark_footprint_free(self) -> None:
         """The bins the vehicle's body occupies now are known free (it is there)."""
@@ -188,6 +227,7 @@ class ObstacleMap:
                 or not all(math.isfinite(v) for v in (*velocity_h_mps, yaw_rate_radps))):
             raise ValueError("predict needs finite velocity, yaw rate and dt >= 0")
         s = self.settings
+        self._frame_dt_s = dt_s
         step_h = np.asarray(velocity_h_mps, dtype=float) * dt_s
         self.pose[:3] += self._grid_from_h() @ step_h
         c, sn = math.cos(self.odometry[2]), math.sin(self.odometry[2])
@@ -201,8 +241,17 @@ class ObstacleMap:
         birth = 1.0 - (1.0 - s.birth_per_s) ** dt_s
         k.decay(self.prob, survival, birth, s.eps, self.pose, self._blind_rho, self.ring_rho, self.sector_cos,
                 self.sector_sin)
-        k.decay(self.known, s.known_survival_per_s ** dt_s, 0.0, 0.0, self.pose, self._blind_rho, self.ring_rho,
+        # Knowledge ages everywhere, next to the vehicle too: there the camera renews what it can see
+        # every frame, and what it cannot see drifts with the estimate like the rest.
+        k.decay(self.known, s.known_survival_per_s ** dt_s, 0.0, 0.0, self.pose, 0.0, self.ring_rho,
                 self.sector_cos, self.sector_sin)
+        if s.known_erosion_mps > 0.0:
+            self._erosion_s += dt_s
+            if self._erosion_s >= self.region.d_rho_m / s.known_erosion_mps:
+                self._erosion_s = 0.0
+                fresh = s.known_survival_per_s ** s.known_erosion_after_s
+                k.erode_known(self.known, self.prob, s.known_erosion_min_known, s.known_erosion_p_occupied, fresh,
+                              self._next)
         if math.hypot(self.pose[0], self.pose[1]) > s.recentre_m or abs(self.pose[2]) > s.recentre_m:
             self.recentre()
 
@@ -215,11 +264,13 @@ class ObstacleMap:
                   spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, s.prior, s.eps, self.ring_rho,
                   self.sector_cos, self.sector_sin, self.layer_z, s.recentre_nearest)
         self.prob, self._next = self._next, self.prob
-        # Knowledge moves with the same nearest-bin resampling; what enters S is unknown (0).
-        k.predict(self.known, self._next, self._geo, dx, dy, dz, self._heading,
-                  spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, 0.0, 0.0, self.ring_rho, self.sector_cos,
-                  self.sector_sin, self.layer_z, s.recentre_nearest)
+        # Knowledge moves by nearest bin, without spreading (an average would carry it past its edges);
+        # what enters S is unknown. The drift this leaves uncorrected is what the erosion is for.
+        k.predict(self.known, self._next, self._geo, dx, dy, dz, self._heading, 0.0, 1.0, 0.0, 0.0, 0.0,
+                  self.ring_rho, self.sector_cos, self.sector_sin, self.layer_z, True)
         self.known, self._next = self._next, self.known
+        if self._ground_origin_m is not None:  # the new origin is here: the floor is where it is now
+            self._ground_origin_m -= self.pose[2]
         self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
         self._heading = 0.0
         self._spread_var = 0.0

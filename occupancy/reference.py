@@ -72,7 +72,10 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, region, fx, fy, cx
     p_free = (1 - p_d) * p / ((1 - p_d) * p + (1 - p_fa) * (1 - p))
     out = np.where(detected, p_det, np.where(free, p_free, p))
     in_front_of = in_front & ~detected & (pc[..., 2] + margin < block_min[bv, bu])
-    open_space = in_front_of & ~free & (pc[..., 2] <= no_return_m)
+    rows = np.arange(n_bv)[:, None]
+    lowest = np.where(block_valid > 0, rows, -1).max(axis=0)  # per column of blocks; -1: no return at all
+    past_the_floor = bv < lowest[bu]
+    open_space = in_front_of & ~free & (beyond | past_the_floor) & (pc[..., 2] <= no_return_m)
     new_known = None if known is None else np.where(detected, 0.0, np.where(free | open_space, 1.0, known))
     return np.where(detected | free, np.clip(out, eps, 1 - eps), p), detected, free, new_known
 
@@ -150,34 +153,39 @@ def repulsion(prob, region, pose, p_min, gain):
 
 
 def column_summary(prob, known, region, pose, reach, slices, floor_z, ceiling_z, p_occ, f_known, ring_half):
-    """The kernel's column rows (x, y, half, occupied bits, unknown bits, occupied-at-the-end bits),
-    in its scan order (ring, sector), vectorised over the layers."""
+    """The kernel's column rows (x, y, half, occupied, unknown, occupied-at-the-end, unknown-at-the-end,
+    occupied-on-the-way bits), in its scan order (ring, sector), written per slice for clarity."""
     h = to_h(region, pose)
     rows = []
     z = h[0, 0, :, 2]
+    room = (z >= ceiling_z) & (z <= floor_z)
     for i in range(region.n_rho):
         for j in range(region.n_psi):
             x, y = h[i, j, 0, 0], h[i, j, 0, 1]
             if x * x + y * y > reach * reach:
                 continue
-            occ = unk = end = 0
-            for c, (lo, hi, klo, khi, elo, ehi) in enumerate(slices):
-                lo, hi, klo, khi = max(lo, ceiling_z), min(hi, floor_z), max(klo, ceiling_z), min(khi, floor_z)
-                elo, ehi = max(elo, ceiling_z), min(ehi, floor_z)
-                band = (z >= lo) & (z <= hi)
-                occupied = band & (prob[i, j] > p_occ)
-                if occupied.any():
-                    occ |= 1 << c
-                    if (occupied & (z >= elo) & (z <= ehi)).any():
-                        end |= 1 << c
-                elif (band & (z >= klo) & (z <= khi) & (known[i, j] < f_known)).any():
-                    unk |= 1 << c
-            if occ or unk:
-                rows.append((x, y, ring_half[i], occ, unk, end))
-    return np.array(rows).reshape(-1, 6)
+            occupied, unknown = prob[i, j] > p_occ, (prob[i, j] <= p_occ) & (known[i, j] < f_known)
+            bits = [0, 0, 0, 0, 0]
+            for c, (lo, hi, klo, khi, elo, ehi, eklo, ekhi, vlo, vhi) in enumerate(slices):
+                if (occupied & room & (z >= vlo) & (z <= vhi)).any():
+                    bits[4] |= 1 << c
+                band, known_band = room & (z >= lo) & (z <= hi), room & (z >= klo) & (z <= khi)
+                end_band, end_known = room & (z >= elo) & (z <= ehi), room & (z >= eklo) & (z <= ekhi)
+                if (occupied & band).any():
+                    bits[0] |= 1 << c
+                elif (unknown & known_band).any():
+                    bits[1] |= 1 << c
+                if (occupied & end_band).any():
+                    bits[2] |= 1 << c
+                elif (unknown & end_known).any():
+                    bits[3] |= 1 << c
+            if bits[0] or bits[1] or bits[3] or bits[4]:
+                rows.append((x, y, ring_half[i], *bits))
+    return np.array(rows).reshape(-1, 8)
 
 
-def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, standoff, view_cos, max_run, climb_run):
+def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, r_body, standoff, view_cos, max_run,
+          climb_run):
     """(l_free, l_end, l_known): the kernel's straight-line runs, written point by point for clarity."""
     n = len(directions)
     l_free, l_end, l_known = (np.full((n, n_slices), float(max_run)) for _ in range(3))
@@ -188,8 +196,8 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, standoff
         run = a - math.sqrt(radius * radius - lateral * lateral)
         return run if run >= 0 else (-1.0 if a > 0 else math.inf)
 
-    for x, y, half, occ, unk, end in cols:
-        occ, unk, end = int(occ), int(unk), int(end)
+    for x, y, half, occ, unk, end, unk_end, _ in cols:
+        occ, unk, end, unk_end = int(occ), int(unk), int(end), int(unk_end)
         dist = math.hypot(x, y)
         in_view = dist > 0 and x / dist > view_cos
         for d, psi in enumerate(directions):
@@ -197,7 +205,12 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, standoff
             if a <= -(r_plan + half):
                 continue
             lateral = -x * math.sin(psi) + y * math.cos(psi)
-            run_known = a - r_front if abs(lateral) < r_known + half and a > r_front else math.inf
+            run_known = math.inf
+            if abs(lateral) < r_known + half:
+                if a > r_front:
+                    run_known = a - r_front
+                elif a > 0 and dist > r_body:
+                    run_known = 0.0
             run = math.inf
             if occ:
                 run = contact(a, lateral, r_plan + half)
@@ -206,13 +219,15 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, standoff
                 if in_view and run < math.inf:
                     run = min(run, max(a - standoff, 0.0))
             for c in range(n_slices):
-                bit = 1 << c
+                bit, beyond = 1 << c, a - half > climb_run[c]
                 if end & bit:
                     l_end[d, c] = min(l_end[d, c], run)
-                if (end if a - half > climb_run[c] else occ) & bit:
+                if unk_end & bit and a > standoff:
+                    l_end[d, c] = min(l_end[d, c], run_known)
+                if (end if beyond else occ) & bit:
                     l_free[d, c] = min(l_free[d, c], run)
                     l_known[d, c] = min(l_known[d, c], run_known)
-                if unk & bit:
+                if (unk_end if beyond else unk) & bit:
                     l_known[d, c] = min(l_known[d, c], run_known)
     return l_free, l_end, l_known
 
@@ -224,7 +239,7 @@ def plan_raster(cols, cell_m, half_cells, r_hard, r_soft):
     a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     cx, cy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
     grid = np.zeros((n, n), dtype=np.int8)
-    for x, y, half, occ, unk, _ in cols:
+    for x, y, half, occ, unk, _, _, _ in cols:
         if int(occ) & 1:
             d2 = (cx - x) ** 2 + (cy - y) ** 2
             grid = np.where(d2 < (r_hard + half) ** 2, 2, np.where((d2 < (r_soft + half) ** 2) & (grid == 0), 1, grid))

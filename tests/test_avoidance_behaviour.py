@@ -11,7 +11,9 @@ from occupancy.avoidance import OperatorCommand
 from sim.avoidance_run import constant, fly
 from sim.depth_camera import Box, World, staircase_wall, wall_ahead
 
-RESTRICTED_RHO_M = 0.5
+RESTRICTED_RHO_M = 0.40
+"""What these flights must keep between the vehicle's centre and every box: the body (0.35 m) and 5 cm.
+The avoidance plans with 0.45 m plus each bin's extent; closer than that it only moves away."""
 
 
 def test_a_wall_ahead_stops_the_vehicle_before_it_enters_s_r():

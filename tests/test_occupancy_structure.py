@@ -110,8 +110,9 @@ def random_pose(rng: np.random.Generator) -> np.ndarray:
     return np.array([*rng.uniform(-0.25, 0.25, 2), float(rng.uniform(-0.2, 0.2)), math.cos(heading), math.sin(heading)])
 
 
-SLICES = np.array([[-0.25, 0.25, -0.1, 0.1, -0.25, 0.25], [-0.9, 0.25, -0.1, 0.1, -0.9, -0.4],
-                   [-0.25, 0.9, -0.1, 0.1, 0.4, 0.9]])
+SLICES = np.array([[-0.25, 0.25, -0.1, 0.1, -0.25, 0.25, -0.1, 0.1, math.inf, -math.inf],
+                   [-0.9, 0.25, -0.1, 0.1, -0.9, -0.4, -0.75, -0.55, -0.9, -0.15],
+                   [-0.25, 0.9, -0.1, 0.1, 0.4, 0.9, 0.55, 0.75, 0.15, 0.9]])
 
 
 @pytest.mark.parametrize("seed", range(3))
@@ -138,14 +139,15 @@ def test_sweep_matches_the_reference(seed: int) -> None:
     rng = np.random.default_rng(70 + seed)
     n = 400
     cols = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.05, 0.16, n), rng.integers(0, 8, n),
-                            rng.integers(0, 8, n), rng.integers(0, 8, n)]).astype(np.float64)
+                            rng.integers(0, 8, n), rng.integers(0, 8, n), rng.integers(0, 8, n),
+                            rng.integers(0, 8, n)]).astype(np.float64)
     cols[:, 5] = cols[:, 5].astype(int) & cols[:, 3].astype(int)  # at the end height only where occupied
     directions = np.linspace(-math.pi, math.pi, 37)[:-1]
     climb_run = np.array([0.0, 0.6, 0.6])
     got = [np.empty((len(directions), 3)) for _ in range(3)]
-    ak.sweep(cols, n, np.cos(directions), np.sin(directions), 0.45, 0.38, 0.1, 0.35, 0.67, math.cos(0.5), 3.0,
+    ak.sweep(cols, n, np.cos(directions), np.sin(directions), 0.45, 0.38, 0.1, 0.45, 0.35, 0.67, math.cos(0.5), 3.0,
              climb_run, *got)
-    expected = ref.sweep(cols, directions, 3, 0.45, 0.38, 0.1, 0.35, 0.67, math.cos(0.5), 3.0, climb_run)
+    expected = ref.sweep(cols, directions, 3, 0.45, 0.38, 0.1, 0.45, 0.35, 0.67, math.cos(0.5), 3.0, climb_run)
     for kernel_run, reference_run in zip(got, expected, strict=True):
         np.testing.assert_allclose(kernel_run, reference_run, rtol=1e-12, atol=1e-12)
 
@@ -155,7 +157,7 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int) -> None:
     rng = np.random.default_rng(90 + seed)
     n = 120
     cols = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.05, 0.16, n), rng.integers(0, 2, n),
-                            rng.integers(0, 2, n), np.zeros(n)]).astype(np.float64)
+                            rng.integers(0, 2, n), np.zeros(n), np.zeros(n), np.zeros(n)]).astype(np.float64)
     cols = cols[np.hypot(cols[:, 0], cols[:, 1]) > 0.6]  # a free start
     s = AvoidanceSettings()
     avoidance = Avoidance(ObstacleMap())
@@ -194,15 +196,22 @@ def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
 
 
 def test_unknown_space_is_not_free_and_seen_free_space_is_not_slowed() -> None:
-    obstacle_map = ObstacleMap()
-    avoidance = Avoidance(obstacle_map)
-    obstacle_map.mark_footprint_free()
-    sideways = avoidance.step(OperatorCommand((0.0, 0.5, 0.0), 0.0), 0.033, 1.0)  # nothing was ever seen
-    assert sideways.passive_h_mps[:2] == (0.0, 0.0)
-    obstacle_map.known[:] = 1.0
-    avoidance.reset()
-    seen = avoidance.step(OperatorCommand((0.0, 0.5, 0.0), 0.0), 0.033, 1.0)
-    assert seen.passive_h_mps[:2] == pytest.approx((0.0, 0.5)) and seen.speed_scale == pytest.approx(1.0)
+    def strafe(seen: bool) -> float:
+        """How far 3 s of a 0.5 m/s sideways command takes the vehicle (the map moved with the output)."""
+        obstacle_map = ObstacleMap()
+        if seen:
+            obstacle_map.known[:] = 1.0
+        avoidance = Avoidance(obstacle_map)
+        travelled = 0.0
+        for _ in range(90):
+            obstacle_map.mark_footprint_free()
+            out = avoidance.step(OperatorCommand((0.0, 0.5, 0.0), 0.0), 1 / 30, 1.0).velocity_h_mps
+            obstacle_map.predict(out, 0.0, 1 / 30)
+            travelled += out[1] / 30
+        return travelled
+
+    assert strafe(seen=False) < 0.15  # never seen: the body's front may reach barely past where it is
+    assert strafe(seen=True) > 1.3  # seen free: 0.5 m/s (after the output's acceleration limit)
 
 
 def test_the_column_buffer_holds_every_column_of_s() -> None:
