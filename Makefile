@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo lint test bench check-config docs clean
+.PHONY: demo lint test bench scenarios check-config docs clean
 
 $(STAMP): pyproject.toml
 	@echo "installing companiond and its dependencies into $(VENV) (first use, or pyproject.toml changed)"
@@ -26,6 +26,13 @@ test: $(STAMP) lint
 
 bench: $(STAMP)
 	$(BIN)/companiond bench
+
+# The obstacle scenario suite (docs/scenarios.md): every scenarios/*.toml over 5 seeds, with and without its
+# obstacles, about 10 min on 2 cores. The table goes to scenarios-report.md (for docs/occupancy.md); exit 1 on
+# any collision or missed completion, so the report is written first and make then says the suite failed.
+SCENARIO_SEEDS ?= 5
+scenarios: $(STAMP)
+	$(BIN)/python -m sim.scenarios run --seeds $(SCENARIO_SEEDS) --out scenarios-report.md
 
 check-config: $(STAMP)
 	$(BIN)/companiond check-config config.toml

@@ -347,6 +347,8 @@ class AvoidanceConfig(Section):
                                 "m/s^2", gt=0.1, le=20.0)
     standoff_extra_m: float = setting(_AVOID.standoff_extra_m, "Stop this much beyond the camera's blind range "
                                       "from an obstacle in view.", "m", ge=0.0, le=2.0)
+    start_run_m: float = setting(_AVOID.start_run_m, "From rest, a direction must be clear and known free this "
+                                 "far (no creeping toward what the camera cannot see).", "m", ge=0.0, le=3.0)
     floor_margin_m: float = setting(_AVOID.floor_margin_m, "Bins within this of the floor are the floor.", "m",
                                     ge=0.0, le=1.0)
     goal_distance_m: float = setting(_AVOID.goal_distance_m, "The way planner's goal lies this far along the "

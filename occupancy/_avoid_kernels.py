@@ -126,7 +126,7 @@ def _contact(a, lateral, radius):
 
 @kernel
 def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, r_body, standoff, view_cos, max_run,
-          climb_run, l_free, l_end, l_known):
+          climb_run, end_unseen, l_free, l_end, l_known):
     """For every direction d and slice c: how far the body can move straight along d.
 
     l_free[d, c]: before a disc of r_plan + half touches an occupied column (one it is already within
@@ -136,10 +136,11 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, r_bod
     camera must keep seeing what the vehicle stopped in front of. l_known[d, c]: before the body's
     front (r_front ahead of its centre) reaches a column on its centre line (within r_known + half)
     that is not known free. Both start at `max_run` (the edge of what the map can tell). A column
-    further along the path than climb_run[c] (where slice c's climb is done) counts as occupied only
-    if it is at the end height (and must be known free at the end height): a climb goes over what it
-    has risen above by then. l_end[d, c]: how far the way is open at slice c's end height alone,
-    obstacles and knowledge (beyond `standoff`) both: is there a way up there, seen free?
+    the body reaches (the front, for knowledge) only after climb_run[c] of path, where slice c's
+    climb is done, counts as occupied only if it is at the end height (and must be known free at
+    the end height): a climb goes over what it has risen above by then. l_end[d, c]: how far the
+    way is open at slice c's end height alone, obstacles and knowledge (beyond `end_unseen`: the
+    camera sees too little right ahead at another height) both: is there a way up there, seen free?
     """
     n_dir = dir_cos.shape[0]
     n_slices = l_free.shape[1]
@@ -163,12 +164,14 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, r_bod
             lateral = -x * s_d + y * c_d
             # The body's front reaches a point of the centre line r_front before its centre does. A
             # point inside the body is where the body is (not a constraint); one between the body and
-            # the front, ahead, stops the motion now.
+            # the front, ahead and in the camera's view, stops the motion now. One beside the front,
+            # out of view, the camera could never see from here: asking for it would hold the
+            # vehicle for good (and holding is no safer: a hovering vehicle drifts with the estimate).
             run_known = math.inf
             if abs(lateral) < r_known + half:
                 if a > r_front:
                     run_known = a - r_front
-                elif a > 0.0 and dist > r_body:
+                elif a > 0.0 and dist > r_body and in_view:
                     run_known = 0.0
             if run_known == math.inf and (not occ_bits or abs(lateral) >= reach):
                 continue  # this direction passes the column by
@@ -177,12 +180,15 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, r_bod
                 if run < 0.0:
                     run = _contact(a, lateral, r_hard + half)
                     run = 0.0 if run < 0.0 else run
+                # The body reaches the column after `contact` of path: only a climb done by then
+                # goes over it (the column's own distance would let the body's front in first).
+                contact = run
                 if in_view and run < math.inf:
                     run = min(run, max(a - standoff, 0.0))
                 for c in range(n_slices):
                     if end_bits & (1 << c) and run < l_end[d, c]:
                         l_end[d, c] = run
-                    bits = end_bits if a - half > climb_run[c] else occ_bits
+                    bits = end_bits if contact > climb_run[c] else occ_bits
                     if bits & (1 << c):
                         if run < l_free[d, c]:
                             l_free[d, c] = run
@@ -190,13 +196,13 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, r_bod
                             l_known[d, c] = run_known
             if unk_bits or unk_end_bits:
                 for c in range(n_slices):
-                    beyond = a - half > climb_run[c]
+                    beyond = run_known > climb_run[c]
                     if (unk_end_bits if beyond else unk_bits) & (1 << c) and run_known < l_known[d, c]:
                         l_known[d, c] = run_known
-                    # Whether a way is open up there is judged on what the camera saw of it from
-                    # further back: just ahead at the end height is too steep for it, and gets seen
-                    # (or refuses the motion) once the vehicle is up.
-                    if unk_end_bits & (1 << c) and a > standoff and run_known < l_end[d, c]:
+                    # Whether a way is open up there is judged on what the camera saw of it: just
+                    # ahead at the end height is too steep for it, and gets seen (or refuses the
+                    # motion) once the vehicle is up.
+                    if unk_end_bits & (1 << c) and a > end_unseen and run_known < l_end[d, c]:
                         l_end[d, c] = run_known
 
 
@@ -237,13 +243,14 @@ def _heap_pop(heap_cost, heap_node, size):
 
 @kernel
 def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goal_y, prev_x, prev_y, keep_m,
-         kappa, min_gain_m, lookahead_m, grid, dist, pred, heap_cost, heap_node, out):
+         kappa, min_gain_m, lookahead_m, unknown_blocks, grid, dist, pred, heap_cost, heap_node, out):
     """The way toward the operator's goal through space the map has seen free (slice 0), on a raster in H.
 
     A square raster of (2 half_cells + 1)^2 cells of cell_m around the vehicle: a cell within
     r_hard + half of an occupied column is blocked, within r_soft + half it costs `soft_cost` times
     its length (the plan keeps its distance where it can); a cell on an unknown column is blocked
-    too: a passage is one the map holds, not a hope. Dijkstra from the vehicle's cell, then
+    too (a passage is one the map holds, not a hope) unless `unknown_blocks` is false (the optimistic
+    plan: where might a way be, so that the camera can be turned to look). Dijkstra from the vehicle's cell, then
     the target: the reachable cell with the least |cell - goal| + kappa * path length; the previous
     target (prev_x, prev_y; NaN for none) is kept while it is reachable and no more than keep_m
     worse, so the side chosen around an obstacle does not flip. out = [found, target x, y, lookahead
@@ -258,7 +265,7 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         if not int(cols[o, C_OCC]) & 1:
-            if int(cols[o, C_UNK]) & 1:  # unknown: the cells the column covers are not a way
+            if unknown_blocks and int(cols[o, C_UNK]) & 1:  # unknown: the cells it covers are not a way
                 reach = half + 0.5 * cell_m
                 lo_a = max(int(math.ceil((x - reach) / cell_m)) + half_cells, 0)
                 hi_a = min(int(math.floor((x + reach) / cell_m)) + half_cells, n - 1)

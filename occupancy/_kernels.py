@@ -389,12 +389,14 @@ def erode_known(known, prob, threshold, p_occ, fresh, scratch):
 
 
 @kernel
-def decay(prob, survival, birth, eps, pose, blind_rho, ring_rho, sector_cos, sector_sin):
+def decay(prob, survival, birth, eps, pose, blind_rho, view_cos, ring_rho, sector_cos, sector_sin):
     """The BOF's Markov prediction without motion: p = survival p + birth (1 - p), clipped.
 
-    Bins within `blind_rho` of the vehicle are left alone: the camera cannot see that close, so
-    nothing there can ever be confirmed or cleared, and forgetting an obstacle the vehicle stopped
-    in front of would let it fly into it.
+    Bins within `blind_rho` of the vehicle and in front of the camera (the cosine of their bearing
+    from X_H above `view_cos`) are left alone: the camera looks there but cannot see that close, so
+    nothing can be confirmed or cleared, and forgetting the obstacle the vehicle stopped in front of
+    would let it fly into it. Beside and behind, memory fades like everywhere else: the estimate's
+    drift would carry it away from the world anyway (what is forgotten is unknown, not free).
     """
     n_rho, n_psi, n_z = prob.shape
     blind2 = blind_rho * blind_rho
@@ -402,8 +404,11 @@ def decay(prob, survival, birth, eps, pose, blind_rho, ring_rho, sector_cos, sec
         rho = ring_rho[i]
         for j in range(n_psi):
             ex, ey = rho * sector_cos[j] - pose[0], rho * sector_sin[j] - pose[1]
-            if ex * ex + ey * ey < blind2:
-                continue
+            d2 = ex * ex + ey * ey
+            if d2 < blind2:
+                forward = pose[3] * ex + pose[4] * ey  # along X_H: the grid's axes turned by the heading
+                if d2 == 0.0 or forward > view_cos * math.sqrt(d2):
+                    continue
             for k in range(n_z):
                 p = survival * prob[i, j, k] + birth * (1.0 - prob[i, j, k])
                 prob[i, j, k] = min(max(p, eps), 1.0 - eps)
@@ -463,8 +468,14 @@ def collision_probability(prob, pose, restricted_rho, z_lo, z_hi, ring_rho, sect
 
 @kernel
 def repulsion(prob, pose, restricted_rho, width, z_lo, z_hi, p_min, gain, ring_rho, sector_cos, sector_sin, layer_z):
-    """Paper (22): u_A = sum over S_O of -a p_i / (1 - prod(1 - p)) x_i / |x_i|, S_O = S_Rb bins with p > p_min.
+    """Paper (22), normalised: u_A = -a (1 - prod(1 - p_i)) sum(p_i x_i / |x_i|) / sum(p_i) over S_O, the
+    S_Rb bins with p > p_min: away from the occupancy-weighted mean direction of what is in S_Rb, at
+    most a, in proportion to the possibility that anything is there.
 
+    (22) as printed sums over the bins: with 0.1 m bins a wall puts tens of them into S_Rb and the
+    term saturates at whatever cap is set, one wall against the other; in a corridor narrower than
+    S_R that is a bang-bang oscillator. The mean keeps the direction and the paper's "proportional
+    to the possibility of collision", and two walls either side cancel instead of taking turns.
     S_Rb: the bins of S_R within `width` of its cylindrical wall, around the vehicle's pose; x_i in H.
     """
     n_rho, n_psi, n_z = prob.shape
@@ -472,7 +483,7 @@ def repulsion(prob, pose, restricted_rho, width, z_lo, z_hi, p_min, gain, ring_r
     inner2 = (restricted_rho - width) ** 2
     outer2 = restricted_rho * restricted_rho
     log_free = 0.0
-    sx, sy = 0.0, 0.0
+    sx, sy, weight = 0.0, 0.0, 0.0
     for i in range(n_rho):
         rho = ring_rho[i]
         if rho >= reach:
@@ -490,7 +501,8 @@ def repulsion(prob, pose, restricted_rho, width, z_lo, z_hi, p_min, gain, ring_r
                     log_free += math.log1p(-p)
                     sx += p * hx / norm
                     sy += p * hy / norm
+                    weight += p
     joint = -math.expm1(log_free)
-    if joint <= 0.0:
+    if joint <= 0.0 or weight <= 0.0:
         return 0.0, 0.0
-    return -gain * sx / joint, -gain * sy / joint
+    return -gain * joint * sx / weight, -gain * joint * sy / weight

@@ -53,6 +53,17 @@ class AvoidanceSettings:
     """Cost of stopping (scaled by 1 - speed scale): stopping is dearer than a 90 degree slide."""
     w_rho_blocked: float = 3.0
     """Cost of stopping where no way toward the operator's goal exists: cheaper than a slide to nowhere."""
+    start_run_m: float = 0.4
+    """From rest, a direction must be clear and known free at least this far: a start into barely
+    known space stops again a few frames later, and a string of such starts creeps the vehicle toward
+    what the camera cannot see (and where the map drifts with the velocity estimate)."""
+    start_speed_mps: float = 0.05
+    """Below this horizontal output the vehicle counts as at rest for start_run_m."""
+    climb_unseen_m: float = 0.5
+    """A climb's end height is not asked to be seen free closer than the standoff plus this (the
+    camera cannot see that steep); its occupancy is, and the motion up there is checked when up."""
+    climb_gain_m: float = 0.5
+    """A climb in place is considered only where the way at its end height is this much longer."""
     climb_in_place_factor: float = 0.3
     """Climbing (or descending) in place costs this fraction of w_rho_blocked (plus w_z |d u_z|) where
     the operator's direction is open at the height it leads to."""
@@ -74,7 +85,7 @@ class AvoidanceSettings:
     """Bins whose knowledge of free space is below this are unknown."""
     body_radius_m: float = 0.35
     body_half_height_m: float = 0.15
-    clearance_margin_m: float = 0.1
+    clearance_margin_m: float = 0.15
     """Kept between the body and the (inflated) obstacles when planning."""
     hard_margin_m: float = 0.03
     """A vehicle already closer than the margin may still move as long as it keeps this."""
@@ -97,10 +108,22 @@ class AvoidanceSettings:
     plan_cell_m: float = 0.1
     plan_half_cells: int = 30
     soft_cost: float = 3.0
+    plan_soft_m: float = 0.15
+    """The way keeps this much more than the planning clearance where it can (cells within it cost
+    soft_cost times their length); it never goes where the motion's clearance would not let it."""
     kappa: float = 0.15
     keep_m: float = 0.3
     min_gain_m: float = 0.3
     lookahead_m: float = 0.6
+    look_rate_radps: float = 0.0
+    """Yaw rate at which the vehicle turns to look for a way where none is known; 0 (the default)
+    never turns: the operator's commands are in the body frame, and a yaw of the avoidance's own would
+    change what "forward" means to them. Worth it for an operator who gives places, not directions."""
+    look_deadband_deg: float = 15.0
+    look_max_deg: float = 90.0
+    """The look never turns the camera further than this from the operator's direction."""
+    look_operator_yaw_radps: float = 0.05
+    """An operator commanding a yaw rate at least this large keeps it: no look is added."""
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -204,10 +227,16 @@ class Avoidance:
         # The body's front stops a bin short of space not seen free: the map marks the body's own
         # footprint free, and a front allowed up to unknown space would ratchet into it bin by bin.
         self._r_front = s.body_radius_m + region.d_rho_m
+        # A column centred within half a bin of the body's surface overlaps the body: it is where the
+        # body is, not ahead of it (the footprint marking stops at the surface, so the ring of bins on
+        # it would otherwise hold a vehicle at rest for good).
+        self._r_body_columns = s.body_radius_m + 0.5 * region.d_rho_m
         self._max_run = region.rho_max_m
         self._previous_offset = 0.0
         self._previous_output = np.zeros(3)
         self._target_world: tuple[float, float] | None = None
+        self._look: float | None = None
+        """Where to turn the camera while no way exists (H, rad), or None: the operator's yaw rate."""
 
     def reset(self) -> None:
         self._previous_offset = 0.0
@@ -255,19 +284,41 @@ class Avoidance:
         return c * dx + sn * dy, -sn * dx + c * dy
 
     def _way(self, count: int, heading: float) -> tuple[float, bool]:
-        """(direction of the way toward the operator's goal, whether one exists)."""
+        """(direction of the way toward the operator's goal, whether one exists through seen-free space)."""
         s = self.settings
         goal_x, goal_y = s.goal_distance_m * math.cos(heading), s.goal_distance_m * math.sin(heading)
         prev = self._h_from_world(*self._target_world) if self._target_world is not None else (math.nan, math.nan)
         out = self._plan_out
-        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_hard, self._r_plan, s.soft_cost,
-                goal_x, goal_y, prev[0], prev[1], s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, self._grid,
+        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_plan, self._r_plan + s.plan_soft_m,
+                s.soft_cost,
+                goal_x, goal_y, prev[0], prev[1], s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, True, self._grid,
                 self._dist, self._pred, self._heap_cost, self._heap_node, out)
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
             self._target_world = None
+            self._look = self._look_direction(count, goal_x, goal_y)
             return heading, False
+        self._look = None
         self._target_world = self._world_from_h(float(out[1]), float(out[2]))
         return math.atan2(out[4], out[3]), True
+
+    def _look_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:
+        """Where a way might be (the plan through unknown space too), in H; None if nowhere or ahead.
+
+        A forward camera sees nothing of the space beside the vehicle: where no way through seen-free
+        space exists, the vehicle turns to look toward the side that could hold one (the yaw changes
+        nothing the body occupies), then the way planner takes over again.
+        """
+        s = self.settings
+        out = np.empty(6)
+        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_plan, self._r_plan + s.plan_soft_m,
+                s.soft_cost,
+                goal_x, goal_y, math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, False,
+                self._grid, self._dist, self._pred, self._heap_cost, self._heap_node, out)
+        if out[0] < 0.5:
+            return None
+        # Look along the first step of the way: that is the space to be seen before moving.
+        direction = math.atan2(out[4], out[3])
+        return direction if abs(direction) > math.radians(s.look_deadband_deg) else None
 
     # ---------------------------------------------------------------- (21)
 
@@ -277,12 +328,12 @@ class Avoidance:
         heading = math.atan2(command[1], command[0]) if speed > 0.0 else 0.0
         vz = np.clip(command[2] + self._climbs, -s.max_speed_z_mps, s.max_speed_z_mps)
         count = self._summarise(vz, ground_distance_m)
-        # A climb is done within speed * horizon along the path (a slower candidate finishes sooner):
-        # beyond that only the end height is in the way.
-        self._climb_run[:] = np.where(self._climbs == 0.0, 0.0, speed * s.horizon_s)
+        # A climb is done within speed * (horizon + latency) along the path (a slower candidate
+        # finishes sooner): what the body reaches later is in the way only at the end height.
+        self._climb_run[:] = np.where(vz == 0.0, 0.0, speed * (s.horizon_s + s.latency_s))
         ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard,
-                 s.centre_line_m, self._r_front, s.body_radius_m, self._standoff, self._view_cos, self._max_run,
-                 self._climb_run,
+                 s.centre_line_m, self._r_front, self._r_body_columns, self._standoff, self._view_cos, self._max_run,
+                 self._climb_run, self._standoff + s.climb_unseen_m,
                  self._l_free, self._l_end, self._l_known)
         # The operator's direction is followed while obstacles let it be flown at the commanded speed;
         # otherwise the way the plan found (through space seen free) becomes the reference.
@@ -301,11 +352,13 @@ class Avoidance:
         # Each scale of the operator's speed, but never faster than the vehicle can stop from.
         speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)
         feasible = (speeds > 1e-3) & allowed_dir[:, None, None]
+        if math.hypot(self._previous_output[0], self._previous_output[1]) < s.start_speed_mps:
+            feasible &= (run >= s.start_run_m)[:, None, :]
         ref = np.where(np.arange(len(self._climbs)) == 0, way, heading)  # the plan is for the current height
         dev = np.abs(_wrap(self._directions[:, None] - ref[None, :]))  # (n_dir, n_slices)
         other_side = (offsets * self._previous_offset < 0.0)[:, None]
         cost = (s.w_psi * dev[:, None, :] + s.w_cmd * np.abs(offsets)[:, None, None]
-                + s.w_z * np.abs(self._climbs)[None, None, :] + s.w_rho * (1.0 - speeds / speed)
+                + s.w_z * np.abs(self._climbs)[None, None, :] + s.w_rho * (1.0 - speeds / max(speed, 1e-9))
                 + s.w_switch * (np.abs(offsets - self._previous_offset)[:, None] * other_side)[:, :, None])
         cost = np.where(feasible, cost, np.inf)
         # Stopping horizontally: with each vertical speed whose slice is clear around the vehicle, or
@@ -318,7 +371,8 @@ class Avoidance:
         # Only an obstacle at this height makes a climb worth it (not this height's lack of knowledge:
         # the camera sees no more from higher up), and only toward a way open up there.
         needed = stop_distance(speed, s.latency_s, s.brake_mps2)
-        opens = (self._l_end[command_dir] >= needed) & (self._l_free[command_dir, 0] < needed)
+        here = self._l_free[command_dir, 0]
+        opens = (self._l_end[command_dir] >= max(needed, here + s.climb_gain_m)) & (here < needed)
         climb_cost = (np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base)
                       + s.w_z * np.abs(self._climbs))
         climb_cost[0] = stop_base
@@ -332,7 +386,7 @@ class Avoidance:
             v = float(speeds[d, sc, c])
             out = np.array([v * self._dir_cos[d], v * self._dir_sin[d], vz[c]])
             self._previous_offset = float(offsets[d])
-            info.update(offset=float(offsets[d]), scale=v / speed, climb=float(self._climbs[c]),
+            info.update(offset=float(offsets[d]), scale=v / max(speed, 1e-9), climb=float(self._climbs[c]),
                         free=float(self._l_free[d, c]), known=float(self._l_known[d, c]))
             return out, info
         self._previous_offset = 0.0
@@ -360,6 +414,7 @@ class Avoidance:
         if math.isnan(ground_distance_m):
             ground_distance_m = math.inf
         info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0}
+        self._look = None
         if math.hypot(wanted[0], wanted[1]) > s.min_command_mps or abs(wanted[2]) > s.min_command_mps:
             passive, info = self._passive(wanted, ground_distance_m)
         else:
@@ -386,7 +441,16 @@ class Avoidance:
         if step_norm > limit > 0.0:
             out = self._previous_output + step * (limit / step_norm)
         self._previous_output = out
-        return AvoidanceResult((float(out[0]), float(out[1]), float(out[2])), command.yaw_rate_radps,
+        yaw_rate = command.yaw_rate_radps
+        looking = abs(yaw_rate) < s.look_operator_yaw_radps  # an operator who turns is looking already
+        if (looking and self._look is not None and s.look_rate_radps > 0.0 and info["blocked"]
+                and passive[0] == passive[1] == 0.0):
+            # Turn toward where a way might be, never further than look_max_deg from the command.
+            heading = math.atan2(wanted[1], wanted[0])
+            target = heading + max(-math.radians(s.look_max_deg), min(math.radians(s.look_max_deg),
+                                                                      _wrap_angle(self._look - heading)))
+            yaw_rate = math.copysign(s.look_rate_radps, target) if abs(target) > math.radians(2.0) else 0.0
+        return AvoidanceResult((float(out[0]), float(out[1]), float(out[2])), yaw_rate,
                                (float(passive[0]), float(passive[1]), float(passive[2])),
                                (float(active[0]), float(active[1])), info["offset"], info["scale"], info["climb"],
                                info["way"], bool(info["blocked"]), info["free"], info["known"],

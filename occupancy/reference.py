@@ -149,7 +149,7 @@ def repulsion(prob, region, pose, p_min, gain):
         return 0.0, 0.0
     joint = 1.0 - np.prod(1.0 - p)
     unit = h[s_o][:, :2] / r[s_o][:, None]
-    return tuple(-gain * (p[:, None] * unit).sum(axis=0) / joint)
+    return tuple(-gain * joint * (p[:, None] * unit).sum(axis=0) / p.sum())
 
 
 def column_summary(prob, known, region, pose, reach, slices, floor_z, ceiling_z, p_occ, f_known, ring_half):
@@ -185,7 +185,7 @@ def column_summary(prob, known, region, pose, reach, slices, floor_z, ceiling_z,
 
 
 def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, r_body, standoff, view_cos, max_run,
-          climb_run):
+          climb_run, end_unseen):
     """(l_free, l_end, l_known): the kernel's straight-line runs, written point by point for clarity."""
     n = len(directions)
     l_free, l_end, l_known = (np.full((n, n_slices), float(max_run)) for _ in range(3))
@@ -209,30 +209,32 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, r_body, 
             if abs(lateral) < r_known + half:
                 if a > r_front:
                     run_known = a - r_front
-                elif a > 0 and dist > r_body:
+                elif a > 0 and dist > r_body and in_view:
                     run_known = 0.0
-            run = math.inf
+            run = reached = math.inf
             if occ:
                 run = contact(a, lateral, r_plan + half)
                 if run < 0:
                     run = max(contact(a, lateral, r_hard + half), 0.0)
+                reached = run  # where the body touches it: a climb must be done before that
                 if in_view and run < math.inf:
                     run = min(run, max(a - standoff, 0.0))
             for c in range(n_slices):
-                bit, beyond = 1 << c, a - half > climb_run[c]
+                bit = 1 << c
+                beyond, beyond_unknown = reached > climb_run[c], run_known > climb_run[c]
                 if end & bit:
                     l_end[d, c] = min(l_end[d, c], run)
-                if unk_end & bit and a > standoff:
+                if unk_end & bit and a > end_unseen:
                     l_end[d, c] = min(l_end[d, c], run_known)
                 if (end if beyond else occ) & bit:
                     l_free[d, c] = min(l_free[d, c], run)
                     l_known[d, c] = min(l_known[d, c], run_known)
-                if (unk_end if beyond else unk) & bit:
+                if (unk_end if beyond_unknown else unk) & bit:
                     l_known[d, c] = min(l_known[d, c], run_known)
     return l_free, l_end, l_known
 
 
-def plan_raster(cols, cell_m, half_cells, r_hard, r_soft):
+def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True):
     """The plan's raster: 2 blocked (an occupied column's hard zone, or an unknown column), 1 soft
     (within r_soft of an occupied column), 0 free; the vehicle's own cell is free."""
     n = 2 * half_cells + 1
@@ -243,7 +245,7 @@ def plan_raster(cols, cell_m, half_cells, r_hard, r_soft):
         if int(occ) & 1:
             d2 = (cx - x) ** 2 + (cy - y) ** 2
             grid = np.where(d2 < (r_hard + half) ** 2, 2, np.where((d2 < (r_soft + half) ** 2) & (grid == 0), 1, grid))
-        elif int(unk) & 1:
+        elif unknown_blocks and int(unk) & 1:
             reach = half + 0.5 * cell_m
             grid = np.where((np.abs(cx - x) <= reach + 1e-12) & (np.abs(cy - y) <= reach + 1e-12), 2, grid)
     grid[half_cells, half_cells] = 0

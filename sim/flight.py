@@ -38,8 +38,17 @@ from companiond.config import Config
 from companiond.perception import build_avoidance
 from occupancy.avoidance import Avoidance, AvoidanceResult
 from sim.depth_camera import DepthRenderer
-from sim.scene import (BODY_HALF_HEIGHT_M, Scene, box_table, clearances_m, ned_from_scene, scene_from_ned,
-                       scene_obstacles, world_epochs, yaw_ned_from_scene)
+from sim.scene import (
+    BODY_HALF_HEIGHT_M,
+    Scene,
+    box_table,
+    clearances_m,
+    ned_from_scene,
+    scene_from_ned,
+    scene_obstacles,
+    world_epochs,
+    yaw_ned_from_scene,
+)
 from sim.scripted_operator import ScriptedOperator
 
 GRAVITY_MPS2 = 9.81
@@ -73,7 +82,8 @@ class Realism:
     yaw_tau_s: float = 0.1
     max_yaw_rate_radps: float = 1.5
     stall_speed_mps: float = 0.05
-    """A stall: the vehicle slower than this while the operator commands more than this."""
+    """A stall: the vehicle slower than this horizontally while the operator commands more than this
+    horizontally (bobbing up and down in front of a beam is no progress either)."""
     tilt: bool = True
     """The camera tilts with the vehicle's acceleration (False: always level)."""
 
@@ -234,8 +244,7 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
         renderer = next(r for t0, r in reversed(renderers) if t0 <= t)
         roll, pitch = vehicle.tilt()
         depth = drop_edges(renderer.render(p, vehicle.yaw, roll, pitch), realism.edge_jump_m)
-        tock = time.perf_counter()
-        parts["render"] += tock - tick
+        parts["render"] += time.perf_counter() - tick
         mid = (vehicle.yaw + previous_yaw) / 2.0
         c, s = math.cos(mid), math.sin(mid)
         moved = (p - previous_p) / dt
@@ -244,10 +253,12 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
         yaw_rate = (vehicle.yaw - previous_yaw) / dt + rng.normal(0.0, realism.yaw_rate_noise_radps)
         noise = rng.normal(0.0, 1.0, 3)
         ground = height + realism.height_noise_m * noise[0]
-        roll_est, pitch_est = roll + realism.attitude_noise_rad * noise[1], pitch + realism.attitude_noise_rad * noise[2]
+        roll_est = roll + realism.attitude_noise_rad * noise[1]  # the estimator's attitude, into the map
+        pitch_est = pitch + realism.attitude_noise_rad * noise[2]
         command = operator.command(t, p, vehicle.yaw)
         if operator.phase == "done":
             break
+        tock = time.perf_counter()
         try:
             if n:
                 obstacle_map.predict((float(velocity[0]), float(velocity[1]), float(velocity[2])), yaw_rate, dt,
@@ -271,8 +282,8 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
         if operator.phase == "transit":  # the floor is only an obstacle between takeoff and landing
             floor_gap = -vehicle.p[2] - BODY_HALF_HEIGHT_M
             min_floor = floor_gap if min_floor is None else min(min_floor, floor_gap)
-        commanded = float(np.linalg.norm(command.velocity_h_mps)) > realism.stall_speed_mps
-        stall = stall + dt if commanded and math.hypot(*vehicle.v) < realism.stall_speed_mps else 0.0
+        commanded = math.hypot(command.velocity_h_mps[0], command.velocity_h_mps[1]) > realism.stall_speed_mps
+        stall = stall + dt if commanded and math.hypot(vehicle.v[0], vehicle.v[1]) < realism.stall_speed_mps else 0.0
         longest_stall = max(longest_stall, stall)
         if record:
             rows.append([t, *scene_from_ned(np.array(vehicle.p)), -vehicle.yaw, *command.velocity_h_mps,

@@ -50,7 +50,8 @@ def scene_paths(paths: Iterable[str | Path]) -> list[Path]:
 
 def load_scenes(paths: Iterable[Path]) -> list[Scene]:
     """Every scene, or SceneError listing the problems of every bad file (and duplicate names) at once."""
-    scenes, problems = [], []
+    scenes: list[Scene] = []
+    problems: list[str] = []
     for path in paths:
         try:
             scenes.append(load_scene(path))
@@ -70,10 +71,13 @@ def _fly(job: Job) -> FlightResult:
 
 
 def fly_all(scenes: list[Scene], seeds: int, jobs: int = 1, progress: bool = False,
-            realism: Realism = Realism()) -> list[FlightResult]:
-    """Every flight (obstacles and obstacle-free reference) of every scene; in `jobs` processes if > 1."""
+            realism: Realism | None = None, references: bool = True) -> list[FlightResult]:
+    """Every flight of every scene (and its obstacle-free reference unless `references` is False), in `jobs`
+    processes if > 1. Results come back in a fixed order, whatever order the workers finish in."""
+    realism = realism if realism is not None else Realism()
+    kinds = (True, False) if references else (True,)
     work = [Job(scene, scene.seed + k, with_obstacles, realism) for scene in scenes for k in range(seeds)
-            for with_obstacles in (True, False)]
+            for with_obstacles in kinds]
     results: list[FlightResult] = []
     started = time.perf_counter()
     if jobs > 1:
@@ -193,11 +197,11 @@ def main(argv: list[str] | None = None) -> int:
     wall = time.perf_counter() - started
     summaries = summarise(scenes, results)
     flown = sum(r.flown_s for r in results)
-    frames = sum(r.frames for r in results)
+    frame_ms = 1000.0 * sum(r.wall_s for r in results) / sum(r.frames for r in results)
     report = "\n".join([table(summaries), "",
                         f"{len(results)} flights ({len(scenes)} scenes x {args.seeds} seeds, with and without "
-                        f"obstacles, {args.realism} realism), {flown:.0f} s simulated in {wall:.0f} s of wall time with {args.jobs} "
-                        f"process(es); {1000.0 * sum(r.wall_s for r in results) / frames:.1f} ms per frame.",
+                        f"obstacles, {args.realism} realism), {flown:.0f} s simulated in {wall:.0f} s of wall "
+                        f"time with {args.jobs} process(es); {frame_ms:.1f} ms per frame.",
                         *(["", "Failures:", *failures(summaries)] if any(s.failed for s in summaries) else [])])
     print(report)
     if args.out is not None:

@@ -60,44 +60,59 @@ class _Strict(BaseModel):
 
 
 class Start(_Strict):
+    """Where the vehicle rests before the flight."""
+
     position_m: Vec3 = Field(description="Start position in the scene frame (x forward, y left, z up). z is the "
                                          "height of the vehicle's centre; 0 (or anything up to the body's "
                                          "half-height) means resting on the floor.")
-    yaw_rad: float = Field(0.0, ge=-2 * math.pi, le=2 * math.pi, description="Start heading, from x towards y.")
+    yaw_rad: float = Field(default=0.0, ge=-2 * math.pi, le=2 * math.pi,
+                           description="Start heading, from x towards y.")
 
 
 class Room(_Strict):
+    """The room's ceiling (the floor is always z = 0): rendered, and part of the clearance check."""
+
     ceiling_m: float = Field(gt=0.5, le=20.0, description="Height of the ceiling plane over the floor.")
 
 
 class Obstacle(_Strict):
+    """A box, turned about the vertical through its centre; walls, pillars, beams and poles are all boxes."""
+
     center_m: Vec3 = Field(description="Centre of the box in the scene frame.")
     size_m: Size3 = Field(description="Extents along the box's own x, y and z.")
-    yaw_rad: float = Field(0.0, ge=-2 * math.pi, le=2 * math.pi, description="Rotation about z (from x to y).")
-    appear_s: float = Field(0.0, ge=0.0, le=3600.0, description="Simulated time at which the box appears (0: "
-                                                                "always there). Beyond the issue's format.")
+    yaw_rad: float = Field(default=0.0, ge=-2 * math.pi, le=2 * math.pi,
+                           description="Rotation about z (from x to y).")
+    appear_s: float = Field(default=0.0, ge=0.0, le=3600.0,
+                            description="Simulated time at which the box appears (0: always there); an "
+                                        "extension of the issue's format, for obstacles that appear.")
 
 
 class Operator(_Strict):
+    """The scripted operator (sim/scripted_operator.py): it never looks at the obstacles."""
+
     altitude_m: float = Field(gt=BODY_HALF_HEIGHT_M, le=20.0, description="Climbs from the floor to this first.")
     speed_mps: float = Field(gt=0.0, le=2.0, description="Horizontal speed commanded toward the waypoint.")
-    yaw_rate_max_radps: float = Field(0.8, gt=0.0, le=3.0, description="Limit of the yaw rate commanded.")
-    heading: Literal["waypoint", "fixed"] = Field("waypoint", description="waypoint: also yaws to face it; "
-                                                                          "fixed: keeps the start yaw.")
+    yaw_rate_max_radps: float = Field(default=0.8, gt=0.0, le=3.0, description="Limit of the yaw rate commanded.")
+    heading: Literal["waypoint", "fixed"] = Field(default="waypoint",
+                                                  description="waypoint: also yaws to face it; fixed: keeps the "
+                                                              "start yaw (and strafes or backs up).")
     waypoints_m: tuple[Vec3, ...] = Field(min_length=1, max_length=1000, description="Visited in order.")
-    reach_radius_m: float = Field(0.5, gt=0.0, le=10.0, description="A waypoint is reached this close, horizontally.")
-    land: bool = Field(True, description="Descend to the floor after the last waypoint.")
+    reach_radius_m: float = Field(default=0.5, gt=0.0, le=10.0,
+                                  description="A waypoint is reached this close, horizontally.")
+    land: bool = Field(default=True, description="Descend to the floor after the last waypoint.")
 
 
 class Scene(_Strict):
+    """One scene file (docs/scenarios.md)."""
+
     name: str = Field(min_length=1, max_length=100, pattern=r"^[A-Za-z0-9_.-]+$")
-    description: str = Field("", max_length=2000)
+    description: str = Field(default="", max_length=2000)
     duration_s: float = Field(gt=0.0, le=3600.0, description="Simulated-time limit.")
-    seed: int = Field(0, ge=0, le=2**31, description="Seed of the first flight; flight k uses seed + k.")
-    expect_complete: bool = Field(True, description="false: a trap, where stopping safely is right.")
+    seed: int = Field(default=0, ge=0, le=2**31, description="Seed of the first flight; flight k uses seed + k.")
+    expect_complete: bool = Field(default=True, description="false: a trap, where stopping safely is right.")
     start: Start
     room: Room | None = None
-    obstacles: tuple[Obstacle, ...] = Field((), max_length=1000)
+    obstacles: tuple[Obstacle, ...] = Field(default=(), max_length=1000)
     operator: Operator
 
     @model_validator(mode="after")

@@ -27,6 +27,11 @@ MAX_CLIMB_MPS = 0.5
 YAW_GAIN_PER_S = 1.5
 """Yaw rate commanded per radian of heading error, up to the scene's yaw_rate_max_radps."""
 LAND_SPEED_MPS = 0.4
+HEIGHT_DEADBAND_M = 0.5
+"""Once at a waypoint's height, the operator leaves the vertical stick centred until the height is
+this far off, as one with a joystick does: a climb over (or a descent under) an obstacle that the
+avoidance makes is not fought back. A new waypoint's height is steered to (at CLIMB_GAIN_PER_S)
+until within ALTITUDE_TOLERANCE_M, and so is a height more than this off."""
 ALTITUDE_TOLERANCE_M = 0.1
 """Takeoff ends this close to altitude_m."""
 LANDED_TOLERANCE_M = 0.03
@@ -47,6 +52,8 @@ class ScriptedOperator:
         self.start_yaw = start_yaw_ned_rad
         self.phase = "takeoff"
         self.index = 0
+        self._steering_height = True
+        """Whether the vertical command steers the height to the waypoint's (or is left at zero)."""
         self.reached_s: list[float] = []
         """Simulated time at which each waypoint was reached."""
         self.done_s: float | None = None
@@ -66,6 +73,7 @@ class ScriptedOperator:
                 break
             self.reached_s.append(t_s)
             self.index += 1
+            self._steering_height = True
             if self.index == len(self.waypoints_ned):
                 self.phase = "land" if self.spec.land else "done"
         if self.phase == "land" and height <= BODY_HALF_HEIGHT_M + LANDED_TOLERANCE_M:
@@ -91,6 +99,11 @@ class ScriptedOperator:
         vx_w, vy_w = self.spec.speed_mps * dx / distance, self.spec.speed_mps * dy / distance
         c, s = math.cos(yaw_rad), math.sin(yaw_rad)
         vx_h, vy_h = c * vx_w + s * vy_w, -s * vx_w + c * vy_w  # R_z(yaw)^T: world (NED) into H
-        climb = min(max(CLIMB_GAIN_PER_S * (-float(target[2]) - height), -MAX_CLIMB_MPS), MAX_CLIMB_MPS)
+        error = -float(target[2]) - height
+        if self._steering_height and abs(error) < ALTITUDE_TOLERANCE_M:
+            self._steering_height = False
+        elif abs(error) > HEIGHT_DEADBAND_M:
+            self._steering_height = True
+        climb = min(max(CLIMB_GAIN_PER_S * error, -MAX_CLIMB_MPS), MAX_CLIMB_MPS) if self._steering_height else 0.0
         heading = self.start_yaw if fixed else math.atan2(dy, dx)
         return OperatorCommand((vx_h, vy_h, -climb), self._yaw_rate(heading, yaw_rad))

@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from occupancy.avoidance import OperatorCommand
+from occupancy.avoidance import AvoidanceSettings, OperatorCommand
 from sim.avoidance_run import constant, fly
 from sim.depth_camera import Box, World, staircase_wall, wall_ahead
 
@@ -87,13 +87,14 @@ def test_noise_only_frames_leave_no_phantom_obstacle_once_the_scene_is_seen():
 
 def test_false_alarms_nobody_can_clear_still_decay_beyond_the_blind_range():
     # Nothing in range returns depth, so the phantoms are never seen free: the survival probability
-    # alone must let them fade. Within the camera's blind range of the vehicle nothing decays, by
+    # alone must let them fade. In front of the camera within its blind range nothing decays, by
     # design (an obstacle the vehicle stopped at must not be forgotten): those are kept.
     flight = fly(World((), floor_z_m=None), constant((0.0, 0.0, 0.0)), 12.0,
                  frame_override=speckle(np.random.default_rng(4)))
     occupied = flight.obstacle_map.occupancy_h(0.5)
     blind = flight.obstacle_map._blind_rho  # noqa: SLF001
     assert not np.any(np.hypot(occupied[:, 0], occupied[:, 1]) > blind + 0.1)
+    assert not np.any(occupied[:, 0] < 0.0)  # beside and behind, phantoms fade too
 
 
 def test_drift_into_an_obstacle_is_pushed_back_by_the_active_term():
@@ -127,3 +128,16 @@ def test_output_respects_speed_and_acceleration_limits():
     assert np.max(np.abs(velocities[:, 2])) <= 0.5 + 1e-9
     steps = np.linalg.norm(np.diff(velocities, axis=0), axis=1)
     assert steps.max() <= 3.0 / 30.0 + 1e-9
+
+
+def test_blocked_with_no_way_seen_it_turns_to_look_toward_where_a_way_might_be():
+    # A wall ahead ending 0.6 m to the left of the path; what lies past its end was never seen.
+    # Climbs are left out: over a wall whose top it cannot see the vehicle would first climb to look
+    # over it (and, up where no floor is in range, know nothing: see docs/occupancy.md, Known limits).
+    wall = Box((1.2, -0.6, -3.0), (1.3, 5.0, 0.0))
+    settings = AvoidanceSettings(look_rate_radps=0.6, climb_offsets_mps=(0.0,))
+    flight = fly(World((wall,)), constant((0.5, 0.0, 0.0)), 10.0, avoid=settings)
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+    yaws = np.degrees(flight.yaw_rad)
+    assert yaws.min() < -15.0  # it looked left (negative yaw in NED), toward the wall's end
+    assert flight.position_ned_m[-1][1] < -0.3 or flight.position_ned_m[-1][0] > 1.4  # and went that way

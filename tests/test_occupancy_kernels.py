@@ -157,15 +157,16 @@ def test_wrappers_refuse_bad_input():
         Avoidance(obstacle_map).step(OperatorCommand((math.nan, 0.0, 0.0), 0.0), 0.03)
 
 
-def test_memory_next_to_the_vehicle_does_not_fade():
+def test_memory_in_front_of_the_camera_but_too_close_for_it_does_not_fade():
     obstacle_map = ObstacleMap()
-    near = obstacle_map.region.index_of(np.array([0.55, 0.0, 0.0]))  # closer than the camera can see
+    near = obstacle_map.region.index_of(np.array([0.55, 0.0, 0.0]))  # ahead, closer than the camera can see
+    beside = obstacle_map.region.index_of(np.array([0.0, 0.55, 0.0]))  # as close, but outside the view
     far = obstacle_map.region.index_of(np.array([2.0, 0.0, 0.0]))
-    obstacle_map.prob[near] = obstacle_map.prob[far] = 0.99
+    obstacle_map.prob[near] = obstacle_map.prob[beside] = obstacle_map.prob[far] = 0.99
     for _ in range(300):  # 10 s
         obstacle_map.predict((0.0, 0.0, 0.0), 0.0, 1 / 30)
     assert obstacle_map.prob[near] == pytest.approx(0.99)
-    assert obstacle_map.prob[far] < 0.3
+    assert obstacle_map.prob[far] < 0.3 and obstacle_map.prob[beside] < 0.3  # drift would carry them off
 
 
 def test_state_stays_well_under_one_megabyte():

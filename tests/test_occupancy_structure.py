@@ -146,8 +146,8 @@ def test_sweep_matches_the_reference(seed: int) -> None:
     climb_run = np.array([0.0, 0.6, 0.6])
     got = [np.empty((len(directions), 3)) for _ in range(3)]
     ak.sweep(cols, n, np.cos(directions), np.sin(directions), 0.45, 0.38, 0.1, 0.45, 0.35, 0.67, math.cos(0.5), 3.0,
-             climb_run, *got)
-    expected = ref.sweep(cols, directions, 3, 0.45, 0.38, 0.1, 0.45, 0.35, 0.67, math.cos(0.5), 3.0, climb_run)
+             climb_run, 1.17, *got)
+    expected = ref.sweep(cols, directions, 3, 0.45, 0.38, 0.1, 0.45, 0.35, 0.67, math.cos(0.5), 3.0, climb_run, 1.17)
     for kernel_run, reference_run in zip(got, expected, strict=True):
         np.testing.assert_allclose(kernel_run, reference_run, rtol=1e-12, atol=1e-12)
 
@@ -163,7 +163,7 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int) -> None:
     avoidance = Avoidance(ObstacleMap())
     out = np.empty(6)
     ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, 2.5, 0.0, math.nan, math.nan,
-            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, avoidance._grid, avoidance._dist, avoidance._pred,
+            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, True, avoidance._grid, avoidance._dist, avoidance._pred,
             avoidance._heap_cost, avoidance._heap_node, out)
     grid = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45)
     np.testing.assert_array_equal(avoidance._grid, grid)
