@@ -164,14 +164,14 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_front, r_bod
             lateral = -x * s_d + y * c_d
             # The body's front reaches a point of the centre line r_front before its centre does. A
             # point inside the body is where the body is (not a constraint); one between the body and
-            # the front, ahead and in the camera's view, stops the motion now. One beside the front,
-            # out of view, the camera could never see from here: asking for it would hold the
-            # vehicle for good (and holding is no safer: a hovering vehicle drifts with the estimate).
+            # the front, ahead, stops the motion now (even out of the camera's view: excused there,
+            # a sideways motion would ratchet into never-seen space bin by bin as the footprint
+            # marking follows the body, and did, into the box of the sidestep scenes).
             run_known = math.inf
             if abs(lateral) < r_known + half:
                 if a > r_front:
                     run_known = a - r_front
-                elif a > 0.0 and dist > r_body and in_view:
+                elif a > 0.0 and dist > r_body:
                     run_known = 0.0
             if run_known == math.inf and (not occ_bits or abs(lateral) >= reach):
                 continue  # this direction passes the column by

@@ -209,7 +209,7 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, r_body, 
             if abs(lateral) < r_known + half:
                 if a > r_front:
                     run_known = a - r_front
-                elif a > 0 and dist > r_body and in_view:
+                elif a > 0 and dist > r_body:
                     run_known = 0.0
             run = reached = math.inf
             if occ:
