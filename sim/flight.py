@@ -6,10 +6,11 @@ failures the suite is for (docs/scenarios.md):
 
 - the map and the avoidance are built by the product's one factory (companiond.perception) from
   `Config()` defaults: what is tested is what flies;
-- the velocity estimate carries a slowly varying bias in H (0.02-0.05 m/s per axis, a random sign
-  and a magnitude drifting over tens of seconds: the estimator's error is slow, not white) plus
-  white noise; the yaw rate and the ground distance are noisy; roll and pitch reach the map as
-  estimates (true + noise) while the camera renders at the TRUE attitude;
+- the velocity estimate carries a correlated error in H (an Ornstein-Uhlenbeck process per axis,
+  0.03 m/s standard deviation with a 2 s correlation time: the paper's Table II against motion
+  capture, and slow, not white) plus white noise; the yaw rate and the ground distance are noisy;
+  roll and pitch reach the map as estimates (true + noise) while the camera renders at the TRUE
+  attitude;
 - the vehicle follows the reference velocity with the controller's lag (first order, 0.18 s:
   1 / K_d = 0.13 s of the near-hovering law plus the attitude loop) and acceleration limits
   (3 m/s^2 horizontally, below g tan(30 deg), conservative; 2 m/s^2 vertically), the yaw rate
@@ -62,10 +63,16 @@ class Realism:
 
     rate_hz: float = 30.0
     substeps: int = 10
-    velocity_bias_mps: tuple[float, float] = (0.02, 0.05)
-    """Range of the bias's magnitude on each axis of H; its sign is drawn per axis, once per flight."""
+    velocity_error_sigma_mps: float = 0.03
+    """Standard deviation of the estimate's correlated error per axis of H: the paper's Table II against
+    motion capture (0.031 / 0.023 m/s); the project's estimator shows 0.011-0.016 m/s on its simulated
+    bench (docs/estimation.md)."""
+    velocity_error_tau_s: float = 2.0
+    """Correlation time of that error (the flow and the sonar correct the estimate continuously)."""
+    velocity_bias_mps: tuple[float, float] = (0.0, 0.0)
+    """On top: a bias per axis of H with this range of magnitude and a sign drawn once per flight (HARSH)."""
     bias_period_s: tuple[float, float] = (20.0, 60.0)
-    """The magnitude swings between the two bounds with a period drawn from this range, per axis."""
+    """The bias's magnitude swings between its two bounds with a period drawn from this range, per axis."""
     velocity_noise_mps: float = 0.01
     velocity_sigma_mps: float = 0.015
     """What the estimator would report as its velocity standard deviation (docs/estimation.md)."""
@@ -88,12 +95,16 @@ class Realism:
     """The camera tilts with the vehicle's acceleration (False: always level)."""
 
 
-IDEAL = Realism(velocity_bias_mps=(0.0, 0.0), velocity_noise_mps=0.0, velocity_sigma_mps=0.0, yaw_rate_noise_radps=0.0,
+IDEAL = Realism(velocity_error_sigma_mps=0.0, velocity_noise_mps=0.0, velocity_sigma_mps=0.0, yaw_rate_noise_radps=0.0,
                 height_noise_m=0.0, attitude_noise_rad=0.0, depth_noise_m_per_m2=0.0, invalid_fraction=0.0,
                 sensor_max_range_m=0.0, edge_jump_m=math.inf, velocity_tau_s=0.1, max_accel_h_mps2=100.0,
                 max_accel_v_mps2=100.0, yaw_tau_s=0.02, max_yaw_rate_radps=10.0, tilt=False)
 """Every imperfection off (perfect estimates, a crisp camera, a near-instant response, level camera): not a
 test of the promise, a way to tell a failure of the method from a failure of its robustness."""
+
+HARSH = Realism(velocity_bias_mps=(0.02, 0.05))
+"""The default plus a velocity bias that keeps its sign for the whole flight (0.02-0.05 m/s per axis):
+twenty times the paper's mean error, a stress test of how long memory beside the vehicle stays true."""
 
 
 def drop_edges(depth_mm: np.ndarray, jump_m: float) -> np.ndarray:
@@ -152,18 +163,25 @@ class Vehicle:
         return math.atan(self.accel_h[1] / GRAVITY_MPS2), -math.atan(self.accel_h[0] / GRAVITY_MPS2)
 
 
-class VelocityBias:
-    """The estimator's slowly varying velocity error in H: sign_k (mid + amp sin(2 pi t / T_k + phase_k))."""
+class VelocityError:
+    """The estimator's slow velocity error in H: an Ornstein-Uhlenbeck process per axis (started in its
+    stationary distribution), plus sign_k (mid + amp sin(2 pi t / T_k + phase_k)) where a bias is set."""
 
     def __init__(self, rng: np.random.Generator, realism: Realism) -> None:
+        self.rng, self.sigma, self.tau = rng, realism.velocity_error_sigma_mps, realism.velocity_error_tau_s
+        self.value = rng.normal(0.0, self.sigma, 3) if self.sigma > 0.0 else np.zeros(3)
         lo, hi = realism.velocity_bias_mps
         self.mid, self.amp = (lo + hi) / 2.0, (hi - lo) / 2.0
         self.sign = rng.choice([-1.0, 1.0], 3)
         self.omega = 2.0 * math.pi / rng.uniform(*realism.bias_period_s, 3)
         self.phase = rng.uniform(0.0, 2.0 * math.pi, 3)
 
-    def at(self, t_s: float) -> np.ndarray:
-        return self.sign * (self.mid + self.amp * np.sin(self.omega * t_s + self.phase))
+    def step(self, t_s: float, dt_s: float) -> np.ndarray:
+        """The error at t_s, dt_s after the previous call."""
+        if self.sigma > 0.0:
+            keep = math.exp(-dt_s / self.tau)
+            self.value = keep * self.value + self.sigma * math.sqrt(1.0 - keep * keep) * self.rng.normal(0.0, 1.0, 3)
+        return self.value + self.sign * (self.mid + self.amp * np.sin(self.omega * t_s + self.phase))
 
 
 @dataclass
@@ -221,7 +239,7 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
                                     seed * 1000 + i)) for i, (t0, world) in enumerate(world_epochs(obstacles))]
     table = box_table(obstacles)
     rng = np.random.default_rng(seed)  # the same disturbances with and without obstacles
-    bias = VelocityBias(rng, realism)
+    velocity_error = VelocityError(rng, realism)
     vehicle = Vehicle(ned_from_scene(scene.start.position_m), yaw_ned_from_scene(scene.start.yaw_rad), realism)
     operator = ScriptedOperator(scene.operator, vehicle.yaw)
     step: Callable[..., AvoidanceResult] = avoidance.step
@@ -249,7 +267,7 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
         c, s = math.cos(mid), math.sin(mid)
         moved = (p - previous_p) / dt
         velocity = np.array([c * moved[0] + s * moved[1], -s * moved[0] + c * moved[1], moved[2]])
-        velocity += bias.at(t) + rng.normal(0.0, realism.velocity_noise_mps, 3)
+        velocity += velocity_error.step(t, dt) + rng.normal(0.0, realism.velocity_noise_mps, 3)
         yaw_rate = (vehicle.yaw - previous_yaw) / dt + rng.normal(0.0, realism.yaw_rate_noise_radps)
         noise = rng.normal(0.0, 1.0, 3)
         ground = height + realism.height_noise_m * noise[0]

@@ -25,7 +25,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from companiond.config import EX_CONFIG
-from sim.flight import IDEAL, FlightResult, Realism, fly_scene
+from sim.flight import HARSH, IDEAL, FlightResult, Realism, fly_scene
 from sim.scene import Scene, SceneError, load_scene
 
 DEFAULT_FOLDER = Path(__file__).resolve().parent.parent / "scenarios"
@@ -181,8 +181,9 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per scene (default 5)")
     run.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     run.add_argument("--out", type=Path, help="also write the report (Markdown) here")
-    run.add_argument("--realism", choices=("default", "ideal"), default="default",
-                     help="ideal: perfect estimates and camera, instant response (to tell method from robustness)")
+    run.add_argument("--realism", choices=("default", "ideal", "harsh"), default="default",
+                     help="ideal: perfect estimates and camera, instant response (to tell method from robustness); "
+                          "harsh: the default plus a velocity bias of constant sign (0.02-0.05 m/s)")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.jobs < 1:
         parser.error("--seeds and --jobs must be at least 1")
@@ -192,7 +193,7 @@ def main(argv: list[str] | None = None) -> int:
         print("\n".join(exc.problems), file=sys.stderr)
         return EX_CONFIG
     started = time.perf_counter()
-    realism = IDEAL if args.realism == "ideal" else Realism()
+    realism = {"ideal": IDEAL, "harsh": HARSH}.get(args.realism, Realism())
     results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=realism)
     wall = time.perf_counter() - started
     summaries = summarise(scenes, results)

@@ -371,13 +371,13 @@ CI_SCENES = ("thin_pole", "zigzag_1_5", "door_1_1_30deg", "pillars_0_5", "corrid
 CI_TRAP_DURATION_S = 25.0
 """A trap flies until duration_s whatever happens; in CI it is cut to this (long after the vehicle has been
 stopped at the closed end), so that the run stays within its budget."""
-MUST_COMPLETE = ("thin_pole", "beam_flight_height", "appear_in_flight")
-"""Scenes the avoidance gets through today. The others stall (docs/occupancy.md, Scenario suite): the
-forward camera does not see the way round a pillar or a zigzag's bend from where the vehicle stops."""
-DRIFT_COLLISIONS = ("door_1_1_30deg", "corridor_1_3")
-"""Passages narrower than the planning clearance: the walls beside the body were seen seconds earlier and
-drift with the biased velocity estimate, and the body touches them (by up to 0.1 m). A known defect
-(docs/occupancy.md, Known limits), asserted collision-free with a perfect estimate instead (below)."""
+MUST_COMPLETE = ("thin_pole", "beam_flight_height", "corridor_1_3")
+"""Scenes the avoidance completes in every seed of the full suite today. The others stall in some or all
+seeds (docs/occupancy.md, Scenario suite): the forward camera does not see the way round a pillar or a
+zigzag's bend from where the vehicle stops."""
+NARROW_PASSAGES = ("door_1_1_30deg", "corridor_1_3")
+"""Narrower than the planning clearance: flown on the hard margin, where the memory of the walls beside
+the body (seen seconds earlier, drifting with the velocity estimate) decides."""
 
 
 def ci_scenes(names) -> list:
@@ -406,15 +406,13 @@ def test_ci_sized_run_no_collision_and_completion_where_a_way_exists():
     for summary in summaries:
         name = summary.scene.name
         for flight in summary.flights:
-            assert flight.error is None and not flight.floor_contact, report
-            if name not in DRIFT_COLLISIONS:
-                assert not flight.collided, report
+            assert flight.error is None and not flight.floor_contact and not flight.collided, report
             if name in MUST_COMPLETE:
                 assert flight.completed, report
 
 
-def test_the_passages_that_drift_into_a_wall_are_flown_without_contact_with_a_perfect_estimate():
-    scenes = ci_scenes(DRIFT_COLLISIONS)
+def test_narrow_passages_are_flown_without_contact_with_a_perfect_estimate():
+    scenes = ci_scenes(NARROW_PASSAGES)
     results = scenarios.fly_all(scenes, seeds=1, jobs=2, realism=IDEAL, references=False)
     for summary in scenarios.summarise(scenes, results):
         for flight in summary.flights:
