@@ -351,7 +351,11 @@ class Avoidance:
         cap = stopping_speed(run, s.latency_s, s.brake_mps2)
         # Each scale of the operator's speed, but never faster than the vehicle can stop from.
         speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)
-        feasible = (speeds > 1e-3) & allowed_dir[:, None, None]
+        # A vertical speed takes the body's top (or bottom) into what is over (or under) it now, whatever
+        # the horizontal motion: moving away from a beam just passed over does not make a descent
+        # into it safe (the camera never saw the beam's far side; that one did touch).
+        vertical_clear = self._vertical_clear(count)
+        feasible = (speeds > 1e-3) & allowed_dir[:, None, None] & vertical_clear[None, None, :]
         if math.hypot(self._previous_output[0], self._previous_output[1]) < s.start_speed_mps:
             feasible &= (run >= s.start_run_m)[:, None, :]
         ref = np.where(np.arange(len(self._climbs)) == 0, way, heading)  # the plan is for the current height
@@ -376,7 +380,7 @@ class Avoidance:
         climb_cost = (np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base)
                       + s.w_z * np.abs(self._climbs))
         climb_cost[0] = stop_base
-        stop_cost = np.append(np.where(self._vertical_clear(count), climb_cost, np.inf),
+        stop_cost = np.append(np.where(vertical_clear, climb_cost, np.inf),
                               stop_base + s.w_z * abs(command[2]))
         best_flat = int(np.argmin(cost))
         best_stop = int(np.argmin(stop_cost))
