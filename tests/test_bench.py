@@ -42,7 +42,8 @@ def test_occupancy_group_reports_its_keys():
     assert result.returncode == 0, result.stderr
     figures = json.loads(result.stdout)
     for key in ("bof_frame_ms_qvga", "bof_frame_ms_vga", "bof_numpy_ms_qvga", "octomap_insert_ms_qvga", "avoid_ms",
-                "bof_vs_numpy", "bof_vs_octomap", "render_ms_qvga_60_boxes", "render_vs_numpy"):
+                "avoid_max_ms_cluttered", "bof_vs_numpy", "bof_vs_octomap", "render_ms_qvga_60_boxes",
+                "render_vs_numpy"):
         assert figures[key] > 0, key
     assert figures["bof_vs_numpy"] == figures["bof_numpy_ms_qvga"] / figures["bof_frame_ms_qvga"]
     assert figures["bof_state_kib"] < 1024

@@ -6,7 +6,9 @@ predict (motion over 1/30 s) + measurement update; the kernel figure is the medi
 sequence, `bof_frame_mean_ms_qvga` the mean (re-centrings included). The NumPy reference
 (occupancy/reference.py) does the same work on the same frames. OctoMap (pyoctomap) inserts the
 same frame's valid points at 0.1 m into a persistent tree, the obstacle memory a user would pick
-instead. `avoid_ms` is one avoidance step (21)-(22) on the resulting map.
+instead. `avoid_ms` is one avoidance step (21)-(22) on the resulting map; `avoid_max_ms_cluttered` the
+slowest of 40 steps on a map where half of all bins, at random, are known and occupied (the kernels'
+early skips do not apply: the worst case a 30 Hz loop has to budget for).
 
 `render_ms_qvga_60_boxes` is the simulator's depth camera itself (sim/depth_camera.py, numba
 kernels, with noise and dropped pixels) on a 60-box room at 24 poses; `render_numpy_ms_qvga_60_boxes`
@@ -178,6 +180,22 @@ def _time_octomap(camera: DepthCamera, frames) -> list[float]:
     return times
 
 
+def _time_avoid_cluttered() -> float:
+    cluttered = ObstacleMap()
+    occupied = np.random.default_rng(0).random(cluttered.prob.shape) < 0.5
+    cluttered.prob[...] = np.where(occupied, 0.99, 0.01)
+    cluttered.known[...] = 1.0
+    avoidance = Avoidance(cluttered)
+    avoidance.step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 1 / RATE_HZ)
+    slowest = 0.0
+    for i in range(40):
+        command = OperatorCommand((0.8, 0.3 * math.sin(i / 5.0), 0.2 * math.cos(i / 3.0)), 0.0)
+        started = time.perf_counter()
+        avoidance.step(command, 1 / RATE_HZ)
+        slowest = max(slowest, (time.perf_counter() - started) * 1e3)
+    return slowest
+
+
 def run() -> dict[str, float]:
     qvga, vga = DepthCamera.xtion(320), DepthCamera.xtion(640)
     frames_qvga, frames_vga = _sequence(qvga), _sequence(vga)
@@ -201,6 +219,7 @@ def run() -> dict[str, float]:
         "bof_numpy_ms_qvga": statistics.median(numpy_qvga),
         "octomap_insert_ms_qvga": statistics.median(octomap_qvga),
         "avoid_ms": statistics.median(avoid),
+        "avoid_max_ms_cluttered": _time_avoid_cluttered(),
         "bof_state_kib": obstacle_map.prob.nbytes / 1024.0,
     }
     out["bof_vs_numpy"] = out["bof_numpy_ms_qvga"] / out["bof_frame_ms_qvga"]
