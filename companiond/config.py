@@ -295,8 +295,13 @@ class OccupancyConfig(Section):
                                   "height larger than this is a step of the floor, not drift.", "m", gt=0.0,
                                   le=2.0)
     no_return_free_m: float = setting(_BOF.no_return_free_m, "Pixels without a return count as knowledge of free "
-                                      "space up to this depth (never as occupancy evidence); 0 keeps such space "
-                                      "unknown.", "m", ge=0.0, le=10.0)
+                                      "space up to this depth (as occupancy evidence only through "
+                                      "p_no_return_occupied); 0 keeps such space unknown.", "m", ge=0.0, le=10.0)
+    p_no_return_occupied: float = setting(_BOF.p_no_return_occupied, "P(an image block returns nothing | an occupied "
+                                          "bin is on its rays), where the view goes on past a visible floor and "
+                                          "within no_return_free_m: weak evidence of an empty bin (clears occupancy "
+                                          "carried into an opening from a coarse far bin); 1 makes it knowledge "
+                                          "only.", "-", gt=0.0, le=1.0)
 
     def to_region(self) -> Region:
         return Region(self.rho_max_m, self.d_rho_m, self.n_psi, self.z_min_m, self.z_max_m, self.d_z_m,

@@ -21,7 +21,7 @@ M_FX, M_FY, M_CX, M_CY, M_RANGE_MIN, M_RANGE_MAX, M_FLOOR_Z, M_CEILING_Z, M_BLOC
 MEAS_SIZE = 9
 
 # BOF update constants
-U_P_D, U_P_FA, U_EPS, U_MIN_VALID, U_FREE_MARGIN, U_NO_RETURN = range(6)
+U_P_D, U_P_FA, U_EPS, U_MIN_VALID, U_FREE_MARGIN, U_NO_RETURN, U_P_NO_RETURN = range(7)
 UPD_SIZE = 6
 
 
@@ -187,6 +187,7 @@ def bof_update(prob, known, hits, block_min, block_valid, R_ch, t_h, geo, meas, 
     all_valid = block * block
     margin = upd[U_FREE_MARGIN]
     no_return = upd[U_NO_RETURN]
+    p_nr = upd[U_P_NO_RETURN]
     detections = 0
     free = 0
     observed[:] = 0
@@ -247,6 +248,12 @@ def bof_update(prob, known, hits, block_min, block_valid, R_ch, t_h, geo, meas, 
                         # counts; a near object blanks the whole column of blocks below it too.
                         if zc <= no_return and (zc >= range_min or bv < lowest_return[bu]):
                             known[i, j, k] = 1.0
+                            if valid == 0 and zc >= range_min and bv < lowest_return[bu] and p_nr < 1.0:
+                                # The whole block returns nothing where the view goes on past a visible
+                                # floor: weak evidence that the bin is empty (else an occupancy carried
+                                # in from a coarse far bin would stay in an opening for ever).
+                                p = p_nr * p / (p_nr * p + (1.0 - p_fa) * (1.0 - p))
+                                prob[i, j, k] = min(max(p, eps), 1.0 - eps)
                         continue
                     p = (1.0 - p_d) * p / ((1.0 - p_d) * p + (1.0 - p_fa) * (1.0 - p))
                     observed[i, j, k] = -1

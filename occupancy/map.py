@@ -75,8 +75,15 @@ class BofSettings:
     """A disagreement between the floor and the integrated height larger than this is a step of the floor."""
     no_return_free_m: float = 2.0
     """Pixels without a return (open space beyond the sensor's reach, or a surface it cannot see)
-    count as knowledge of free space up to this depth, beyond the minimum range; they never change
-    the occupancy. 0 keeps such space unknown (then the vehicle cannot fly where nothing is in range)."""
+    count as knowledge of free space up to this depth, beyond the minimum range; the occupancy they
+    change only as p_no_return_occupied says. 0 keeps such space unknown (then the vehicle cannot fly
+    where nothing is in range)."""
+    p_no_return_occupied: float = 0.3
+    """P(a whole image block returns nothing | the bin its ray crosses is occupied), beyond the minimum
+    range and within no_return_free_m, where a lower block of the same column returns (the view goes
+    on past a visible floor into open space). Weak evidence of an empty bin: an occupancy carried
+    into an opening from a coarse far bin (6 degrees are 0.3 m at 3 m) is cleared once the camera
+    looks through the opening; 1 makes such rays knowledge only."""
     body_radius_m: float = 0.35
     """The vehicle's body (a vertical cylinder): the space it occupies is marked known free."""
     body_half_height_m: float = 0.15
@@ -132,7 +139,8 @@ class ObstacleMap:
         expected_px = region.d_psi_rad * grid.fx * region.d_z_m * grid.fy / self.ring_rho
         self._ring_threshold = np.maximum(settings.min_hits, settings.hit_fraction * expected_px)
         self._upd = np.array([settings.p_detect, settings.p_false_alarm, settings.eps, settings.min_valid_fraction,
-                              settings.free_margin_m, settings.no_return_free_m], dtype=np.float64)
+                              settings.free_margin_m, settings.no_return_free_m, settings.p_no_return_occupied],
+                             dtype=np.float64)
         self.pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
         self._blind_rho = camera.range_min_m + float(np.linalg.norm(camera.p_q_c_m)) + settings.blind_margin_m
         # The camera's horizontal half field of view, widened by 10 degrees: the blind cone ahead.

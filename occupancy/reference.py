@@ -48,7 +48,8 @@ def block_statistics(depth_mm, block):
 
 
 def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, region, fx, fy, cx, cy, range_min, block,
-               threshold, p_d, p_fa, eps, min_valid_fraction, margin, known=None, no_return_m=0.0):
+               threshold, p_d, p_fa, eps, min_valid_fraction, margin, known=None, no_return_m=0.0,
+               p_no_return=1.0):
     """(new prob, detected, free, new known): the kernel's rules, vectorised.
 
     Detections only beyond the minimum range; free space beyond it in blocks with enough valid pixels,
@@ -77,7 +78,10 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, region, fx, fy, cx
     past_the_floor = bv < lowest[bu]
     open_space = in_front_of & ~free & (beyond | past_the_floor) & (pc[..., 2] <= no_return_m)
     new_known = None if known is None else np.where(detected, 0.0, np.where(free | open_space, 1.0, known))
-    return np.where(detected | free, np.clip(out, eps, 1 - eps), p), detected, free, new_known
+    blank = open_space & beyond & past_the_floor & (block_valid[bv, bu] == 0) & (p_no_return < 1.0)
+    p_blank = p_no_return * p / (p_no_return * p + (1 - p_fa) * (1 - p))
+    out = np.where(blank, p_blank, out)
+    return np.where(detected | free | blank, np.clip(out, eps, 1 - eps), p), detected, free, new_known
 
 
 def footprint_free(known, region: Region, pose, radius, z_lo, z_hi):

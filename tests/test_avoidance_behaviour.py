@@ -141,3 +141,43 @@ def test_blocked_with_no_way_seen_it_turns_to_look_toward_where_a_way_might_be()
     yaws = np.degrees(flight.yaw_rad)
     assert yaws.min() < -15.0  # it looked left (negative yaw in NED), toward the wall's end
     assert flight.position_ned_m[-1][1] < -0.3 or flight.position_ned_m[-1][0] > 1.4  # and went that way
+
+
+def doorway(distance_m: float, width_m: float, offset_m: float) -> World:
+    """A wall from the floor to 2.6 m, `distance_m` ahead, with a door `width_m` wide (2 m high) centred at offset_m."""
+    x0, x1 = distance_m, distance_m + 0.15
+    left, right = offset_m - width_m / 2, offset_m + width_m / 2
+    return World((Box((x0, -6.0, -2.6), (x1, left, 0.0)), Box((x0, right, -2.6), (x1, 6.0, 0.0)),
+                  Box((x0, left, -2.6), (x1, right, -2.0))))
+
+
+@pytest.mark.parametrize(("width_m", "offset_m"), [(0.9, 0.0), (1.0, 0.15), (1.2, -0.25)])
+def test_a_doorway_seen_from_afar_is_open_at_its_real_width_once_near(width_m, offset_m):
+    # From 3.2 m a bin spans 0.33 m across; the one holding the door's edge is occupied as a whole, and
+    # moving the map copies it into the finer bins nearer by. Looking through the opening (nothing
+    # there returns) must clear that, or the door is too narrow to fly through.
+    door = doorway(3.2, width_m, offset_m)
+    flight = fly(door, constant((0.5, 0.0, 0.0)), 4.0, seed=int(width_m * 10))
+    x = flight.position_ned_m[-1][0]
+    assert 1.0 < 3.2 - x < 1.6  # near the door, not through it
+    occupied = flight.obstacle_map.occupancy_h(AvoidanceSettings().p_min)
+    y_world = occupied[:, 1] + flight.position_ned_m[-1][1]
+    at_the_wall = np.abs(occupied[:, 0] + x - 3.27) < 0.2
+    at_body_height = np.abs(occupied[:, 2]) < 0.3
+    region = flight.obstacle_map.region
+    half_extent = np.hypot(occupied[:, 0], occupied[:, 1]) * region.d_psi_rad / 2 + region.d_rho_m / 2
+    inside_the_opening = np.abs(y_world - offset_m) < width_m / 2 - half_extent  # the whole bin: not the edge's
+    assert at_the_wall.any()  # the wall itself is there
+    assert not np.any(at_the_wall & at_body_height & inside_the_opening), occupied[at_the_wall & inside_the_opening]
+
+
+def test_a_view_that_returns_nothing_at_all_clears_nothing():
+    # A hand over the lens, or a black object filling the view: no block of any column returns, so
+    # nothing says the view goes on into open space, and the wall seen before stays.
+    def blank_after_2_s(n, depth):
+        return depth if n < 60 else np.zeros_like(depth)
+
+    flight = fly(World((wall_ahead(2.0),)), constant((0.0, 0.0, 0.0)), 5.0, frame_override=blank_after_2_s)
+    occupied = flight.obstacle_map.occupancy_h(0.5)
+    ahead = (np.abs(occupied[:, 0] - 2.1) < 0.2) & (np.abs(occupied[:, 1]) < 0.5) & (np.abs(occupied[:, 2]) < 0.3)
+    assert ahead.sum() >= 10

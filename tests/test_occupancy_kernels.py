@@ -71,6 +71,11 @@ def test_bof_update_matches_the_reference(seed):
     obstacle_map.known[:] = rng.uniform(0.0, 1.0, obstacle_map.known.shape)
     before, known_before = obstacle_map.prob.copy(), obstacle_map.known.copy()
     depth = random_depth(rng, obstacle_map.camera, invalid=0.1 if seed % 2 else 0.0)
+    if seed >= 2:  # open space above a visible floor: whole blocks without a return, in patches
+        rows, cols = depth.shape
+        for _ in range(12):
+            v, u = int(rng.integers(0, rows // 2)), int(rng.integers(0, cols - 40))
+            depth[v:v + 40, u:u + 40] = 0
     obstacle_map.update(depth, 0.05, -0.03, 1.0)
     grid, s = obstacle_map.grid_camera, obstacle_map.settings
     R_hc, t_h = obstacle_map.camera.pose_h(0.05, -0.03)
@@ -80,8 +85,11 @@ def test_bof_update_matches_the_reference(seed):
     expected, _, free, known = ref.bof_update(
         before, obstacle_map.hits, block_min, block_valid, R_hc.T, t_h, REGION, grid.fx, grid.fy, grid.cx, grid.cy,
         grid.range_min_m, s.block_px, obstacle_map._ring_threshold, s.p_detect, s.p_false_alarm, s.eps,  # noqa: SLF001
-        s.min_valid_fraction, s.free_margin_m, known_before, s.no_return_free_m)
+        s.min_valid_fraction, s.free_margin_m, known_before, s.no_return_free_m, s.p_no_return_occupied)
     np.testing.assert_allclose(obstacle_map.prob, expected, rtol=1e-5, atol=1e-7)
+    if seed >= 2:  # the patches did clear some occupancy (the rule is exercised, not only matched)
+        unobserved_by_returns = ~free & (before > 1e-3) & (expected < before * 0.99)
+        assert np.any(unobserved_by_returns & (obstacle_map.hits < obstacle_map._ring_threshold[:, None, None]))  # noqa: SLF001
     reach = s.body_half_height_m + 0.5 * REGION.d_z_m  # every layer the body reaches into
     known = ref.footprint_free(known, REGION, obstacle_map.pose, s.body_radius_m, -reach, reach)
     np.testing.assert_allclose(obstacle_map.known, known, atol=1e-7)

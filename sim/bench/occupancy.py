@@ -154,7 +154,7 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         prob, _, _, known = ref.bof_update(
             prob, hits, block_min, block_valid, R_gc.T, t_g, region, grid.fx, grid.fy, grid.cx, grid.cy,
             grid.range_min_m, s.block_px, m._ring_threshold, s.p_detect, s.p_false_alarm, s.eps,  # noqa: SLF001
-            s.min_valid_fraction, s.free_margin_m, known, s.no_return_free_m)
+            s.min_valid_fraction, s.free_margin_m, known, s.no_return_free_m, s.p_no_return_occupied)
         pose = np.array([offset[0], offset[1], offset[2], math.cos(heading), math.sin(heading)])
         known = ref.footprint_free(known, region, pose, s.body_radius_m, -body, body)
         times.append((time.perf_counter() - started) * 1e3)
