@@ -346,6 +346,9 @@ class AvoidanceConfig(Section):
                                        "m", ge=0.0, le=1.0)
     centre_line_m: float = setting(_AVOID.centre_line_m, "Half-width of the path that must have been seen free.",
                                    "m", ge=0.0, le=1.0)
+    flank_from_deg: float = setting(_AVOID.flank_from_deg, "Moving at least this far from the heading (backward), "
+                                    "the body's whole width must have been seen free, not only the centre line.",
+                                    "deg", ge=0.0, le=180.0)
     latency_s: float = setting(_AVOID.latency_s, "From a depth frame to the vehicle decelerating.", "s",
                                ge=0.0, le=2.0)
     brake_mps2: float = setting(_AVOID.brake_mps2, "Deceleration counted on to stop inside known free space.",

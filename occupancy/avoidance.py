@@ -89,6 +89,9 @@ class AvoidanceSettings:
     """Kept between the body and the (inflated) obstacles when planning."""
     hard_margin_m: float = 0.03
     """A vehicle already closer than the margin may still move as long as it keeps this."""
+    flank_from_deg: float = 120.0
+    """Moving this far or further from the heading (backward), the whole body's width must be known
+    free, not only the centre line: the flanks then sweep space behind the camera."""
     vertical_margin_m: float = 0.1
     centre_line_m: float = 0.1
     """Half-width of the path whose space must be known free (a forward camera never sees the space
@@ -227,6 +230,7 @@ class Avoidance:
         # The body's front stops a bin short of space not seen free: the map marks the body's own
         # footprint free, and a front allowed up to unknown space would ratchet into it bin by bin.
         self._r_front = s.body_radius_m + region.d_rho_m
+        self._flank_cos = math.cos(math.radians(s.flank_from_deg))
         # A column centred within half a bin of the body's surface overlaps the body: it is where the
         # body is, not ahead of it (the footprint marking stops at the surface, so the ring of bins on
         # it would otherwise hold a vehicle at rest for good).
@@ -332,8 +336,8 @@ class Avoidance:
         # finishes sooner): what the body reaches later is in the way only at the end height.
         self._climb_run[:] = np.where(vz == 0.0, 0.0, speed * (s.horizon_s + s.latency_s))
         ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard,
-                 s.centre_line_m, self._r_front, self._r_body_columns, self._standoff, self._view_cos, self._max_run,
-                 self._climb_run, self._standoff + s.climb_unseen_m,
+                 s.centre_line_m, s.body_radius_m, self._flank_cos, self._r_front, self._r_body_columns,
+                 self._standoff, self._view_cos, self._max_run, self._climb_run, self._standoff + s.climb_unseen_m,
                  self._l_free, self._l_end, self._l_known)
         # The operator's direction is followed while obstacles let it be flown at the commanded speed;
         # otherwise the way the plan found (through space seen free) becomes the reference.

@@ -188,8 +188,8 @@ def column_summary(prob, known, region, pose, reach, slices, floor_z, ceiling_z,
     return np.array(rows).reshape(-1, 8)
 
 
-def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, r_body, standoff, view_cos, max_run,
-          climb_run, end_unseen):
+def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_cos, r_front, r_body, standoff,
+          view_cos, max_run, climb_run, end_unseen):
     """(l_free, l_end, l_known): the kernel's straight-line runs, written point by point for clarity."""
     n = len(directions)
     l_free, l_end, l_known = (np.full((n, n_slices), float(max_run)) for _ in range(3))
@@ -210,9 +210,12 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_front, r_body, 
                 continue
             lateral = -x * math.sin(psi) + y * math.cos(psi)
             run_known = math.inf
-            if abs(lateral) < r_known + half:
-                if a > r_front:
-                    run_known = a - r_front
+            out_of_view = math.cos(psi) <= flank_cos
+            if abs(lateral) < (r_flank if out_of_view else r_known) + half:
+                on_centre_line = abs(lateral) < r_known + half
+                front = r_front if on_centre_line else math.sqrt(max(r_front ** 2 - lateral ** 2, 0.0))
+                if a > front:
+                    run_known = a - front
                 elif a > 0 and dist > r_body:
                     run_known = 0.0
             run = reached = math.inf

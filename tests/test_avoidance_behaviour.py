@@ -181,3 +181,21 @@ def test_a_view_that_returns_nothing_at_all_clears_nothing():
     occupied = flight.obstacle_map.occupancy_h(0.5)
     ahead = (np.abs(occupied[:, 0] - 2.1) < 0.2) & (np.abs(occupied[:, 1]) < 0.5) & (np.abs(occupied[:, 2]) < 0.3)
     assert ahead.sum() >= 10
+
+
+@pytest.mark.parametrize("angle_deg", [-150.0, -120.0])
+def test_backing_away_diagonally_does_not_sweep_the_body_into_a_box_never_seen(angle_deg):
+    # The box stands beside the path flown forward, always out of the camera's view. Backing away at
+    # an angle, the centre line runs through the band the body swept (known free), while the body's
+    # flank sweeps the box's space: the whole width must be known there.
+    box = World((Box((-0.3, -1.3, -3.0), (0.7, -0.5, 0.0)),))
+    angle = math.radians(angle_deg)
+
+    def command(t, position, yaw):
+        if t < 2.5:
+            return OperatorCommand((0.4, 0.0, 0.0), 0.0)
+        return OperatorCommand((0.4 * math.cos(angle), 0.4 * math.sin(angle), 0.0), 0.0)
+
+    for seed in range(2):
+        flight = fly(box, command, 12.0, seed=seed)
+        assert flight.clearance_m.min() >= RESTRICTED_RHO_M

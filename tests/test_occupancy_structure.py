@@ -145,9 +145,10 @@ def test_sweep_matches_the_reference(seed: int) -> None:
     directions = np.linspace(-math.pi, math.pi, 37)[:-1]
     climb_run = np.array([0.0, 0.6, 0.6])
     got = [np.empty((len(directions), 3)) for _ in range(3)]
-    ak.sweep(cols, n, np.cos(directions), np.sin(directions), 0.45, 0.38, 0.1, 0.45, 0.35, 0.67, math.cos(0.5), 3.0,
-             climb_run, 1.17, *got)
-    expected = ref.sweep(cols, directions, 3, 0.45, 0.38, 0.1, 0.45, 0.35, 0.67, math.cos(0.5), 3.0, climb_run, 1.17)
+    radii = (0.45, 0.38, 0.1, 0.35, -0.3, 0.45, 0.35, 0.67)  # plan, hard, known, flank (and its cosine), front,
+    # body, standoff
+    ak.sweep(cols, n, np.cos(directions), np.sin(directions), *radii, math.cos(0.5), 3.0, climb_run, 1.17, *got)
+    expected = ref.sweep(cols, directions, 3, *radii, math.cos(0.5), 3.0, climb_run, 1.17)
     for kernel_run, reference_run in zip(got, expected, strict=True):
         np.testing.assert_allclose(kernel_run, reference_run, rtol=1e-12, atol=1e-12)
 
