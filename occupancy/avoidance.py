@@ -87,7 +87,7 @@ class AvoidanceSettings:
     body_half_height_m: float = 0.15
     clearance_margin_m: float = 0.15
     """Kept between the body and the (inflated) obstacles when planning."""
-    hard_margin_m: float = 0.03
+    hard_margin_m: float = 0.06
     """A vehicle already closer than the margin may still move as long as it keeps this."""
     flank_from_deg: float = 120.0
     """Moving this far or further from the heading (backward), the whole body's width must be known

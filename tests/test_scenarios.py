@@ -371,7 +371,7 @@ CI_SCENES = ("thin_pole", "zigzag_1_5", "door_1_1_30deg", "pillars_0_5", "corrid
 CI_TRAP_DURATION_S = 25.0
 """A trap flies until duration_s whatever happens; in CI it is cut to this (long after the vehicle has been
 stopped at the closed end), so that the run stays within its budget."""
-MUST_COMPLETE = ("thin_pole", "beam_flight_height", "corridor_1_3")
+MUST_COMPLETE = ("thin_pole", "beam_flight_height", "corridor_1_3", "appear_in_flight")
 """Scenes the avoidance completes in every seed of the full suite today. The others stall in some or all
 seeds (docs/occupancy.md, Scenario suite): the forward camera does not see the way round a pillar or a
 zigzag's bend from where the vehicle stops."""
