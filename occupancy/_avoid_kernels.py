@@ -131,18 +131,18 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
 
     l_free[d, c]: before a disc of r_plan + half touches an occupied column (one it is already within
     r_plan of may be approached to r_hard + half, so a vehicle a little too close can still slide away
-    along it), and, for an occupied column in the camera's view (cosine of
-    its bearing from X_H above `view_cos`) straight on the path, before coming closer than `standoff`
-    along the path: the camera must keep seeing what the vehicle stopped in front of. l_known[d, c]:
-    before the body's front (r_front ahead of its centre) reaches a column on its centre line (within
-    r_known + half) that is not known free; for a direction turned away from X_H (its cosine at most
-    `flank_cos`) the whole body's width (r_flank + half) must be, each column from where the body's
-    surface reaches it. Both start at `max_run` (the edge of what the map can tell). A column the body
-    reaches (the front, for knowledge) only after climb_run[c] of path, where slice c's climb is done,
-    counts as occupied only if it is at the end height (and must be known free at the end height): a
-    climb goes over what it has risen above by then. l_end[d, c]: how far the way is open at slice c's
-    end height alone, obstacles and knowledge (beyond `end_unseen`: the camera sees too little right
-    ahead at another height) both: is there a way up there, seen free?
+    along it), and, for an occupied column in the camera's view (cosine of its bearing from X_H above
+    `view_cos`) straight on the path, before coming closer than `standoff` along the path: the camera
+    must keep seeing what the vehicle stopped in front of. l_known[d, c]: before the body's front
+    (r_front ahead of its centre) reaches a column on its centre line (within r_known + half) that is
+    not known free; for a direction turned away from X_H (its cosine at most `flank_cos`) the whole
+    body's width (r_flank + half) must be, each column from where the body's surface reaches it. Both
+    start at `max_run` (the edge of what the map can tell). A column the body reaches (the front, for
+    knowledge) only after climb_run[c] of path, where slice c's climb is done, counts as occupied only
+    if it is at the end height (and must be known free at the end height): a climb goes over what it has
+    risen above by then. l_end[d, c]: how far the way is open at slice c's end height alone, obstacles
+    and knowledge (beyond `end_unseen`: the camera sees too little right ahead at another height) both:
+    is there a way up there, seen free?
     """
     n_dir = dir_cos.shape[0]
     n_slices = l_free.shape[1]
@@ -169,9 +169,10 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
             # the front, ahead, stops the motion now (even out of the camera's view: excused there,
             # a sideways motion would ratchet into never-seen space bin by bin as the footprint
             # marking follows the body, and did, into the box of the sidestep scenes).
-            # Sideways or backward, the body's flanks sweep space the camera does not look at now and
-            # may never have seen (the box beside the vehicle of the sidestep scenes): the whole width
-            # must be known free there. Forward, the flanks sweep what the camera saw further back.
+            # Backing away (at least flank_cos from X_H), a flank sweeps space the camera may never
+            # have seen while the centre line runs through the band the body swept on its way in: the
+            # whole width must be known free, each column from where the body's surface reaches it.
+            # Forward and sideways the flanks sweep what the camera saw further back.
             run_known = math.inf
             if abs(lateral) < (r_flank if c_d <= flank_cos else r_known) + half:
                 front = r_front

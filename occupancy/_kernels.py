@@ -22,7 +22,7 @@ MEAS_SIZE = 9
 
 # BOF update constants
 U_P_D, U_P_FA, U_EPS, U_MIN_VALID, U_FREE_MARGIN, U_NO_RETURN, U_P_NO_RETURN = range(7)
-UPD_SIZE = 6
+UPD_SIZE = 7
 
 
 @kernel

@@ -141,6 +141,7 @@ class ObstacleMap:
         self._upd = np.array([settings.p_detect, settings.p_false_alarm, settings.eps, settings.min_valid_fraction,
                               settings.free_margin_m, settings.no_return_free_m, settings.p_no_return_occupied],
                              dtype=np.float64)
+        assert len(self._upd) == k.UPD_SIZE
         self.pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
         self._blind_rho = camera.range_min_m + float(np.linalg.norm(camera.p_q_c_m)) + settings.blind_margin_m
         # The camera's horizontal half field of view, widened by 10 degrees: the blind cone ahead.

@@ -210,8 +210,8 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
                 continue
             lateral = -x * math.sin(psi) + y * math.cos(psi)
             run_known = math.inf
-            out_of_view = math.cos(psi) <= flank_cos
-            if abs(lateral) < (r_flank if out_of_view else r_known) + half:
+            backward = math.cos(psi) <= flank_cos
+            if abs(lateral) < (r_flank if backward else r_known) + half:
                 on_centre_line = abs(lateral) < r_known + half
                 front = r_front if on_centre_line else math.sqrt(max(r_front ** 2 - lateral ** 2, 0.0))
                 if a > front:
