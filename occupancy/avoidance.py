@@ -292,11 +292,7 @@ class Avoidance:
         s = self.settings
         goal_x, goal_y = s.goal_distance_m * math.cos(heading), s.goal_distance_m * math.sin(heading)
         prev = self._h_from_world(*self._target_world) if self._target_world is not None else (math.nan, math.nan)
-        out = self._plan_out
-        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_plan, self._r_plan + s.plan_soft_m,
-                s.soft_cost,
-                goal_x, goal_y, prev[0], prev[1], s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, True, self._grid,
-                self._dist, self._pred, self._heap_cost, self._heap_node, out)
+        out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
             self._target_world = None
             self._look = self._look_direction(count, goal_x, goal_y)
@@ -305,6 +301,17 @@ class Avoidance:
         self._target_world = self._world_from_h(float(out[1]), float(out[2]))
         return math.atan2(out[4], out[3]), True
 
+    def _plan(self, count: int, goal_x: float, goal_y: float, previous: tuple[float, float],
+              unknown_blocks: bool) -> np.ndarray:
+        """ak.plan over this step's columns toward the goal (H), into the one output buffer: the seen-free
+        way (unknown_blocks) or the optimistic one through unknown space too (where to look)."""
+        s = self.settings
+        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_plan, self._r_plan + s.plan_soft_m,
+                s.soft_cost, goal_x, goal_y, previous[0], previous[1], s.keep_m, s.kappa, s.min_gain_m,
+                s.lookahead_m, unknown_blocks, self._grid, self._dist, self._pred, self._heap_cost, self._heap_node,
+                self._plan_out)
+        return self._plan_out
+
     def _look_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:
         """Where a way might be (the plan through unknown space too), in H; None if nowhere or ahead.
 
@@ -312,17 +319,12 @@ class Avoidance:
         space exists, the vehicle turns to look toward the side that could hold one (the yaw changes
         nothing the body occupies), then the way planner takes over again.
         """
-        s = self.settings
-        out = np.empty(6)
-        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_plan, self._r_plan + s.plan_soft_m,
-                s.soft_cost,
-                goal_x, goal_y, math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, False,
-                self._grid, self._dist, self._pred, self._heap_cost, self._heap_node, out)
+        out = self._plan(count, goal_x, goal_y, (math.nan, math.nan), unknown_blocks=False)
         if out[0] < 0.5:
             return None
         # Look along the first step of the way: that is the space to be seen before moving.
         direction = math.atan2(out[4], out[3])
-        return direction if abs(direction) > math.radians(s.look_deadband_deg) else None
+        return direction if abs(direction) > math.radians(self.settings.look_deadband_deg) else None
 
     # ---------------------------------------------------------------- (21)
 
