@@ -39,31 +39,21 @@ def column_summary(prob, known, pose, reach, slices, floor_z, ceiling_z, p_occ, 
     n_slices = slices.shape[0]
     offset = math.sqrt(pose[0] * pose[0] + pose[1] * pose[1])
     count = 0
-    # Each slice's three intervals as masks of layers (n_z <= 62), and the layers any of them reaches.
-    band_mask = np.zeros(n_slices, dtype=np.int64)
-    known_mask = np.zeros(n_slices, dtype=np.int64)
-    end_mask = np.zeros(n_slices, dtype=np.int64)
-    end_known_mask = np.zeros(n_slices, dtype=np.int64)
-    vert_mask = np.zeros(n_slices, dtype=np.int64)
+    # Each slice's five intervals (the (lo, hi) pairs of its row, in order: obstacles over the climb,
+    # knowledge here, obstacles and knowledge at the end height, obstacles on the way) as masks of
+    # layers (n_z <= 62), and the layers any of them reaches.
+    masks = np.zeros((5, n_slices), dtype=np.int64)
     k_first, k_last = n_z, -1
     for k in range(n_z):
         hz = layer_z[k] - pose[2]
+        if not ceiling_z <= hz <= floor_z:
+            continue
         for c in range(n_slices):
-            inside_room = ceiling_z <= hz <= floor_z
-            if inside_room and slices[c, 0] <= hz <= slices[c, 1]:
-                band_mask[c] |= np.int64(1) << k
-                k_first, k_last = min(k_first, k), max(k_last, k)
-            if inside_room and slices[c, 2] <= hz <= slices[c, 3]:
-                known_mask[c] |= np.int64(1) << k
-                k_first, k_last = min(k_first, k), max(k_last, k)
-            if inside_room and slices[c, 4] <= hz <= slices[c, 5]:
-                end_mask[c] |= np.int64(1) << k
-            if inside_room and slices[c, 6] <= hz <= slices[c, 7]:
-                end_known_mask[c] |= np.int64(1) << k
-                k_first, k_last = min(k_first, k), max(k_last, k)
-            if inside_room and slices[c, 8] <= hz <= slices[c, 9]:
-                vert_mask[c] |= np.int64(1) << k
-                k_first, k_last = min(k_first, k), max(k_last, k)
+            for q in range(5):
+                if slices[c, 2 * q] <= hz <= slices[c, 2 * q + 1]:
+                    masks[q, c] |= np.int64(1) << k
+                    k_first, k_last = min(k_first, k), max(k_last, k)
+    band_mask, known_mask, end_mask, end_known_mask, vert_mask = masks[0], masks[1], masks[2], masks[3], masks[4]
     for i in range(n_rho):
         rho = ring_rho[i]
         if rho - ring_half[i] > reach + offset:
