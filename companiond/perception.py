@@ -16,10 +16,12 @@ from occupancy.map import ObstacleMap
 
 def build_obstacle_map(config: Config) -> ObstacleMap:
     """The bin-occupancy filter over S for the configured camera, region and filter settings; the body
-    whose footprint it marks free is the one the avoidance keeps clear ([avoidance] body_*)."""
+    whose footprint it marks free is the one the avoidance keeps clear ([avoidance] body_*), and what
+    its erosion calls unknown and occupied is what the avoidance does ([avoidance] known_min, p_min)."""
     avoid = config.avoidance
     settings = replace(config.occupancy.to_settings(), body_radius_m=avoid.body_radius_m,
-                       body_half_height_m=avoid.body_half_height_m)
+                       body_half_height_m=avoid.body_half_height_m, known_erosion_min_known=avoid.known_min,
+                       known_erosion_p_occupied=avoid.p_min)
     return ObstacleMap(config.occupancy.to_region(), config.camera.to_camera(), settings)
 
 

@@ -499,3 +499,15 @@ def test_bench_help_lists_the_groups_and_refuses_others(capsys):
     with pytest.raises(SystemExit) as exit_:
         cli.main(["bench", "--only", "lidar"])
     assert exit_.value.code == 2 and "invalid choice: 'lidar'" in capsys.readouterr().err
+
+
+def test_the_one_factory_carries_the_avoidance_settings_the_map_shares_with_it():
+    from companiond.perception import build_avoidance
+
+    config = Config.model_validate({"avoidance": {"body_radius_m": 0.3, "body_half_height_m": 0.2,
+                                                  "known_min": 0.4, "p_min": 0.35, "hard_margin_m": 0.05}})
+    avoidance = build_avoidance(config)
+    shared = avoidance.map.settings
+    assert (shared.body_radius_m, shared.body_half_height_m) == (0.3, 0.2)
+    assert (shared.known_erosion_min_known, shared.known_erosion_p_occupied) == (0.4, 0.35)
+    assert avoidance.settings.hard_margin_m == 0.05 and avoidance.settings.known_min == 0.4
