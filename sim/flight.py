@@ -27,7 +27,6 @@ it does not stop a suite. No wall-clock sleeps: simulated time only.
 
 from __future__ import annotations
 
-import inspect
 import math
 import time
 from collections.abc import Callable
@@ -37,7 +36,7 @@ import numpy as np
 
 from companiond.config import Config
 from companiond.perception import build_avoidance
-from occupancy.avoidance import Avoidance, AvoidanceResult
+from occupancy.avoidance import Avoidance
 from sim.depth_camera import DepthRenderer
 from sim.scene import (
     BODY_HALF_HEIGHT_M,
@@ -53,8 +52,6 @@ from sim.scene import (
 from sim.scripted_operator import ScriptedOperator
 
 GRAVITY_MPS2 = 9.81
-_STEP_TAKES_GROUND = "ground_distance_m" in inspect.signature(Avoidance.step).parameters
-"""The avoidance's step gains a ground_distance_m keyword (being added): pass it when it is there."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -242,7 +239,6 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
     velocity_error = VelocityError(rng, realism)
     vehicle = Vehicle(ned_from_scene(scene.start.position_m), yaw_ned_from_scene(scene.start.yaw_rad), realism)
     operator = ScriptedOperator(scene.operator, vehicle.yaw)
-    step: Callable[..., AvoidanceResult] = avoidance.step
     dt, substeps = 1.0 / realism.rate_hz, realism.substeps
     h = dt / substeps
     min_clear, min_at_s, min_at = math.inf, 0.0, np.zeros(3)
@@ -284,8 +280,7 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
             obstacle_map.update(depth, roll_est, pitch_est, ground)
             tick = time.perf_counter()
             parts["map"] += tick - tock
-            extra = {"ground_distance_m": ground} if _STEP_TAKES_GROUND else {}
-            result = step(command, dt, **extra)
+            result = avoidance.step(command, dt, ground)
             parts["avoidance"] += time.perf_counter() - tick
         except Exception as exc:  # the product failed: this flight fails, the suite goes on
             error = f"{type(exc).__name__} at t = {t:.2f} s: {exc}"
