@@ -361,6 +361,18 @@ class AvoidanceConfig(Section):
                                     ge=0.0, le=1.0)
     goal_distance_m: float = setting(_AVOID.goal_distance_m, "The way planner's goal lies this far along the "
                                      "operator's direction.", "m", gt=0.2, le=10.0)
+    look_rate_radps: float = setting(_AVOID.look_rate_radps, "Largest yaw rate the look adds to turn the camera "
+                                     "toward space it must see (the operator's direction when not seen free, or "
+                                     "where a way might be); 0: off, commands are then in the vehicle's yaw frame.",
+                                     "rad/s", ge=0.0, le=3.0)
+    look_gain_per_s: float = setting(_AVOID.look_gain_per_s, "The look's yaw rate per radian from its target.",
+                                     "1/s", gt=0.0, le=20.0)
+    look_max_deg: float = setting(_AVOID.look_max_deg, "The camera is never turned further than this from the "
+                                  "operator's heading.", "deg", ge=0.0, le=179.0)
+    look_deadband_deg: float = setting(_AVOID.look_deadband_deg, "A direction this close to the camera's axis "
+                                       "needs no turn.", "deg", ge=0.0, le=90.0)
+    look_release_deg: float = setting(_AVOID.look_release_deg, "A turn toward the operator's direction is kept "
+                                      "while that direction stays this close to it.", "deg", ge=0.0, le=180.0)
     active_gain_mps: float = setting(_AVOID.active_gain_mps, "a of (22).", "m/s", ge=0.0, le=2.0)
     active_p_min: float = setting(_AVOID.active_p_min, "S_O of (22): bins of S_Rb above this occupancy.", "-",
                                   ge=0.0, lt=1.0)

@@ -38,6 +38,7 @@ import numpy as np
 
 from occupancy import _avoid_kernels as ak
 from occupancy import _kernels as k
+from occupancy.look import Look, LookSettings
 from occupancy.map import ObstacleMap
 
 Vector3 = tuple[float, float, float]
@@ -118,15 +119,15 @@ class AvoidanceSettings:
     keep_m: float = 0.3
     min_gain_m: float = 0.3
     lookahead_m: float = 0.6
-    look_rate_radps: float = 0.0
-    """Yaw rate at which the vehicle turns to look for a way where none is known; 0 (the default)
-    never turns: the operator's commands are in the body frame, and a yaw of the avoidance's own would
-    change what "forward" means to them. Worth it for an operator who gives places, not directions."""
+    look_rate_radps: float = 0.6
+    """The largest yaw rate the look adds to turn the camera toward where the vehicle must see
+    (occupancy/look.py); 0 turns it off: the operator's commands are then in H, the paper's frame."""
+    look_gain_per_s: float = 2.0
+    look_max_deg: float = 175.0
+    """The camera is never turned further than this from the operator's heading."""
     look_deadband_deg: float = 15.0
-    look_max_deg: float = 90.0
-    """The look never turns the camera further than this from the operator's direction."""
-    look_operator_yaw_radps: float = 0.05
-    """An operator commanding a yaw rate at least this large keeps it: no look is added."""
+    look_release_deg: float = 45.0
+    """A lead toward the operator's direction is kept while that direction stays this close to it."""
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -142,8 +143,10 @@ class AvoidanceSettings:
 @dataclass(frozen=True, slots=True)
 class OperatorCommand:
     velocity_h_mps: Vector3
-    """Desired velocity in H (z down)."""
+    """Desired velocity (z down) in the operator's frame: yaw-aligned with the operator's heading,
+    which is H while the look (occupancy/look.py) has not turned the camera away from it."""
     yaw_rate_radps: float
+    """The operator's yaw rate: it turns the operator's heading (and the vehicle with it)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -166,6 +169,11 @@ class AvoidanceResult:
     known_run_m: float
     """How far the chosen direction has been seen free."""
     candidates: int
+    heading_offset_rad: float = 0.0
+    """The vehicle's yaw minus the operator's heading (the look, occupancy/look.py); 0 with it off."""
+    look: str = ""
+    """Why the camera is turned: "lead" (toward the operator's direction, not seen free), "search"
+    (toward where a way might be) or ""."""
 
 
 def stop_distance(speed_mps: float, latency_s: float, brake_mps2: float) -> float:
@@ -239,13 +247,16 @@ class Avoidance:
         self._previous_offset = 0.0
         self._previous_output = np.zeros(3)
         self._target_world: tuple[float, float] | None = None
-        self._look: float | None = None
-        """Where to turn the camera while no way exists (H, rad), or None: the operator's yaw rate."""
+        self._search: float | None = None
+        """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
+        self.look = Look(LookSettings(s.look_rate_radps, s.look_gain_per_s, s.look_max_deg, s.look_deadband_deg,
+                                      s.look_release_deg))
 
     def reset(self) -> None:
         self._previous_offset = 0.0
         self._previous_output[:] = 0.0
         self._target_world = None
+        self.look.reset()
 
     # ---------------------------------------------------------------- the map around the vehicle
 
@@ -295,9 +306,9 @@ class Avoidance:
         out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
             self._target_world = None
-            self._look = self._look_direction(count, goal_x, goal_y)
+            self._search = self._search_direction(count, goal_x, goal_y)
             return heading, False
-        self._look = None
+        self._search = None
         self._target_world = self._world_from_h(float(out[1]), float(out[2]))
         return math.atan2(out[4], out[3]), True
 
@@ -312,7 +323,7 @@ class Avoidance:
                 self._plan_out)
         return self._plan_out
 
-    def _look_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:
+    def _search_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:
         """Where a way might be (the plan through unknown space too), in H; None if nowhere or ahead.
 
         A forward camera sees nothing of the space beside the vehicle: where no way through seen-free
@@ -390,7 +401,13 @@ class Avoidance:
                               stop_base + s.w_z * abs(command[2]))
         best_flat = int(np.argmin(cost))
         best_stop = int(np.argmin(stop_cost))
-        info = {"way": _wrap_angle(way - heading), "blocked": 0.0 if open_way else 1.0}
+        # The command's own direction is limited by space not seen free rather than by an obstacle:
+        # where the camera should look (occupancy/look.py).
+        known_cmd = self._l_known[command_dir, 0]
+        unknown_ahead = known_cmd < self._l_free[command_dir, 0] and float(
+            stopping_speed(np.array(known_cmd), s.latency_s, s.brake_mps2)) < 0.9 * speed
+        info = {"way": _wrap_angle(way - heading), "blocked": 0.0 if open_way else 1.0,
+                "open": 1.0 if command_open else 0.0, "unknown_ahead": 1.0 if unknown_ahead else 0.0}
         if cost.flat[best_flat] < stop_cost[best_stop]:
             d, sc, c = np.unravel_index(best_flat, cost.shape)
             v = float(speeds[d, sc, c])
@@ -423,8 +440,12 @@ class Avoidance:
             raise ValueError(f"operator command must be finite: {command}")
         if math.isnan(ground_distance_m):
             ground_distance_m = math.inf
-        info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0}
-        self._look = None
+        # The command is in the operator's frame: into H by the look's offset (0 with the look off).
+        self.look.begin_step(m.odometry[2], command.yaw_rate_radps, dt_s)
+        wanted[0], wanted[1] = self.look.to_h(wanted[0], wanted[1])
+        info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0,
+                "open": 1.0, "unknown_ahead": 0.0}
+        self._search = None
         if math.hypot(wanted[0], wanted[1]) > s.min_command_mps or abs(wanted[2]) > s.min_command_mps:
             passive, info = self._passive(wanted, ground_distance_m)
         else:
@@ -451,20 +472,16 @@ class Avoidance:
         if step_norm > limit > 0.0:
             out = self._previous_output + step * (limit / step_norm)
         self._previous_output = out
-        yaw_rate = command.yaw_rate_radps
-        looking = abs(yaw_rate) < s.look_operator_yaw_radps  # an operator who turns is looking already
-        if (looking and self._look is not None and s.look_rate_radps > 0.0 and info["blocked"]
-                and passive[0] == passive[1] == 0.0):
-            # Turn toward where a way might be, never further than look_max_deg from the command.
-            heading = math.atan2(wanted[1], wanted[0])
-            target = heading + max(-math.radians(s.look_max_deg), min(math.radians(s.look_max_deg),
-                                                                      _wrap_angle(self._look - heading)))
-            yaw_rate = math.copysign(s.look_rate_radps, target) if abs(target) > math.radians(2.0) else 0.0
+        moving = math.hypot(wanted[0], wanted[1]) > s.min_command_mps
+        self.look.decide(moving, math.atan2(wanted[1], wanted[0]), bool(info["unknown_ahead"]), bool(info["open"]),
+                         self._search)
+        yaw_rate = self.look.yaw_rate(command.yaw_rate_radps)
         return AvoidanceResult((float(out[0]), float(out[1]), float(out[2])), yaw_rate,
                                (float(passive[0]), float(passive[1]), float(passive[2])),
                                (float(active[0]), float(active[1])), info["offset"], info["scale"], info["climb"],
                                info["way"], bool(info["blocked"]), info["free"], info["known"],
-                               int(self._l_free.size * len(self._scales) + len(self._climbs)))
+                               int(self._l_free.size * len(self._scales) + len(self._climbs)),
+                               self.look.offset_rad, self.look.kind)
 
 
 def warm_up() -> None:

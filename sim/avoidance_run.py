@@ -76,7 +76,7 @@ def fly(world: World, command: CommandFn, duration_s: float, start_ned_m=(0.0, 0
             depth = frame_override(n, depth)
         height = (world.floor_z_m - position[2]) if world.floor_z_m is not None else math.inf
         obstacle_map.update(depth, 0.0, 0.0, height)
-        result = avoidance.step(command(t, position, yaw), dt, height)
+        result = avoidance.step(command(t, position, yaw - avoidance.look.offset_rad), dt, height)
         target = np.asarray(result.velocity_h_mps)
         velocity_h = velocity_h + (target - velocity_h) * min(1.0, dt / lag_s)
         yaw_rate = result.yaw_rate_radps

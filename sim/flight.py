@@ -269,7 +269,8 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
         ground = height + realism.height_noise_m * noise[0]
         roll_est = roll + realism.attitude_noise_rad * noise[1]  # the estimator's attitude, into the map
         pitch_est = pitch + realism.attitude_noise_rad * noise[2]
-        command = operator.command(t, p, vehicle.yaw)
+        # The operator flies in its own frame: the vehicle's yaw less the look's offset (occupancy/look.py).
+        command = operator.command(t, p, vehicle.yaw - avoidance.look.offset_rad)
         if operator.phase == "done":
             break
         tock = time.perf_counter()
