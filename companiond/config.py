@@ -373,6 +373,9 @@ class AvoidanceConfig(Section):
                                        "needs no turn.", "deg", ge=0.0, le=90.0)
     look_release_deg: float = setting(_AVOID.look_release_deg, "A turn toward the operator's direction is kept "
                                       "while that direction stays this close to it.", "deg", ge=0.0, le=180.0)
+    look_search_max_deg: float = setting(_AVOID.look_search_max_deg, "Searching for a way where none is known, "
+                                         "the camera turns at most this far beside the operator's direction.",
+                                         "deg", ge=0.0, le=179.0)
     active_gain_mps: float = setting(_AVOID.active_gain_mps, "a of (22).", "m/s", ge=0.0, le=2.0)
     active_p_min: float = setting(_AVOID.active_p_min, "S_O of (22): bins of S_Rb above this occupancy.", "-",
                                   ge=0.0, lt=1.0)

@@ -249,12 +249,14 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
     r_hard + half of an occupied column is blocked, within r_soft + half it costs `soft_cost` times
     its length (the plan keeps its distance where it can); a cell on an unknown column is blocked
     too (a passage is one the map holds, not a hope) unless `unknown_blocks` is false (the optimistic
-    plan: where might a way be, so that the camera can be turned to look). Dijkstra from the vehicle's cell, then
+    plan: where might a way be, so that the camera can be turned to look; its unknown cells are 3,
+    passable at the plain cost). Dijkstra from the vehicle's cell, then
     the target: the reachable cell with the least |cell - goal| + kappa * path length; the previous
     target (prev_x, prev_y; NaN for none) is kept while it is reachable and no more than keep_m
     worse, so the side chosen around an obstacle does not flip. out = [found, target x, y, lookahead
-    x, y, gain]: found is 0 when no reachable cell comes min_gain_m closer to the goal than the
-    vehicle is (no way). The lookahead point is the first point of the path lookahead_m from the vehicle.
+    x, y, gain, unknown x, y]: found is 0 when no reachable cell comes min_gain_m closer to the goal
+    than the vehicle is (no way). The lookahead point is the first point of the path lookahead_m from
+    the vehicle; the unknown point the path's first unknown cell (NaN if none): where to look.
     """
     n = 2 * half_cells + 1
     for a in range(n):
@@ -264,7 +266,7 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         if not int(cols[o, C_OCC]) & 1:
-            if unknown_blocks and int(cols[o, C_UNK]) & 1:  # unknown: the cells it covers are not a way
+            if int(cols[o, C_UNK]) & 1:  # unknown: the cells it covers are not a way (or only a hope)
                 reach = half + 0.5 * cell_m
                 lo_a = max(int(math.ceil((x - reach) / cell_m)) + half_cells, 0)
                 hi_a = min(int(math.floor((x + reach) / cell_m)) + half_cells, n - 1)
@@ -272,7 +274,10 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
                 hi_b = min(int(math.floor((y + reach) / cell_m)) + half_cells, n - 1)
                 for a in range(lo_a, hi_a + 1):
                     for b in range(lo_b, hi_b + 1):
-                        grid[a, b] = 2
+                        if unknown_blocks:
+                            grid[a, b] = 2
+                        elif grid[a, b] == 0:
+                            grid[a, b] = 3
             continue
         outer = r_soft + half
         if abs(x) > span + outer or abs(y) > span + outer:
@@ -289,7 +294,7 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
                 d2 = cx * cx + cy * cy
                 if d2 < hard2:
                     grid[a, b] = 2
-                elif d2 < outer * outer and grid[a, b] == 0:
+                elif d2 < outer * outer and (grid[a, b] == 0 or grid[a, b] == 3):
                     grid[a, b] = 1
     for a in range(n):
         for b in range(n):
@@ -342,10 +347,17 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
     # Walk back from the target; the lookahead point is the path's first cell lookahead_m away.
     node = best
     look = best
+    unknown = -1
     while node != start and node >= 0:
         a, b = node // n, node % n
         if dist[a, b] >= lookahead_m:
             look = node
+        if grid[a, b] == 3:
+            unknown = node
         node = pred[a, b]
     la, lb = look // n, look % n
     out[3], out[4] = (la - half_cells) * cell_m, (lb - half_cells) * cell_m
+    if unknown >= 0:
+        out[6], out[7] = (unknown // n - half_cells) * cell_m, (unknown % n - half_cells) * cell_m
+    else:
+        out[6], out[7] = math.nan, math.nan

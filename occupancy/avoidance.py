@@ -128,6 +128,8 @@ class AvoidanceSettings:
     look_deadband_deg: float = 15.0
     look_release_deg: float = 45.0
     """A lead toward the operator's direction is kept while that direction stays this close to it."""
+    look_search_max_deg: float = 90.0
+    """Searching for a way, the camera turns at most this far beside the operator's direction."""
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -225,7 +227,7 @@ class Avoidance:
         self._pred = np.empty((n, n), dtype=np.int64)
         self._heap_cost = np.empty(8 * n * n)
         self._heap_node = np.empty(8 * n * n, dtype=np.int64)
-        self._plan_out = np.empty(6)
+        self._plan_out = np.empty(8)
         # The camera's view in the horizontal plane (half angle), and how far it is blind ahead.
         half_fov = math.atan2(camera.width / 2.0, camera.fx)
         self._view_cos = math.cos(half_fov)
@@ -250,7 +252,7 @@ class Avoidance:
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
         self.look = Look(LookSettings(s.look_rate_radps, s.look_gain_per_s, s.look_max_deg, s.look_deadband_deg,
-                                      s.look_release_deg))
+                                      s.look_release_deg, s.look_search_max_deg))
 
     def reset(self) -> None:
         self._previous_offset = 0.0
@@ -306,7 +308,11 @@ class Avoidance:
         out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
             self._target_world = None
-            self._search = self._search_direction(count, goal_x, goal_y)
+            self._search = self._search_direction(count, goal_x, goal_y) if self.look.enabled else None
+            if self._search is not None and abs(self._search) <= math.radians(s.look_deadband_deg):
+                # The camera looks where a way might be: explore toward it. Motion stays inside space
+                # seen free (the known-free speed limit), and what it sees decides the way.
+                return self._search, True
             return heading, False
         self._search = None
         self._target_world = self._world_from_h(float(out[1]), float(out[2]))
@@ -324,18 +330,20 @@ class Avoidance:
         return self._plan_out
 
     def _search_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:
-        """Where a way might be (the plan through unknown space too), in H; None if nowhere or ahead.
+        """Where a way might be (the first step of the plan through unknown space too), in H; None if nowhere.
 
         A forward camera sees nothing of the space beside the vehicle: where no way through seen-free
-        space exists, the vehicle turns to look toward the side that could hold one (the yaw changes
-        nothing the body occupies), then the way planner takes over again.
+        space exists, the look turns the camera toward where one might be (occupancy/look.py), then
+        the vehicle explores toward it while that is in view.
         """
         out = self._plan(count, goal_x, goal_y, (math.nan, math.nan), unknown_blocks=False)
-        if out[0] < 0.5:
+        if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
             return None
-        # Look along the first step of the way: that is the space to be seen before moving.
-        direction = math.atan2(out[4], out[3])
-        return direction if abs(direction) > math.radians(self.settings.look_deadband_deg) else None
+        # Toward the first space on that path not seen free: what the camera must see before moving.
+        # (The path's first step may lead away from it: backing off a wall before sliding along it.)
+        if math.isfinite(out[6]):
+            return math.atan2(out[7], out[6])
+        return math.atan2(out[4], out[3])
 
     # ---------------------------------------------------------------- (21)
 
@@ -407,7 +415,7 @@ class Avoidance:
         unknown_ahead = known_cmd < self._l_free[command_dir, 0] and float(
             stopping_speed(np.array(known_cmd), s.latency_s, s.brake_mps2)) < 0.9 * speed
         info = {"way": _wrap_angle(way - heading), "blocked": 0.0 if open_way else 1.0,
-                "open": 1.0 if command_open else 0.0, "unknown_ahead": 1.0 if unknown_ahead else 0.0}
+                "unknown_ahead": 1.0 if unknown_ahead else 0.0}
         if cost.flat[best_flat] < stop_cost[best_stop]:
             d, sc, c = np.unravel_index(best_flat, cost.shape)
             v = float(speeds[d, sc, c])
@@ -444,7 +452,7 @@ class Avoidance:
         self.look.begin_step(m.odometry[2], command.yaw_rate_radps, dt_s)
         wanted[0], wanted[1] = self.look.to_h(wanted[0], wanted[1])
         info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0,
-                "open": 1.0, "unknown_ahead": 0.0}
+                "unknown_ahead": 0.0}
         self._search = None
         if math.hypot(wanted[0], wanted[1]) > s.min_command_mps or abs(wanted[2]) > s.min_command_mps:
             passive, info = self._passive(wanted, ground_distance_m)
@@ -473,7 +481,8 @@ class Avoidance:
             out = self._previous_output + step * (limit / step_norm)
         self._previous_output = out
         moving = math.hypot(wanted[0], wanted[1]) > s.min_command_mps
-        self.look.decide(moving, math.atan2(wanted[1], wanted[0]), bool(info["unknown_ahead"]), bool(info["open"]),
+        stopped = passive[0] == passive[1] == 0.0
+        self.look.decide(moving, math.atan2(wanted[1], wanted[0]), bool(info["unknown_ahead"]), stopped,
                          self._search)
         yaw_rate = self.look.yaw_rate(command.yaw_rate_radps)
         return AvoidanceResult((float(out[0]), float(out[1]), float(out[2])), yaw_rate,

@@ -12,8 +12,9 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
   obstacle) and lies outside the camera's central view, the camera turns toward it; latched while
   the operator keeps moving that way (within `release_deg`), so it does not turn back as soon as
   the space is seen.
-- **Search**: while no way through seen-free space exists, the camera turns toward where the plan
-  through unknown space too would go first; latched until the operator's direction is open again.
+- **Search**: while no way through seen-free space exists and the vehicle has stopped, the camera
+  turns toward where the plan through unknown space too would go first, at most `search_max_deg`
+  beside the operator's direction; held until a way is known (then the planner takes over).
 - Otherwise (or with no horizontal command) the offset returns to 0: the operator's view.
 
 The offset never exceeds `max_deg`, and turns at most `rate_radps`: a P law on the offset
@@ -39,6 +40,8 @@ class LookSettings:
     """A direction this close to the camera's axis is in view: no turn for it."""
     release_deg: float = 45.0
     """A lead is kept while the operator's direction stays this close to where it leads."""
+    search_max_deg: float = 90.0
+    """A search looks at most this far to the side of the operator's direction."""
 
 
 def wrap(angle: float) -> float:
@@ -83,23 +86,31 @@ class Look:
         c, s = math.cos(self.offset_rad), math.sin(self.offset_rad)
         return c * x_o + s * y_o, -s * x_o + c * y_o
 
-    def decide(self, moving: bool, command_h_rad: float, unknown_ahead: bool, command_open: bool,
+    def decide(self, moving: bool, command_h_rad: float, unknown_ahead: bool, stopped: bool,
                search_h_rad: float | None) -> None:
-        """Choose the target from this step's avoidance: the command's direction in H, whether it is
-        limited by unknown space, whether it is open (no deflection), and the search direction in H
-        (None unless no way exists and the plan through unknown space found one)."""
+        """Choose the target from this step's avoidance: whether the operator commands a horizontal
+        motion, its direction in H, whether that direction is limited by space not seen free, whether
+        the avoidance stopped the vehicle horizontally, and where a way might be (H) while no way is
+        known (None once one is: the plan through seen-free space found it)."""
         s = self.settings
         if not self.enabled or not moving:
             self.target_rad, self.kind = None, ""
             return
-        deadband = math.radians(s.deadband_deg)
         command_o = wrap(command_h_rad + self.offset_rad)
-        if search_h_rad is not None:
-            self.target_rad, self.kind = wrap(search_h_rad + self.offset_rad), "search"
+        deadband = math.radians(s.deadband_deg)
+        if search_h_rad is not None and (stopped or self.kind == "search"):
+            # Look beside the operator's direction, never behind it: a way is wanted toward the goal.
+            # Once in view, the camera stays: the vehicle explores toward it.
+            side = math.radians(s.search_max_deg)
+            wanted_h = search_h_rad if abs(search_h_rad) > deadband else 0.0
+            self.target_rad = command_o + min(max(wrap(wanted_h + self.offset_rad - command_o), -side), side)
+            self.kind = "search"
+        elif search_h_rad is not None:
+            pass  # blocked while still moving: no turn yet
         elif unknown_ahead and abs(command_h_rad) > deadband:
             self.target_rad, self.kind = command_o, "lead"
-        elif self.kind == "search" and command_open:
-            self.target_rad, self.kind = None, ""
+        elif self.kind == "search" and search_h_rad is None:
+            self.target_rad, self.kind = None, ""  # a way is known: the planner takes over
         elif self.kind == "lead":
             if abs(wrap(command_o - (self.target_rad or 0.0))) > math.radians(s.release_deg):
                 self.target_rad, self.kind = None, ""
@@ -107,7 +118,7 @@ class Look:
                 self.target_rad = command_o  # follow the operator's direction while it is this one
         if self.target_rad is not None:
             limit = math.radians(s.max_deg)
-            self.target_rad = min(max(self.target_rad, -limit), limit)
+            self.target_rad = min(max(wrap(self.target_rad), -limit), limit)
 
     def yaw_rate(self, operator_yaw_rate_radps: float) -> float:
         """The yaw rate to command: the operator's, plus the turn of the offset toward its target."""

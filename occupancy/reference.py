@@ -243,7 +243,8 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
 
 def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True):
     """The plan's raster: 2 blocked (an occupied column's hard zone, or an unknown column), 1 soft
-    (within r_soft of an occupied column), 0 free; the vehicle's own cell is free."""
+    (within r_soft of an occupied column), 0 free, 3 unknown where unknown does not block (the
+    optimistic plan; soft and blocked win); the vehicle's own cell is free."""
     n = 2 * half_cells + 1
     a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     cx, cy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
@@ -251,10 +252,12 @@ def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True):
     for x, y, half, occ, unk, _, _, _ in cols:
         if int(occ) & 1:
             d2 = (cx - x) ** 2 + (cy - y) ** 2
-            grid = np.where(d2 < (r_hard + half) ** 2, 2, np.where((d2 < (r_soft + half) ** 2) & (grid == 0), 1, grid))
-        elif unknown_blocks and int(unk) & 1:
+            soft = (d2 < (r_soft + half) ** 2) & ((grid == 0) | (grid == 3))
+            grid = np.where(d2 < (r_hard + half) ** 2, 2, np.where(soft, 1, grid))
+        elif int(unk) & 1:
             reach = half + 0.5 * cell_m
-            grid = np.where((np.abs(cx - x) <= reach + 1e-12) & (np.abs(cy - y) <= reach + 1e-12), 2, grid)
+            inside = (np.abs(cx - x) <= reach + 1e-12) & (np.abs(cy - y) <= reach + 1e-12)
+            grid = np.where(inside, 2, grid) if unknown_blocks else np.where(inside & (grid == 0), 3, grid)
     grid[half_cells, half_cells] = 0
     return grid
 

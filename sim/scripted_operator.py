@@ -8,7 +8,9 @@ true pose, not the estimate: a human watches the vehicle, not the estimator's nu
 Phases: takeoff (vertical climb to `altitude_m`), transit (toward each waypoint in turn at
 `speed_mps` horizontally plus a vertical component toward the waypoint's height; "waypoint"
 heading also yaws to face it, "fixed" keeps the start yaw and strafes), land (straight down to the
-floor, if `land`), done. The command is an OperatorCommand in H (yaw-aligned, z down).
+floor, if `land`), done. The command is an OperatorCommand in the operator's frame (z down,
+yaw-aligned with the operator's heading: the harness passes the vehicle's true yaw less the look's
+offset, occupancy/look.py, as `yaw_rad`; with the look off that is the vehicle's yaw, H).
 """
 
 from __future__ import annotations

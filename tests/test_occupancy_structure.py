@@ -153,8 +153,9 @@ def test_sweep_matches_the_reference(seed: int) -> None:
         np.testing.assert_allclose(kernel_run, reference_run, rtol=1e-12, atol=1e-12)
 
 
+@pytest.mark.parametrize("unknown_blocks", (True, False))
 @pytest.mark.parametrize("seed", range(3))
-def test_the_way_planner_matches_a_plain_dijkstra(seed: int) -> None:
+def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: bool) -> None:
     rng = np.random.default_rng(90 + seed)
     n = 120
     cols = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.05, 0.16, n), rng.integers(0, 2, n),
@@ -162,11 +163,11 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int) -> None:
     cols = cols[np.hypot(cols[:, 0], cols[:, 1]) > 0.6]  # a free start
     s = AvoidanceSettings()
     avoidance = Avoidance(ObstacleMap())
-    out = np.empty(6)
+    out = np.empty(8)
     ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, 2.5, 0.0, math.nan, math.nan,
-            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, True, avoidance._grid, avoidance._dist, avoidance._pred,
-            avoidance._heap_cost, avoidance._heap_node, out)
-    grid = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45)
+            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, unknown_blocks, avoidance._grid, avoidance._dist,
+            avoidance._pred, avoidance._heap_cost, avoidance._heap_node, out)
+    grid = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, unknown_blocks)
     np.testing.assert_array_equal(avoidance._grid, grid)
     dist = ref.plan_distances(grid, s.plan_cell_m, s.soft_cost)
     reachable = np.isfinite(dist)
@@ -180,6 +181,12 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int) -> None:
     a, b = np.meshgrid(np.arange(grid.shape[0]), np.arange(grid.shape[0]), indexing="ij")
     score = np.hypot((a - half) * s.plan_cell_m - 2.5, (b - half) * s.plan_cell_m) + s.kappa * dist
     assert score[ta, tb] == pytest.approx(np.min(score), abs=1e-9)
+    # The optimistic plan names the first unknown cell on its path (where to look); the strict one none.
+    if unknown_blocks:
+        assert math.isnan(out[6])
+    elif math.isfinite(out[6]):
+        ua, ub = round(out[6] / s.plan_cell_m) + half, round(out[7] / s.plan_cell_m) + half
+        assert grid[ua, ub] == 3 and np.isfinite(dist[ua, ub]) and dist[ua, ub] <= dist[ta, tb] + 1e-9
 
 
 def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:

@@ -1,0 +1,89 @@
+"""The operator's frame and the look (occupancy/look.py): pure, no map."""
+
+import math
+
+import pytest
+
+from occupancy.look import Look, LookSettings, wrap
+
+DT = 1.0 / 30.0
+
+
+def test_off_the_operator_frame_is_the_vehicles_and_the_yaw_rate_passes_through():
+    look = Look(LookSettings(rate_radps=0.0))
+    for yaw in (0.0, 1.0, -2.5):
+        assert look.begin_step(yaw, 0.8, DT) == 0.0
+        assert look.to_h(0.5, 0.2) == (0.5, 0.2)
+        look.decide(True, math.pi / 2, True, False, 1.0)
+        assert look.target_rad is None
+        assert look.yaw_rate(0.8) == 0.8
+
+
+def test_the_operators_heading_integrates_its_yaw_rate_and_the_offset_is_the_vehicles_lead():
+    look = Look()
+    look.begin_step(0.3, 0.0, DT)  # the first step: the operator's heading is the vehicle's
+    assert look.offset_rad == 0.0
+    for _ in range(30):  # the operator turns 0.5 rad/s for 1 s; the vehicle turned 0.45 (lag)
+        look.begin_step(0.3, 0.5, DT)
+    assert look.begin_step(0.3 + 0.45, 0.0, DT) == pytest.approx(-0.05, abs=1e-9)
+
+
+def test_a_command_of_the_operators_frame_keeps_its_world_direction_when_the_camera_turns():
+    look = Look()
+    look.begin_step(0.0, 0.0, DT)
+    look.begin_step(math.pi / 2, 0.0, DT)  # the vehicle turned 90 degrees left, the operator did not
+    x, y = look.to_h(0.0, 0.5)  # the operator strafes left: along the vehicle's new forward axis
+    assert (x, y) == (pytest.approx(0.5), pytest.approx(0.0, abs=1e-12))
+
+
+def test_it_leads_toward_an_unknown_direction_turns_there_and_keeps_it_while_the_operator_does():
+    look = Look()
+    look.begin_step(0.0, 0.0, DT)
+    look.decide(True, math.pi / 2, True, True, None)  # a strafe left into space not seen free
+    assert look.kind == "lead" and look.target_rad == pytest.approx(math.pi / 2)
+    assert look.yaw_rate(0.0) == pytest.approx(0.6)  # at most rate_radps
+    yaw = 0.0
+    for _ in range(200):
+        yaw += look.yaw_rate(0.0) * DT
+        offset = look.begin_step(yaw, 0.0, DT)
+        # seen now, the strafe is ahead in H; the lead stays latched while the operator strafes
+        look.decide(True, wrap(math.pi / 2 - offset), False, True, None)
+    assert look.offset_rad == pytest.approx(math.pi / 2, abs=math.radians(1.5))
+    look.decide(True, wrap(0.0 - look.offset_rad), False, True, None)  # the operator flies forward again
+    assert look.target_rad is None and look.yaw_rate(0.0) < 0.0  # back toward the operator's heading
+
+
+def test_no_turn_for_what_is_in_view_nor_without_a_horizontal_command():
+    look = Look()
+    look.begin_step(0.0, 0.0, DT)
+    look.decide(True, math.radians(10.0), True, True, None)
+    assert look.target_rad is None
+    look.decide(False, math.pi / 2, True, True, -1.0)
+    assert look.target_rad is None and look.yaw_rate(0.1) == 0.1
+
+
+def test_search_only_when_stopped_beside_the_command_and_held_until_a_way_is_known():
+    look = Look(LookSettings(search_max_deg=90.0))
+    look.begin_step(0.0, 0.0, DT)
+    look.decide(True, 0.0, False, False, math.radians(-60.0))  # still moving: no search
+    assert look.target_rad is None
+    look.decide(True, 0.0, False, True, math.radians(-170.0))  # stopped: never behind the command
+    assert look.kind == "search" and look.target_rad == pytest.approx(math.radians(-90.0))
+    look.decide(True, 0.0, False, False, math.radians(-100.0))  # moving again, still no way known
+    assert look.kind == "search"
+    look.decide(True, 0.0, False, False, None)  # a way is known: the planner takes over
+    assert look.target_rad is None
+
+
+def test_a_target_behind_is_approached_from_one_side_without_flipping():
+    look = Look()
+    look.begin_step(0.0, 0.0, DT)
+    look.decide(True, math.pi - 0.01, True, True, None)  # straight back: clamped to 175 degrees left
+    yaw, rates = 0.0, []
+    for _ in range(400):
+        rates.append(look.yaw_rate(0.0))
+        yaw += rates[-1] * DT
+        offset = look.begin_step(yaw, 0.0, DT)
+        look.decide(True, wrap(math.pi - 0.01 - offset), False, True, None)
+    assert min(rates) >= 0.0
+    assert look.offset_rad == pytest.approx(math.radians(175.0), abs=math.radians(1.5))
