@@ -241,8 +241,8 @@ def _heap_pop(heap_cost, heap_node, size):
 
 
 @kernel
-def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goal_y, prev_x, prev_y, keep_m,
-         kappa, min_gain_m, lookahead_m, unknown_blocks, grid, dist, pred, heap_cost, heap_node, out):
+def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cost, goal_x, goal_y, prev_x, prev_y, keep_m,
+         kappa, min_gain_m, lookahead_m, unknown_from_m, unknown_blocks, grid, dist, pred, heap_cost, heap_node, out):
     """The way toward the operator's goal through space the map has seen free (slice 0), on a raster in H.
 
     A square raster of (2 half_cells + 1)^2 cells of cell_m around the vehicle: a cell within
@@ -250,13 +250,15 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
     its length (the plan keeps its distance where it can); a cell on an unknown column is blocked
     too (a passage is one the map holds, not a hope) unless `unknown_blocks` is false (the optimistic
     plan: where might a way be, so that the camera can be turned to look; its unknown cells are 3,
-    passable at the plain cost). Dijkstra from the vehicle's cell, then
+    passable at `unknown_cost` times their length: a way past the seen end of a wall is likelier
+    than one through the wall's unseen rest). Dijkstra from the vehicle's cell, then
     the target: the reachable cell with the least |cell - goal| + kappa * path length; the previous
     target (prev_x, prev_y; NaN for none) is kept while it is reachable and no more than keep_m
     worse, so the side chosen around an obstacle does not flip. out = [found, target x, y, lookahead
     x, y, gain, unknown x, y]: found is 0 when no reachable cell comes min_gain_m closer to the goal
     than the vehicle is (no way). The lookahead point is the first point of the path lookahead_m from
-    the vehicle; the unknown point the path's first unknown cell (NaN if none): where to look.
+    the vehicle; the unknown point the path's first unknown cell at least unknown_from_m from the
+    vehicle (NaN if none): where to look (nearer, the camera cannot see it).
     """
     n = 2 * half_cells + 1
     for a in range(n):
@@ -320,6 +322,8 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
                 length = diagonal if da != 0 and db != 0 else cell_m
                 if grid[na, nb] == 1:
                     length *= soft_cost
+                elif grid[na, nb] == 3:
+                    length *= unknown_cost
                 new = cost + length
                 if new < dist[na, nb]:
                     dist[na, nb] = new
@@ -353,7 +357,9 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, goal_x, goa
         if dist[a, b] >= lookahead_m:
             look = node
         if grid[a, b] == 3:
-            unknown = node
+            ux, uy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
+            if ux * ux + uy * uy >= unknown_from_m * unknown_from_m:
+                unknown = node
         node = pred[a, b]
     la, lb = look // n, look % n
     out[3], out[4] = (la - half_cells) * cell_m, (lb - half_cells) * cell_m

@@ -115,14 +115,17 @@ class AvoidanceSettings:
     plan_soft_m: float = 0.15
     """The way keeps this much more than the planning clearance where it can (cells within it cost
     soft_cost times their length); it never goes where the motion's clearance would not let it."""
+    unknown_cost: float = 2.0
+    """The plan through unknown space too (where to look) counts an unknown cell this many times its
+    length: it prefers passing where the map has seen free, e.g. past a wall's seen end."""
     kappa: float = 0.15
     keep_m: float = 0.3
     min_gain_m: float = 0.3
     lookahead_m: float = 0.6
-    look_rate_radps: float = 0.6
+    look_rate_radps: float = 1.0
     """The largest yaw rate the look adds to turn the camera toward where the vehicle must see
     (occupancy/look.py); 0 turns it off: the operator's commands are then in H, the paper's frame."""
-    look_gain_per_s: float = 2.0
+    look_gain_per_s: float = 4.0
     look_max_deg: float = 175.0
     """The camera is never turned further than this from the operator's heading."""
     look_deadband_deg: float = 15.0
@@ -130,6 +133,8 @@ class AvoidanceSettings:
     """A lead toward the operator's direction is kept while that direction stays this close to it."""
     look_search_max_deg: float = 90.0
     """Searching for a way, the camera turns at most this far beside the operator's direction."""
+    look_dwell_s: float = 1.0
+    """A search keeps the side it looks at until it has looked there this long."""
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -252,7 +257,8 @@ class Avoidance:
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
         self.look = Look(LookSettings(s.look_rate_radps, s.look_gain_per_s, s.look_max_deg, s.look_deadband_deg,
-                                      s.look_release_deg, s.look_search_max_deg))
+                                      s.look_release_deg, s.look_search_max_deg,
+                                      s.look_dwell_s))
 
     def reset(self) -> None:
         self._previous_offset = 0.0
@@ -309,10 +315,6 @@ class Avoidance:
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
             self._target_world = None
             self._search = self._search_direction(count, goal_x, goal_y) if self.look.enabled else None
-            if self._search is not None and abs(self._search) <= math.radians(s.look_deadband_deg):
-                # The camera looks where a way might be: explore toward it. Motion stays inside space
-                # seen free (the known-free speed limit), and what it sees decides the way.
-                return self._search, True
             return heading, False
         self._search = None
         self._target_world = self._world_from_h(float(out[1]), float(out[2]))
@@ -324,8 +326,8 @@ class Avoidance:
         way (unknown_blocks) or the optimistic one through unknown space too (where to look)."""
         s = self.settings
         ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_plan, self._r_plan + s.plan_soft_m,
-                s.soft_cost, goal_x, goal_y, previous[0], previous[1], s.keep_m, s.kappa, s.min_gain_m,
-                s.lookahead_m, unknown_blocks, self._grid, self._dist, self._pred, self._heap_cost, self._heap_node,
+                s.soft_cost, s.unknown_cost, goal_x, goal_y, previous[0], previous[1], s.keep_m, s.kappa, s.min_gain_m,
+                s.lookahead_m, self._standoff, unknown_blocks, self._grid, self._dist, self._pred, self._heap_cost, self._heap_node,
                 self._plan_out)
         return self._plan_out
 
@@ -334,7 +336,7 @@ class Avoidance:
 
         A forward camera sees nothing of the space beside the vehicle: where no way through seen-free
         space exists, the look turns the camera toward where one might be (occupancy/look.py), then
-        the vehicle explores toward it while that is in view.
+        the way planner takes over again.
         """
         out = self._plan(count, goal_x, goal_y, (math.nan, math.nan), unknown_blocks=False)
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
@@ -402,6 +404,9 @@ class Avoidance:
         needed = stop_distance(speed, s.latency_s, s.brake_mps2)
         here = self._l_free[command_dir, 0]
         opens = (self._l_end[command_dir] >= max(needed, here + s.climb_gain_m)) & (here < needed)
+        # ...judged by what the camera sees there now: turned away (the look), the wall's memory fades
+        # and its unseen upper part would pass for open (a climb in place, into a ceiling never seen).
+        opens &= math.cos(heading) >= self._view_cos
         climb_cost = (np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base)
                       + s.w_z * np.abs(self._climbs))
         climb_cost[0] = stop_base
@@ -481,9 +486,9 @@ class Avoidance:
             out = self._previous_output + step * (limit / step_norm)
         self._previous_output = out
         moving = math.hypot(wanted[0], wanted[1]) > s.min_command_mps
-        stopped = passive[0] == passive[1] == 0.0
+        stopped = passive[0] == passive[1] == 0.0 and info["climb"] == 0.0  # climbing over is a way
         self.look.decide(moving, math.atan2(wanted[1], wanted[0]), bool(info["unknown_ahead"]), stopped,
-                         self._search)
+                         bool(info["blocked"]), self._search)
         yaw_rate = self.look.yaw_rate(command.yaw_rate_radps)
         return AvoidanceResult((float(out[0]), float(out[1]), float(out[2])), yaw_rate,
                                (float(passive[0]), float(passive[1]), float(passive[2])),

@@ -12,9 +12,12 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
   obstacle) and lies outside the camera's central view, the camera turns toward it; latched while
   the operator keeps moving that way (within `release_deg`), so it does not turn back as soon as
   the space is seen.
-- **Search**: while no way through seen-free space exists and the vehicle has stopped, the camera
-  turns toward where the plan through unknown space too would go first, at most `search_max_deg`
-  beside the operator's direction; held until a way is known (then the planner takes over).
+- **Search**: where no way through seen-free space is known and the vehicle has stopped, the camera
+  looks `search_max_deg` to one side of the operator's direction (first the side where the plan
+  through unknown space too would go), holds there `dwell_s`, then the other side; the planner takes
+  over as soon as a way is known. With both sides seen and no way, the camera looks along the
+  operator's direction (what blocks it stays in view) and the vehicle holds ("held") until the
+  operator asks for another direction: no endless turning in front of a dead end.
 - Otherwise (or with no horizontal command) the offset returns to 0: the operator's view.
 
 The offset never exceeds `max_deg`, and turns at most `rate_radps`: a P law on the offset
@@ -30,9 +33,9 @@ from dataclasses import dataclass
 
 @dataclass(frozen=True, slots=True)
 class LookSettings:
-    rate_radps: float = 0.6
+    rate_radps: float = 1.0
     """The largest yaw rate the look adds; 0 turns the look off (O is H, the offset stays 0)."""
-    gain_per_s: float = 2.0
+    gain_per_s: float = 4.0
     """Yaw rate per radian between the offset and its target."""
     max_deg: float = 175.0
     """The camera is never turned further than this from the operator's heading."""
@@ -42,11 +45,17 @@ class LookSettings:
     """A lead is kept while the operator's direction stays this close to where it leads."""
     search_max_deg: float = 90.0
     """A search looks at most this far to the side of the operator's direction."""
+    dwell_s: float = 1.0
+    """A search keeps its side until it has looked there this long."""
 
 
 def wrap(angle: float) -> float:
     """An angle into [-pi, pi)."""
     return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+UNBLOCKED_STEPS = 5
+"""A search ends once a way has been known for this many steps in a row (the plan flickers at its edge)."""
 
 
 class Look:
@@ -55,12 +64,18 @@ class Look:
     def __init__(self, settings: LookSettings = LookSettings()) -> None:
         self.settings = settings
         self._operator_yaw: float | None = None
+        self._dt_s = 0.0
         self.offset_rad = 0.0
         """Vehicle yaw minus the operator's heading (the map's yaw estimate minus psi_op)."""
         self.target_rad: float | None = None
         """Where the camera is turned to, in O (relative to the operator's heading), or None."""
         self.kind = ""
-        """"lead", "search" or "" (the target's reason)."""
+        """"lead", "search", "held" (both sides searched, no way: looking where the operator pushes) or ""."""
+        self._search_command_o = 0.0
+        self._side = 1.0
+        self._second_side = False
+        self._held_s = 0.0
+        self._unblocked = 0
 
     @property
     def enabled(self) -> bool:
@@ -69,15 +84,15 @@ class Look:
     def reset(self) -> None:
         self._operator_yaw = None
         self.offset_rad = 0.0
-        self.target_rad = None
-        self.kind = ""
+        self._release()
 
     def begin_step(self, vehicle_yaw_rad: float, operator_yaw_rate_radps: float, dt_s: float) -> float:
         """Advance the operator's heading by its yaw rate; returns the offset (vehicle minus operator)."""
+        self._dt_s = max(dt_s, 0.0)
         if not self.enabled or self._operator_yaw is None:
             self._operator_yaw = vehicle_yaw_rad
         else:
-            self._operator_yaw = wrap(self._operator_yaw + operator_yaw_rate_radps * max(dt_s, 0.0))
+            self._operator_yaw = wrap(self._operator_yaw + operator_yaw_rate_radps * self._dt_s)
         self.offset_rad = wrap(vehicle_yaw_rad - self._operator_yaw)
         return self.offset_rad
 
@@ -86,39 +101,72 @@ class Look:
         c, s = math.cos(self.offset_rad), math.sin(self.offset_rad)
         return c * x_o + s * y_o, -s * x_o + c * y_o
 
-    def decide(self, moving: bool, command_h_rad: float, unknown_ahead: bool, stopped: bool,
+    def decide(self, moving: bool, command_h_rad: float, unknown_ahead: bool, stopped: bool, blocked: bool,
                search_h_rad: float | None) -> None:
         """Choose the target from this step's avoidance: whether the operator commands a horizontal
         motion, its direction in H, whether that direction is limited by space not seen free, whether
-        the avoidance stopped the vehicle horizontally, and where a way might be (H) while no way is
-        known (None once one is: the plan through seen-free space found it)."""
+        the avoidance stopped the vehicle horizontally, whether no way is known, and where one might
+        be (H; None if nowhere)."""
         s = self.settings
         if not self.enabled or not moving:
-            self.target_rad, self.kind = None, ""
+            self._release()
             return
         command_o = wrap(command_h_rad + self.offset_rad)
-        deadband = math.radians(s.deadband_deg)
-        if search_h_rad is not None and (stopped or self.kind == "search"):
-            # Look beside the operator's direction, never behind it: a way is wanted toward the goal.
-            # Once in view, the camera stays: the vehicle explores toward it.
-            side = math.radians(s.search_max_deg)
-            wanted_h = search_h_rad if abs(search_h_rad) > deadband else 0.0
-            self.target_rad = command_o + min(max(wrap(wanted_h + self.offset_rad - command_o), -side), side)
-            self.kind = "search"
-        elif search_h_rad is not None:
-            pass  # blocked while still moving: no turn yet
-        elif unknown_ahead and abs(command_h_rad) > deadband:
-            self.target_rad, self.kind = command_o, "lead"
-        elif self.kind == "search" and search_h_rad is None:
-            self.target_rad, self.kind = None, ""  # a way is known: the planner takes over
+        if self.kind in ("search", "held"):
+            self._unblocked = 0 if blocked else self._unblocked + 1
+            turned = abs(wrap(command_o - self._search_command_o)) > math.radians(s.release_deg)
+            if turned or self._unblocked >= UNBLOCKED_STEPS:
+                self._release()  # the operator wants another way, or the planner has one
+        if self.kind == "search":
+            self._continue_search()
+        elif self.kind == "held":
+            pass
+        elif blocked and stopped and search_h_rad is not None:
+            self._start_search(command_o, search_h_rad)
+        elif unknown_ahead and abs(command_h_rad) > math.radians(s.deadband_deg):
+            self.target_rad, self.kind = self._clamped(command_o), "lead"
         elif self.kind == "lead":
             if abs(wrap(command_o - (self.target_rad or 0.0))) > math.radians(s.release_deg):
-                self.target_rad, self.kind = None, ""
+                self._release()
             else:
-                self.target_rad = command_o  # follow the operator's direction while it is this one
-        if self.target_rad is not None:
-            limit = math.radians(s.max_deg)
-            self.target_rad = min(max(wrap(self.target_rad), -limit), limit)
+                self.target_rad = self._clamped(command_o)  # follow the operator's direction while it is this one
+
+    def _start_search(self, command_o: float, search_h_rad: float) -> None:
+        """Look beside the operator's direction, first on the side where the plan through unknown space
+        would go (never behind the direction: a way is wanted toward the goal)."""
+        self._search_command_o = command_o
+        self._side = 1.0 if wrap(search_h_rad + self.offset_rad - command_o) >= 0.0 else -1.0
+        self._second_side = False
+        self._held_s = 0.0
+        self._unblocked = 0
+        self.kind = "search"
+        self.target_rad = self._clamped(command_o + self._side * math.radians(self.settings.search_max_deg))
+
+    def _continue_search(self) -> None:
+        """Hold each side for dwell_s once there, then the other; after both, look along the operator's direction."""
+        assert self.target_rad is not None
+        if abs(self.target_rad - self.offset_rad) < math.radians(3.0):
+            self._held_s += self._dt_s
+        if self._held_s < self.settings.dwell_s:
+            return
+        if self._second_side:
+            # Looking where the operator pushes keeps what blocks it in view (and in memory).
+            self.kind, self.target_rad = "held", self._clamped(self._search_command_o)
+            return
+        self._second_side, self._side, self._held_s = True, -self._side, 0.0
+        side = math.radians(self.settings.search_max_deg)
+        self.target_rad = self._clamped(self._search_command_o + self._side * side)
+
+    def _clamped(self, target_o: float) -> float:
+        """Within +-max_deg of the operator's heading; not wrapped, so a search beside a direction behind
+        stays on its side."""
+        limit = math.radians(self.settings.max_deg)
+        return min(max(target_o, -limit), limit)
+
+    def _release(self) -> None:
+        self.target_rad, self.kind = None, ""
+        self._held_s = 0.0
+        self._unblocked = 0
 
     def yaw_rate(self, operator_yaw_rate_radps: float) -> float:
         """The yaw rate to command: the operator's, plus the turn of the offset toward its target."""

@@ -262,7 +262,7 @@ def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True):
     return grid
 
 
-def plan_distances(grid, cell_m, soft_cost):
+def plan_distances(grid, cell_m, soft_cost, unknown_cost=1.0):
     """Dijkstra from the centre cell over 8 neighbours (heapq): the path cost to every cell (inf: unreachable)."""
     import heapq
 
@@ -279,7 +279,8 @@ def plan_distances(grid, cell_m, soft_cost):
             for db in (-1, 0, 1):
                 na, nb = a + da, b + db
                 if (da or db) and 0 <= na < n and 0 <= nb < n and grid[na, nb] != 2:
-                    step = (math.sqrt(2.0) if da and db else 1.0) * cell_m * (soft_cost if grid[na, nb] == 1 else 1.0)
+                    factor = soft_cost if grid[na, nb] == 1 else unknown_cost if grid[na, nb] == 3 else 1.0
+                    step = (math.sqrt(2.0) if da and db else 1.0) * cell_m * factor
                     if cost + step < dist[na, nb]:
                         dist[na, nb] = cost + step
                         heapq.heappush(queue, (cost + step, na, nb))

@@ -14,11 +14,20 @@ from sim.depth_camera import Box, World, staircase_wall, wall_ahead
 RESTRICTED_RHO_M = 0.40
 """What these flights must keep between the vehicle's centre and every box: the body (0.35 m) and 5 cm.
 The avoidance plans with 0.45 m plus each bin's extent; closer than that it only moves away."""
+HARD_RHO_M = 0.38
+"""What a flight that starts closer than the planning margin (a box beside the path) must keep: the
+body and 3 cm (hard_margin_m, 6 cm from bins inflated by their half-diagonal, less how a surface
+falls inside its bin)."""
+
+
+CEILING = Box((-20.0, -20.0, -2.8), (20.0, 20.0, -2.6))
+"""A room's ceiling at 2.6 m: without one, a vehicle that found no way round a wall may climb over it."""
 
 
 def test_a_wall_ahead_stops_the_vehicle_before_it_enters_s_r():
-    # 30 s: long after the wall, too close for the camera to see, would have faded from memory
-    flight = fly(World((wall_ahead(2.0),)), constant((0.5, 0.0, 0.0)), 30.0)
+    # 30 s: long after the wall, too close for the camera to see, would have faded from memory; the
+    # look turns the camera away to search for a way meanwhile (10 m of wall: none within reach)
+    flight = fly(World((wall_ahead(2.0, (-2.6, 0.0)), CEILING)), constant((0.5, 0.0, 0.0)), 30.0)
     assert flight.clearance_m.min() >= RESTRICTED_RHO_M  # however long the operator pushes
     last = flight.position_ned_m[flight.t_s > 10.0, 0]
     assert last.max() - last.min() < 0.15  # it stopped: no creeping towards the wall
@@ -49,7 +58,8 @@ def test_an_obstacle_out_of_view_after_a_90_degree_turn_is_still_avoided():
             return OperatorCommand((0.0, 0.0, 0.0), -0.8)  # turn left: the pillar leaves the view
         return OperatorCommand((0.0, 0.5, 0.0), 0.0)  # sideways (right in H) = towards the pillar
 
-    flight = fly(pillar, command, 10.0)
+    # The look off: the memory alone must hold (with it, the camera turns back toward the strafe).
+    flight = fly(pillar, command, 10.0, avoid=AvoidanceSettings(look_rate_radps=0.0))
     assert math.degrees(flight.yaw_rad[-1]) == pytest.approx(-90.0, abs=2.0)
     assert flight.clearance_m.min() >= RESTRICTED_RHO_M
 
@@ -117,8 +127,12 @@ def test_flying_low_over_the_floor_is_not_stopped_by_it():
 
 
 def test_the_yaw_rate_passes_through():
-    flight = fly(World((wall_ahead(1.2),)), constant((0.5, 0.0, 0.0), 0.3), 2.0)
+    # With the look off, always; with it on, wherever it has nothing to look for (open space ahead).
+    flight = fly(World((wall_ahead(1.2),)), constant((0.5, 0.0, 0.0), 0.3), 2.0,
+                 avoid=AvoidanceSettings(look_rate_radps=0.0))
     assert all(r.yaw_rate_radps == 0.3 for r in flight.results)
+    flight = fly(World(()), constant((0.5, 0.0, 0.0), 0.3), 2.0)
+    assert all(r.yaw_rate_radps == 0.3 and r.look == "" for r in flight.results)
 
 
 def test_output_respects_speed_and_acceleration_limits():
@@ -135,12 +149,33 @@ def test_blocked_with_no_way_seen_it_turns_to_look_toward_where_a_way_might_be()
     # Climbs are left out: over a wall whose top it cannot see the vehicle would first climb to look
     # over it (and, up where no floor is in range, know nothing: see docs/occupancy.md, Known limits).
     wall = Box((1.2, -0.6, -3.0), (1.3, 5.0, 0.0))
-    settings = AvoidanceSettings(look_rate_radps=0.6, climb_offsets_mps=(0.0,))
+    settings = AvoidanceSettings(climb_offsets_mps=(0.0,))
     flight = fly(World((wall,)), constant((0.5, 0.0, 0.0)), 10.0, avoid=settings)
     assert flight.clearance_m.min() >= RESTRICTED_RHO_M
     yaws = np.degrees(flight.yaw_rad)
     assert yaws.min() < -15.0  # it looked left (negative yaw in NED), toward the wall's end
     assert flight.position_ned_m[-1][1] < -0.3 or flight.position_ned_m[-1][0] > 1.4  # and went that way
+
+
+def test_a_strafe_into_never_seen_space_turns_the_camera_to_lead_and_stops_at_what_it_sees():
+    # A wall 1.3 m to the right, never in view: the operator strafes right and keeps pushing.
+    wall = World((Box((-3.0, 1.3, -3.0), (3.0, 1.5, 0.0)),))
+    flight = fly(wall, constant((0.0, 0.5, 0.0)), 15.0)
+    assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+    assert math.degrees(flight.yaw_rad[-1]) > 60.0  # the camera turned toward the strafe (NED: right)
+    assert flight.position_ned_m[-1][1] > 0.3  # and the vehicle went that way, up to what it saw
+    assert {r.look for r in flight.results} >= {"lead"}
+
+
+def test_a_strafe_into_open_space_is_flown_with_the_look_and_refused_without():
+    with_look = fly(World(()), constant((0.0, 0.5, 0.0)), 10.0)
+    without = fly(World(()), constant((0.0, 0.5, 0.0)), 10.0, avoid=AvoidanceSettings(look_rate_radps=0.0))
+    assert with_look.position_ned_m[-1][1] > 3.0  # most of the 5 m asked for
+    assert without.position_ned_m[-1][1] < 1.0  # unknown is not free: sideways into never-seen space
+    # The operator's frame held: the motion stayed along the operator's right, whatever the yaw (while
+    # the camera turns, the vehicle moves where it sees: a little forward at first).
+    end = with_look.position_ned_m[-1]
+    assert math.degrees(math.atan2(end[1], end[0])) == pytest.approx(90.0, abs=10.0)
 
 
 def doorway(distance_m: float, width_m: float, offset_m: float) -> World:
@@ -183,8 +218,9 @@ def test_a_view_that_returns_nothing_at_all_clears_nothing():
     assert ahead.sum() >= 10
 
 
+@pytest.mark.parametrize("look_rate_radps", [0.0, AvoidanceSettings().look_rate_radps])
 @pytest.mark.parametrize("angle_deg", [-150.0, -120.0])
-def test_backing_away_diagonally_does_not_sweep_the_body_into_a_box_never_seen(angle_deg):
+def test_backing_away_diagonally_does_not_sweep_the_body_into_a_box_never_seen(angle_deg, look_rate_radps):
     # The box stands beside the path flown forward, always out of the camera's view. Backing away at
     # an angle, the centre line runs through the band the body swept (known free), while the body's
     # flank sweeps the box's space: the whole width must be known there.
@@ -196,6 +232,9 @@ def test_backing_away_diagonally_does_not_sweep_the_body_into_a_box_never_seen(a
             return OperatorCommand((0.4, 0.0, 0.0), 0.0)
         return OperatorCommand((0.4 * math.cos(angle), 0.4 * math.sin(angle), 0.0), 0.0)
 
+    # The look off: the flank rule alone. On: the camera turns toward the motion first and sees the box
+    # from 0.5 m, inside the planning margin, so the hard margin is what holds.
+    keep = RESTRICTED_RHO_M if look_rate_radps == 0.0 else HARD_RHO_M
     for seed in range(2):
-        flight = fly(box, command, 12.0, seed=seed)
-        assert flight.clearance_m.min() >= RESTRICTED_RHO_M
+        flight = fly(box, command, 12.0, seed=seed, avoid=AvoidanceSettings(look_rate_radps=look_rate_radps))
+        assert flight.clearance_m.min() >= keep

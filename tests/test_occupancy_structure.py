@@ -164,12 +164,12 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: boo
     s = AvoidanceSettings()
     avoidance = Avoidance(ObstacleMap())
     out = np.empty(8)
-    ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, 2.5, 0.0, math.nan, math.nan,
-            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, unknown_blocks, avoidance._grid, avoidance._dist,
+    ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, s.unknown_cost, 2.5, 0.0, math.nan, math.nan,
+            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, 0.5, unknown_blocks, avoidance._grid, avoidance._dist,
             avoidance._pred, avoidance._heap_cost, avoidance._heap_node, out)
     grid = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, unknown_blocks)
     np.testing.assert_array_equal(avoidance._grid, grid)
-    dist = ref.plan_distances(grid, s.plan_cell_m, s.soft_cost)
+    dist = ref.plan_distances(grid, s.plan_cell_m, s.soft_cost, s.unknown_cost)
     reachable = np.isfinite(dist)
     np.testing.assert_allclose(np.where(reachable, avoidance._dist, 0.0), np.where(reachable, dist, 0.0),
                                rtol=1e-9, atol=1e-9)
@@ -187,6 +187,7 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: boo
     elif math.isfinite(out[6]):
         ua, ub = round(out[6] / s.plan_cell_m) + half, round(out[7] / s.plan_cell_m) + half
         assert grid[ua, ub] == 3 and np.isfinite(dist[ua, ub]) and dist[ua, ub] <= dist[ta, tb] + 1e-9
+        assert math.hypot(out[6], out[7]) >= 0.5 - 1e-9
 
 
 def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
