@@ -325,7 +325,7 @@ class Avoidance:
         """ak.plan over this step's columns toward the goal (H), into the one output buffer: the seen-free
         way (unknown_blocks) or the optimistic one through unknown space too (where to look)."""
         s = self.settings
-        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_plan, self._r_plan + s.plan_soft_m,
+        ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_hard, self._r_plan + s.plan_soft_m,
                 s.soft_cost, s.unknown_cost, goal_x, goal_y, previous[0], previous[1], s.keep_m, s.kappa, s.min_gain_m,
                 s.lookahead_m, self._standoff, unknown_blocks, self._grid, self._dist, self._pred, self._heap_cost, self._heap_node,
                 self._plan_out)
