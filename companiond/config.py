@@ -376,6 +376,11 @@ class AvoidanceConfig(Section):
     look_search_max_deg: float = setting(_AVOID.look_search_max_deg, "Searching for a way where none is known, "
                                          "the camera turns at most this far beside the operator's direction.",
                                          "deg", ge=0.0, le=179.0)
+    look_dwell_s: float = setting(_AVOID.look_dwell_s, "A search holds each side this long before the other.",
+                                  "s", ge=0.0, le=10.0)
+    unknown_cost: float = setting(_AVOID.unknown_cost, "Where to look: the plan through unknown space counts an "
+                                  "unknown cell this many times its length (a wall's seen end is likelier a way "
+                                  "than its unseen rest).", "-", ge=1.0, le=100.0)
     active_gain_mps: float = setting(_AVOID.active_gain_mps, "a of (22).", "m/s", ge=0.0, le=2.0)
     active_p_min: float = setting(_AVOID.active_p_min, "S_O of (22): bins of S_Rb above this occupancy.", "-",
                                   ge=0.0, lt=1.0)
