@@ -241,8 +241,9 @@ def _heap_pop(heap_cost, heap_node, size):
 
 
 @kernel
-def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cost, goal_x, goal_y, prev_x, prev_y, keep_m,
-         kappa, min_gain_m, lookahead_m, unknown_from_m, unknown_blocks, grid, dist, pred, heap_cost, heap_node, out):
+def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cost, goal_x, goal_y, prev_x, prev_y,
+         keep_m, kappa, min_gain_m, lookahead_m, unknown_from_m, unknown_blocks, grid, dist, pred, heap_cost, heap_node,
+         out):
     """The way toward the operator's goal through space the map has seen free (slice 0), on a raster in H.
 
     A square raster of (2 half_cells + 1)^2 cells of cell_m around the vehicle: a cell within

@@ -1,7 +1,7 @@
 """Passive avoidance by choosing among variations of the operator's command (21), active repulsion
 (22), output shaping. Design and measurements: docs/occupancy.md.
 
-The operator's command is a velocity in H (plus a yaw rate, passed through): a speed u_rho, a
+The operator's command is a velocity (plus a yaw rate): a speed u_rho, a
 direction u_psi and a vertical speed u_z in the terms of (21). The candidates vary the direction (72
 directions, every 5 degrees, at most `max_deflection_deg` from the command), the speed (the scales
 in `speed_scales`, never faster than the operator) and the vertical speed (`climb_offsets_mps`),
@@ -27,6 +27,10 @@ plus stopping. Each candidate is judged on the map's columns around the vehicle:
 
 The active term (22) pushes away from occupied bins of S_Rb; the sum is then limited in speed and
 acceleration. With no operator command and nothing in S_Rb the output is zero.
+
+The command arrives in the operator's frame; the look (occupancy/look.py) turns the camera toward
+what must be seen (a strafe into unseen space, the sides of a blocked way) and adds that turn to the
+operator's yaw rate; the command is read in H through the look's offset.
 """
 
 from __future__ import annotations
@@ -327,8 +331,8 @@ class Avoidance:
         s = self.settings
         ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_hard, self._r_plan + s.plan_soft_m,
                 s.soft_cost, s.unknown_cost, goal_x, goal_y, previous[0], previous[1], s.keep_m, s.kappa, s.min_gain_m,
-                s.lookahead_m, self._standoff, unknown_blocks, self._grid, self._dist, self._pred, self._heap_cost, self._heap_node,
-                self._plan_out)
+                s.lookahead_m, self._standoff, unknown_blocks, self._grid, self._dist, self._pred, self._heap_cost,
+                self._heap_node, self._plan_out)
         return self._plan_out
 
     def _search_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:

@@ -164,9 +164,9 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: boo
     s = AvoidanceSettings()
     avoidance = Avoidance(ObstacleMap())
     out = np.empty(8)
-    ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, s.unknown_cost, 2.5, 0.0, math.nan, math.nan,
-            s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, 0.5, unknown_blocks, avoidance._grid, avoidance._dist,
-            avoidance._pred, avoidance._heap_cost, avoidance._heap_node, out)
+    ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, s.unknown_cost, 2.5, 0.0,
+            math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, 0.5, unknown_blocks, avoidance._grid,
+            avoidance._dist, avoidance._pred, avoidance._heap_cost, avoidance._heap_node, out)
     grid = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, unknown_blocks)
     np.testing.assert_array_equal(avoidance._grid, grid)
     dist = ref.plan_distances(grid, s.plan_cell_m, s.soft_cost, s.unknown_cost)
