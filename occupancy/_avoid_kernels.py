@@ -116,7 +116,7 @@ def _contact(a, lateral, radius):
 
 @kernel
 def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank_cos, r_front, r_body, standoff,
-          view_cos, max_run, climb_run, end_unseen, l_free, l_end, l_known):
+          view_cos, max_run, climb_run, end_unseen, l_free, l_end, l_known, l_squeeze):
     """For every direction d and slice c: how far the body can move straight along d.
 
     l_free[d, c]: before a disc of r_plan + half touches an occupied column (one it is already within
@@ -132,7 +132,9 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
     if it is at the end height (and must be known free at the end height): a climb goes over what it has
     risen above by then. l_end[d, c]: how far the way is open at slice c's end height alone, obstacles
     and knowledge (beyond `end_unseen`: the camera sees too little right ahead at another height) both:
-    is there a way up there, seen free?
+    is there a way up there, seen free? l_squeeze[d, c]: before the body comes within r_plan + half
+    of a column it passes with at least r_hard + half (a passage narrower than the planning clearance,
+    a door): such a column does not stop the motion, it slows it (the caller's squeeze speed).
     """
     n_dir = dir_cos.shape[0]
     n_slices = l_free.shape[1]
@@ -141,6 +143,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
             l_free[d, c] = max_run
             l_end[d, c] = max_run
             l_known[d, c] = max_run
+            l_squeeze[d, c] = max_run
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         occ_bits, unk_bits, end_bits = int(cols[o, C_OCC]), int(cols[o, C_UNK]), int(cols[o, C_OCC_END])
@@ -176,12 +179,19 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
                 continue  # this direction passes the column by
             if occ_bits:
                 run = _contact(a, lateral, reach)
-                if run < 0.0:
+                squeeze = math.inf
+                if run < math.inf and abs(lateral) >= r_hard + half:
+                    # Passed with the hard margin: entering its planning margin only slows the motion
+                    # (a vehicle stopped at a door's margin stalled until drift took it in, then went
+                    # through on memory that had drifted with the estimate).
+                    squeeze = max(run, 0.0)
+                    run = math.inf
+                elif run < 0.0:
                     run = _contact(a, lateral, r_hard + half)
                     run = 0.0 if run < 0.0 else run
                 # The body reaches the column after `contact` of path: only a climb done by then
                 # goes over it (the column's own distance would let the body's front in first).
-                contact = run
+                contact = min(run, squeeze)
                 if in_view and run < math.inf:
                     run = min(run, max(a - standoff, 0.0))
                 for c in range(n_slices):
@@ -191,6 +201,8 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
                     if bits & (1 << c):
                         if run < l_free[d, c]:
                             l_free[d, c] = run
+                        if squeeze < l_squeeze[d, c]:
+                            l_squeeze[d, c] = squeeze
                         if run_known < l_known[d, c]:
                             l_known[d, c] = run_known
             if unk_bits or unk_end_bits:

@@ -93,7 +93,10 @@ class AvoidanceSettings:
     clearance_margin_m: float = 0.15
     """Kept between the body and the (inflated) obstacles when planning."""
     hard_margin_m: float = 0.06
-    """A vehicle already closer than the margin may still move as long as it keeps this."""
+    """A vehicle already closer than the margin may still move as long as it keeps this, and a passage
+    the body passes with this (narrower than the planning clearance) is flown at squeeze_mps."""
+    squeeze_mps: float = 0.15
+    """Speed through a passage narrower than the planning clearance (body + clearance_margin_m)."""
     flank_from_deg: float = 120.0
     """Moving this far or further from the heading (backward), the whole body's width must be known
     free, not only the centre line: the flanks then sweep space behind the camera."""
@@ -230,6 +233,7 @@ class Avoidance:
         self._l_free = np.empty((s.n_directions, n_slices))
         self._l_end = np.empty((s.n_directions, n_slices))
         self._l_known = np.empty((s.n_directions, n_slices))
+        self._l_squeeze = np.empty((s.n_directions, n_slices))
         n = 2 * s.plan_half_cells + 1
         self._grid = np.zeros((n, n), dtype=np.int8)
         self._dist = np.empty((n, n))
@@ -365,7 +369,7 @@ class Avoidance:
         ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard,
                  s.centre_line_m, s.body_radius_m, self._flank_cos, self._r_front, self._r_body_columns,
                  self._standoff, self._view_cos, self._max_run, self._climb_run, self._standoff + s.climb_unseen_m,
-                 self._l_free, self._l_end, self._l_known)
+                 self._l_free, self._l_end, self._l_known, self._l_squeeze)
         # The operator's direction is followed while obstacles let it be flown at the commanded speed;
         # otherwise the way the plan found (through space seen free) becomes the reference.
         command_dir = int(np.argmin(np.abs(_wrap(self._directions - heading))))
@@ -381,6 +385,9 @@ class Avoidance:
         run = np.minimum(self._l_free, self._l_known)  # (n_dir, n_slices)
         cap = stopping_speed(run, s.latency_s, s.brake_mps2)
         # Each scale of the operator's speed, but never faster than the vehicle can stop from.
+        # Through a passage narrower than the planning clearance (one the body passes with the hard
+        # margin): at squeeze_mps, slowing down to it before entering.
+        cap = np.minimum(cap, np.maximum(stopping_speed(self._l_squeeze, s.latency_s, s.brake_mps2), s.squeeze_mps))
         speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)
         # A vertical speed takes the body's top (or bottom) into what is over (or under) it now, whatever
         # the horizontal motion: moving away from a beam just passed over does not make a descent

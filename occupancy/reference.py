@@ -190,9 +190,9 @@ def column_summary(prob, known, region, pose, reach, slices, floor_z, ceiling_z,
 
 def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_cos, r_front, r_body, standoff,
           view_cos, max_run, climb_run, end_unseen):
-    """(l_free, l_end, l_known): the kernel's straight-line runs, written point by point for clarity."""
+    """(l_free, l_end, l_known, l_squeeze): the kernel's straight-line runs, written point by point for clarity."""
     n = len(directions)
-    l_free, l_end, l_known = (np.full((n, n_slices), float(max_run)) for _ in range(3))
+    l_free, l_end, l_known, l_squeeze = (np.full((n, n_slices), float(max_run)) for _ in range(4))
 
     def contact(a, lateral, radius):
         if abs(lateral) >= radius:
@@ -218,12 +218,14 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
                     run_known = a - front
                 elif a > 0 and dist > r_body:
                     run_known = 0.0
-            run = reached = math.inf
+            run = reached = squeeze = math.inf
             if occ:
                 run = contact(a, lateral, r_plan + half)
-                if run < 0:
+                if run < math.inf and abs(lateral) >= r_hard + half:
+                    squeeze, run = max(run, 0.0), math.inf  # passed with the hard margin: only slows
+                elif run < 0:
                     run = max(contact(a, lateral, r_hard + half), 0.0)
-                reached = run  # where the body touches it: a climb must be done before that
+                reached = min(run, squeeze)  # where the body touches it: a climb must be done before that
                 if in_view and run < math.inf:
                     run = min(run, max(a - standoff, 0.0))
             for c in range(n_slices):
@@ -235,10 +237,11 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
                     l_end[d, c] = min(l_end[d, c], run_known)
                 if (end if beyond else occ) & bit:
                     l_free[d, c] = min(l_free[d, c], run)
+                    l_squeeze[d, c] = min(l_squeeze[d, c], squeeze)
                     l_known[d, c] = min(l_known[d, c], run_known)
                 if (unk_end if beyond_unknown else unk) & bit:
                     l_known[d, c] = min(l_known[d, c], run_known)
-    return l_free, l_end, l_known
+    return l_free, l_end, l_known, l_squeeze
 
 
 def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True):

@@ -144,13 +144,33 @@ def test_sweep_matches_the_reference(seed: int) -> None:
     cols[:, 5] = cols[:, 5].astype(int) & cols[:, 3].astype(int)  # at the end height only where occupied
     directions = np.linspace(-math.pi, math.pi, 37)[:-1]
     climb_run = np.array([0.0, 0.6, 0.6])
-    got = [np.empty((len(directions), 3)) for _ in range(3)]
+    got = [np.empty((len(directions), 3)) for _ in range(4)]
     radii = (0.45, 0.38, 0.1, 0.35, -0.3, 0.45, 0.35, 0.67)  # plan, hard, known, flank (and its cosine), front,
     # body, standoff
     ak.sweep(cols, n, np.cos(directions), np.sin(directions), *radii, math.cos(0.5), 3.0, climb_run, 1.17, *got)
     expected = ref.sweep(cols, directions, 3, *radii, math.cos(0.5), 3.0, climb_run, 1.17)
     for kernel_run, reference_run in zip(got, expected, strict=True):
         np.testing.assert_allclose(kernel_run, reference_run, rtol=1e-12, atol=1e-12)
+
+
+def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_than_the_hard_margin_stops():
+    # Door edges 1.0 m ahead; forward (direction 0) passes them at lateral 0.47 m (between the hard
+    # radius 0.41 and the planning radius 0.5, each plus the column's half 0.02) or at 0.40 (inside).
+    def runs(lateral: float) -> tuple[float, float]:
+        # occupied at this height and (no climb: the same) at the end height
+        cols = np.array([[1.0, side * lateral, 0.02, 1, 0, 1, 0, 0] for side in (-1.0, 1.0)], dtype=np.float64)
+        out = [np.empty((1, 1)) for _ in range(4)]
+        ak.sweep(cols, len(cols), np.array([1.0]), np.array([0.0]), 0.5, 0.41, 0.1, 0.35, -0.5, 0.45, 0.4, 0.6,
+                 0.85, 3.0, np.zeros(1), 1.0, *out)
+        return float(out[0][0, 0]), float(out[3][0, 0])
+
+    free, squeeze = runs(0.47)
+    assert free == 3.0  # not a stop: the body passes with the hard margin
+    assert squeeze == pytest.approx(1.0 - math.sqrt(0.52**2 - 0.47**2))  # where the planning margin is entered
+    free, squeeze = runs(0.40)
+    assert free < 1.0 and squeeze == 3.0  # within the hard margin: a stop (before the standoff, in view)
+    # The avoidance flies a squeeze at squeeze_mps at most, from where the margin is entered.
+    assert AvoidanceSettings().squeeze_mps <= 0.2
 
 
 @pytest.mark.parametrize("unknown_blocks", (True, False))
