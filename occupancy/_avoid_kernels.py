@@ -133,8 +133,10 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
     risen above by then. l_end[d, c]: how far the way is open at slice c's end height alone, obstacles
     and knowledge (beyond `end_unseen`: the camera sees too little right ahead at another height) both:
     is there a way up there, seen free? l_squeeze[d, c]: before the body comes within r_plan + half
-    of a column it passes with at least r_hard + half (a passage narrower than the planning clearance,
-    a door): such a column does not stop the motion, it slows it (the caller's squeeze speed).
+    of a column it passes with at least r_hard + half, where such columns lie on both sides of the
+    path (a passage narrower than the planning clearance, a door): those do not stop the motion, they
+    slow it (the caller's squeeze speed). On one side only they stop it as any other column: an
+    obstacle beside the path is passed with the planning clearance, not the hard margin.
     """
     n_dir = dir_cos.shape[0]
     n_slices = l_free.shape[1]
@@ -144,6 +146,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
             l_end[d, c] = max_run
             l_known[d, c] = max_run
             l_squeeze[d, c] = max_run
+    beside = np.full((2, n_dir, n_slices), max_run)  # squeeze columns on the right (0) and left (1)
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         occ_bits, unk_bits, end_bits = int(cols[o, C_OCC]), int(cols[o, C_UNK]), int(cols[o, C_OCC_END])
@@ -180,11 +183,11 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
             if occ_bits:
                 run = _contact(a, lateral, reach)
                 squeeze = math.inf
-                if run < math.inf and abs(lateral) >= r_hard + half:
-                    # Passed with the hard margin: entering its planning margin only slows the motion
-                    # (a vehicle stopped at a door's margin stalled until drift took it in, then went
-                    # through on memory that had drifted with the estimate).
-                    squeeze = max(run, 0.0)
+                if 0.0 <= run < math.inf and abs(lateral) >= r_hard + half:
+                    # Passed with the hard margin: if the path has such columns on both sides, entering
+                    # their planning margin only slows the motion (a vehicle stopped at a door's margin
+                    # stalled until drift took it in, then went through on drifted memory).
+                    squeeze = run
                     run = math.inf
                 elif run < 0.0:
                     run = _contact(a, lateral, r_hard + half)
@@ -201,8 +204,11 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
                     if bits & (1 << c):
                         if run < l_free[d, c]:
                             l_free[d, c] = run
-                        if squeeze < l_squeeze[d, c]:
-                            l_squeeze[d, c] = squeeze
+                        if squeeze < math.inf:
+                            side = 1 if lateral > 0.0 else 0
+                            stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
+                            if stop < beside[side, d, c]:
+                                beside[side, d, c] = stop
                         if run_known < l_known[d, c]:
                             l_known[d, c] = run_known
             if unk_bits or unk_end_bits:
@@ -215,6 +221,13 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
                     # motion) once the vehicle is up.
                     if unk_end_bits & (1 << c) and a > end_unseen and run_known < l_end[d, c]:
                         l_end[d, c] = run_known
+    for d in range(n_dir):
+        for c in range(n_slices):
+            right, left = beside[0, d, c], beside[1, d, c]
+            if right < max_run and left < max_run:
+                l_squeeze[d, c] = min(right, left)  # a passage: slowed from where it is entered
+            elif min(right, left) < l_free[d, c]:
+                l_free[d, c] = min(right, left)  # one side: stopped at the planning margin as before
 
 
 @kernel

@@ -264,9 +264,10 @@ class Avoidance:
         self._target_world: tuple[float, float] | None = None
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
-        self.look = Look(LookSettings(s.look_rate_radps, s.look_gain_per_s, s.look_max_deg, s.look_deadband_deg,
-                                      s.look_release_deg, s.look_search_max_deg,
-                                      s.look_dwell_s))
+        self.look = Look(LookSettings(
+            rate_radps=s.look_rate_radps, gain_per_s=s.look_gain_per_s,
+            max_deg=s.look_max_deg, deadband_deg=s.look_deadband_deg, release_deg=s.look_release_deg,
+            search_max_deg=s.look_search_max_deg, dwell_s=s.look_dwell_s))
 
     def reset(self) -> None:
         self._previous_offset = 0.0

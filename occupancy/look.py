@@ -15,7 +15,8 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
 - **Search**: where no way through seen-free space is known and the vehicle has stopped, the camera
   looks `search_max_deg` to one side of the operator's direction (first the side where the plan
   through unknown space too would go), holds there `dwell_s`, then the other side; the planner takes
-  over as soon as a way is known. With both sides seen and no way, the camera looks along the
+  over as soon as a way is known (the camera stays where it saw it until the vehicle moves, at
+  most `dwell_s`). With both sides seen and no way, the camera looks along the
   operator's direction (what blocks it stays in view) and the vehicle holds ("held") until the
   operator asks for another direction: no endless turning in front of a dead end.
 - Otherwise (or with no horizontal command) the offset returns to 0: the operator's view.
@@ -70,7 +71,8 @@ class Look:
         self.target_rad: float | None = None
         """Where the camera is turned to, in O (relative to the operator's heading), or None."""
         self.kind = ""
-        """"lead", "search", "held" (both sides searched, no way: looking where the operator pushes) or ""."""
+        """"lead", "search", "found" (a search's way, held in view until the vehicle moves, dwell_s at
+        most), "held" (both sides searched, no way: looking where the operator pushes) or ""."""
         self._search_command_o = 0.0
         self._side = 1.0
         self._second_side = False
@@ -112,11 +114,20 @@ class Look:
             self._release()
             return
         command_o = wrap(command_h_rad + self.offset_rad)
+        turned = abs(wrap(command_o - self._search_command_o)) > math.radians(s.release_deg)
         if self.kind in ("search", "held"):
             self._unblocked = 0 if blocked else self._unblocked + 1
-            turned = abs(wrap(command_o - self._search_command_o)) > math.radians(s.release_deg)
-            if turned or self._unblocked >= UNBLOCKED_STEPS:
-                self._release()  # the operator wants another way, or the planner has one
+            if turned:
+                self._release()  # the operator wants another way
+            elif self._unblocked >= UNBLOCKED_STEPS:
+                # The planner has a way: keep looking where it was seen until the vehicle moves (turned
+                # back at once, the start from rest found too little of it known free), dwell_s at most.
+                self.kind, self.target_rad, self._held_s = "found", self.offset_rad, 0.0
+        if self.kind == "found":
+            self._held_s += self._dt_s
+            if turned or blocked or not stopped or self._held_s > s.dwell_s:
+                self._release()
+            return
         if self.kind == "search":
             self._continue_search()
         elif self.kind == "held":
@@ -177,5 +188,6 @@ class Look:
         error = target - self.offset_rad
         if abs(error) < math.radians(1.0):
             error = 0.0
-        turn = min(max(self.settings.gain_per_s * error, -self.settings.rate_radps), self.settings.rate_radps)
+        limit = self.settings.rate_radps
+        turn = min(max(self.settings.gain_per_s * error, -limit), limit)
         return operator_yaw_rate_radps + turn

@@ -193,6 +193,7 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
     """(l_free, l_end, l_known, l_squeeze): the kernel's straight-line runs, written point by point for clarity."""
     n = len(directions)
     l_free, l_end, l_known, l_squeeze = (np.full((n, n_slices), float(max_run)) for _ in range(4))
+    beside = np.full((2, n, n_slices), float(max_run))  # squeeze columns right (0) and left (1) of the path
 
     def contact(a, lateral, radius):
         if abs(lateral) >= radius:
@@ -221,8 +222,8 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
             run = reached = squeeze = math.inf
             if occ:
                 run = contact(a, lateral, r_plan + half)
-                if run < math.inf and abs(lateral) >= r_hard + half:
-                    squeeze, run = max(run, 0.0), math.inf  # passed with the hard margin: only slows
+                if 0 <= run < math.inf and abs(lateral) >= r_hard + half:
+                    squeeze, run = run, math.inf  # passed with the hard margin: a passage if both sides
                 elif run < 0:
                     run = max(contact(a, lateral, r_hard + half), 0.0)
                 reached = min(run, squeeze)  # where the body touches it: a climb must be done before that
@@ -237,10 +238,15 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
                     l_end[d, c] = min(l_end[d, c], run_known)
                 if (end if beyond else occ) & bit:
                     l_free[d, c] = min(l_free[d, c], run)
-                    l_squeeze[d, c] = min(l_squeeze[d, c], squeeze)
+                    if squeeze < math.inf:
+                        stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
+                        beside[1 if lateral > 0 else 0, d, c] = min(beside[1 if lateral > 0 else 0, d, c], stop)
                     l_known[d, c] = min(l_known[d, c], run_known)
                 if (unk_end if beyond_unknown else unk) & bit:
                     l_known[d, c] = min(l_known[d, c], run_known)
+    both = (beside[0] < max_run) & (beside[1] < max_run)
+    l_squeeze = np.where(both, beside.min(axis=0), l_squeeze)
+    l_free = np.where(both, l_free, np.minimum(l_free, beside.min(axis=0)))
     return l_free, l_end, l_known, l_squeeze
 
 

@@ -150,7 +150,8 @@ def test_blocked_with_no_way_seen_it_turns_to_look_toward_where_a_way_might_be()
     # over it (and, up where no floor is in range, know nothing: see docs/occupancy.md, Known limits).
     wall = Box((1.2, -0.6, -3.0), (1.3, 5.0, 0.0))
     settings = AvoidanceSettings(climb_offsets_mps=(0.0,))
-    flight = fly(World((wall,)), constant((0.5, 0.0, 0.0)), 10.0, avoid=settings)
+    # 15 s: the search may look at the closed side first (one side, then the other)
+    flight = fly(World((wall,)), constant((0.5, 0.0, 0.0)), 15.0, avoid=settings)
     assert flight.clearance_m.min() >= RESTRICTED_RHO_M
     yaws = np.degrees(flight.yaw_rad)
     assert yaws.min() < -15.0  # it looked left (negative yaw in NED), toward the wall's end

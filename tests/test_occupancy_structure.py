@@ -156,21 +156,27 @@ def test_sweep_matches_the_reference(seed: int) -> None:
 def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_than_the_hard_margin_stops():
     # Door edges 1.0 m ahead; forward (direction 0) passes them at lateral 0.47 m (between the hard
     # radius 0.41 and the planning radius 0.5, each plus the column's half 0.02) or at 0.40 (inside).
-    def runs(lateral: float) -> tuple[float, float]:
+    def runs(laterals: tuple[float, ...], standoff: float = 0.2) -> tuple[float, float]:
         # occupied at this height and (no climb: the same) at the end height
-        cols = np.array([[1.0, side * lateral, 0.02, 1, 0, 1, 0, 0] for side in (-1.0, 1.0)], dtype=np.float64)
+        cols = np.array([[1.0, y, 0.02, 1, 0, 1, 0, 0] for y in laterals], dtype=np.float64)
         out = [np.empty((1, 1)) for _ in range(4)]
-        ak.sweep(cols, len(cols), np.array([1.0]), np.array([0.0]), 0.5, 0.41, 0.1, 0.35, -0.5, 0.45, 0.4, 0.6,
-                 0.85, 3.0, np.zeros(1), 1.0, *out)
+        ak.sweep(cols, len(cols), np.array([1.0]), np.array([0.0]), 0.5, 0.41, 0.1, 0.35, -0.5, 0.45, 0.4,
+                 standoff, 0.85, 3.0, np.zeros(1), 1.0, *out)
+        expected = ref.sweep(cols, np.array([0.0]), 1, 0.5, 0.41, 0.1, 0.35, -0.5, 0.45, 0.4, standoff, 0.85, 3.0,
+                             np.zeros(1), 1.0)
+        for got, want in zip(out, expected, strict=True):
+            np.testing.assert_allclose(got, want)
         return float(out[0][0, 0]), float(out[3][0, 0])
 
-    free, squeeze = runs(0.47)
-    assert free == 3.0  # not a stop: the body passes with the hard margin
-    assert squeeze == pytest.approx(1.0 - math.sqrt(0.52**2 - 0.47**2))  # where the planning margin is entered
-    free, squeeze = runs(0.40)
-    assert free < 1.0 and squeeze == 3.0  # within the hard margin: a stop (before the standoff, in view)
-    # The avoidance flies a squeeze at squeeze_mps at most, from where the margin is entered.
-    assert AvoidanceSettings().squeeze_mps <= 0.2
+    entered = 1.0 - math.sqrt(0.52**2 - 0.47**2)  # where the body enters the edges' planning margin
+    free, squeeze = runs((-0.47, 0.47))
+    assert free == 3.0 and squeeze == pytest.approx(entered)  # a passage: not a stop, a slow-down
+    free, squeeze = runs((-0.47, 0.47), standoff=0.6)
+    assert free == 3.0 and squeeze == pytest.approx(0.4)  # in view: slowed from the standoff already
+    free, squeeze = runs((0.47,))
+    assert free == pytest.approx(entered) and squeeze == 3.0  # one side only: passed with the clearance
+    free, squeeze = runs((-0.40, 0.40))
+    assert free < 1.0 and squeeze == 3.0  # within the hard margin: a stop
 
 
 @pytest.mark.parametrize("unknown_blocks", (True, False))
