@@ -428,11 +428,14 @@ class Avoidance:
         best_stop = int(np.argmin(stop_cost))
         # The command's own direction is limited by space not seen free rather than by an obstacle:
         # where the camera should look (occupancy/look.py).
-        known_cmd = self._l_known[command_dir, 0]
-        unknown_ahead = known_cmd < self._l_free[command_dir, 0] and float(
-            stopping_speed(np.array(known_cmd), s.latency_s, s.brake_mps2)) < 0.9 * speed
+        # The direction of motion (the way, or the command where it is open) is limited by space not
+        # seen free rather than by an obstacle: where the camera should look (occupancy/look.py).
+        way_dir = int(np.argmin(np.abs(_wrap(self._directions - way))))
+        known_way = self._l_known[way_dir, 0]
+        unknown_ahead = known_way < self._l_free[way_dir, 0] and float(
+            stopping_speed(np.array(known_way), s.latency_s, s.brake_mps2)) < 0.9 * speed
         info = {"way": _wrap_angle(way - heading), "blocked": 0.0 if open_way else 1.0,
-                "unknown_ahead": 1.0 if unknown_ahead else 0.0}
+                "unknown_ahead": 1.0 if unknown_ahead else 0.0, "way_h": way}
         if cost.flat[best_flat] < stop_cost[best_stop]:
             d, sc, c = np.unravel_index(best_flat, cost.shape)
             v = float(speeds[d, sc, c])
@@ -473,6 +476,8 @@ class Avoidance:
         self._search = None
         if math.hypot(wanted[0], wanted[1]) > s.min_command_mps or abs(wanted[2]) > s.min_command_mps:
             passive, info = self._passive(wanted, ground_distance_m)
+            if self.look.turning_to_lead():
+                passive[:2] = 0.0  # first see where the operator wants to go, then go
         else:
             passive = np.zeros(3)
             self._previous_offset = 0.0
@@ -499,7 +504,8 @@ class Avoidance:
         self._previous_output = out
         moving = math.hypot(wanted[0], wanted[1]) > s.min_command_mps
         stopped = passive[0] == passive[1] == 0.0 and info["climb"] == 0.0  # climbing over is a way
-        self.look.decide(moving, math.atan2(wanted[1], wanted[0]), bool(info["unknown_ahead"]), stopped,
+        command_h = math.atan2(wanted[1], wanted[0])
+        self.look.decide(moving, command_h, info.get("way_h", command_h), bool(info["unknown_ahead"]), stopped,
                          bool(info["blocked"]), self._search)
         yaw_rate = self.look.yaw_rate(command.yaw_rate_radps)
         return AvoidanceResult((float(out[0]), float(out[1]), float(out[2])), yaw_rate,

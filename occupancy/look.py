@@ -9,9 +9,9 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
   yaw is psi_op + offset; the offset is the look's. With the look off (rate 0) the offset is 0 and
   O is H, the paper's yaw-aligned frame.
 - **Lead**: while the operator's horizontal direction is limited by unknown space (not by an
-  obstacle) and lies outside the camera's central view, the camera turns toward it; latched while
-  the operator keeps moving that way (within `release_deg`), so it does not turn back as soon as
-  the space is seen.
+  obstacle) and lies outside the camera's central view, the camera turns toward it, the vehicle
+  holding its place until the camera is within the deadband of it; latched while the operator keeps
+  moving that way (within `release_deg`), so it does not turn back as soon as the space is seen.
 - **Search**: where no way through seen-free space is known and the vehicle has stopped, the camera
   looks `search_max_deg` to one side of the operator's direction (first the side where the plan
   through unknown space too would go), holds there `dwell_s`, then the other side; the planner takes
@@ -98,17 +98,25 @@ class Look:
         self.offset_rad = wrap(vehicle_yaw_rad - self._operator_yaw)
         return self.offset_rad
 
+    def turning_to_lead(self) -> bool:
+        """The camera is still turning toward a lead's direction (further than the deadband from it): the
+        vehicle waits, so that what its flanks will sweep has been seen first (moving while the camera
+        swung, it went where it could see and passed a box's corner seen only at the edge of the view)."""
+        return (self.kind == "lead" and self.target_rad is not None
+                and abs(self.target_rad - self.offset_rad) > math.radians(self.settings.deadband_deg))
+
     def to_h(self, x_o: float, y_o: float) -> tuple[float, float]:
         """A horizontal vector of O in H (the vehicle is turned by the offset from O)."""
         c, s = math.cos(self.offset_rad), math.sin(self.offset_rad)
         return c * x_o + s * y_o, -s * x_o + c * y_o
 
-    def decide(self, moving: bool, command_h_rad: float, unknown_ahead: bool, stopped: bool, blocked: bool,
-               search_h_rad: float | None) -> None:
+    def decide(self, moving: bool, command_h_rad: float, motion_h_rad: float, unknown_ahead: bool, stopped: bool,
+               blocked: bool, search_h_rad: float | None) -> None:
         """Choose the target from this step's avoidance: whether the operator commands a horizontal
-        motion, its direction in H, whether that direction is limited by space not seen free, whether
-        the avoidance stopped the vehicle horizontally, whether no way is known, and where one might
-        be (H; None if nowhere)."""
+        motion, its direction in H, the direction the avoidance wants to move in (the way; the
+        command's where that is open), whether that is limited by space not seen free, whether the
+        avoidance stopped the vehicle horizontally, whether no way is known, and where one might be
+        (H; None if nowhere)."""
         s = self.settings
         if not self.enabled or not moving:
             self._release()
@@ -134,13 +142,16 @@ class Look:
             pass
         elif blocked and stopped and search_h_rad is not None:
             self._start_search(command_o, search_h_rad)
-        elif unknown_ahead and abs(command_h_rad) > math.radians(s.deadband_deg):
-            self.target_rad, self.kind = self._clamped(command_o), "lead"
+        motion_o = wrap(motion_h_rad + self.offset_rad)
+        if self.kind in ("search", "held", "found"):
+            pass
+        elif unknown_ahead and abs(motion_h_rad) > math.radians(s.deadband_deg):
+            self.target_rad, self.kind = self._clamped(motion_o), "lead"
         elif self.kind == "lead":
-            if abs(wrap(command_o - (self.target_rad or 0.0))) > math.radians(s.release_deg):
+            if abs(wrap(motion_o - (self.target_rad or 0.0))) > math.radians(s.release_deg):
                 self._release()
             else:
-                self.target_rad = self._clamped(command_o)  # follow the operator's direction while it is this one
+                self.target_rad = self._clamped(motion_o)  # follow the motion while it keeps this direction
 
     def _start_search(self, command_o: float, search_h_rad: float) -> None:
         """Look beside the operator's direction, first on the side where the plan through unknown space

@@ -14,7 +14,7 @@ def test_off_the_operator_frame_is_the_vehicles_and_the_yaw_rate_passes_through(
     for yaw in (0.0, 1.0, -2.5):
         assert look.begin_step(yaw, 0.8, DT) == 0.0
         assert look.to_h(0.5, 0.2) == (0.5, 0.2)
-        look.decide(True, math.pi / 2, True, True, True, 1.0)
+        look.decide(True, math.pi / 2, math.pi / 2, True, True, True, 1.0)
         assert look.target_rad is None
         assert look.yaw_rate(0.8) == 0.8
 
@@ -39,7 +39,7 @@ def test_a_command_of_the_operators_frame_keeps_its_world_direction_when_the_cam
 def test_it_leads_toward_an_unknown_direction_turns_there_and_keeps_it_while_the_operator_does():
     look = Look()
     look.begin_step(0.0, 0.0, DT)
-    look.decide(True, math.pi / 2, True, False, False, None)  # a strafe left into space not seen free
+    look.decide(True, math.pi / 2, math.pi / 2, True, False, False, None)  # a strafe left into space not seen free
     assert look.kind == "lead" and look.target_rad == pytest.approx(math.pi / 2)
     assert look.yaw_rate(0.0) == pytest.approx(1.0)  # at most rate_radps
     yaw = 0.0
@@ -47,18 +47,18 @@ def test_it_leads_toward_an_unknown_direction_turns_there_and_keeps_it_while_the
         yaw += look.yaw_rate(0.0) * DT
         offset = look.begin_step(yaw, 0.0, DT)
         # seen now, the strafe is ahead in H; the lead stays latched while the operator strafes
-        look.decide(True, wrap(math.pi / 2 - offset), False, False, False, None)
+        look.decide(True, wrap(math.pi / 2 - offset), wrap(math.pi / 2 - offset), False, False, False, None)
     assert look.offset_rad == pytest.approx(math.pi / 2, abs=math.radians(1.5))
-    look.decide(True, wrap(0.0 - look.offset_rad), False, False, False, None)  # the operator flies forward again
+    look.decide(True, wrap(0.0 - look.offset_rad), wrap(0.0 - look.offset_rad), False, False, False, None)  # the operator flies forward again
     assert look.target_rad is None and look.yaw_rate(0.0) < 0.0  # back toward the operator's heading
 
 
 def test_no_turn_for_what_is_in_view_nor_without_a_horizontal_command():
     look = Look()
     look.begin_step(0.0, 0.0, DT)
-    look.decide(True, math.radians(10.0), True, False, False, None)
+    look.decide(True, math.radians(10.0), math.radians(10.0), True, False, False, None)
     assert look.target_rad is None
-    look.decide(False, math.pi / 2, True, True, True, -1.0)
+    look.decide(False, math.pi / 2, math.pi / 2, True, True, True, -1.0)
     assert look.target_rad is None and look.yaw_rate(0.1) == 0.1
 
 
@@ -74,13 +74,13 @@ def turn(look: Look, yaw: float, steps: int, decide) -> float:
 def test_a_search_starts_when_stopped_looks_one_side_then_the_other_then_holds():
     look = Look(LookSettings(search_max_deg=90.0, dwell_s=1.0))
     look.begin_step(0.0, 0.0, DT)
-    look.decide(True, 0.0, False, False, True, math.radians(-60.0))  # blocked but still moving: no search
+    look.decide(True, 0.0, 0.0, False, False, True, math.radians(-60.0))  # blocked but still moving: no search
     assert look.target_rad is None
-    look.decide(True, 0.0, False, True, True, math.radians(-170.0))  # stopped: the side of the plan, not behind
+    look.decide(True, 0.0, 0.0, False, True, True, math.radians(-170.0))  # stopped: the side of the plan, not behind
     assert look.kind == "search" and look.target_rad == pytest.approx(math.radians(-90.0))
 
     def blocked(lk: Look) -> None:  # the command stays forward in O: in H it is minus the offset
-        lk.decide(True, wrap(-lk.offset_rad), False, True, True, math.radians(30.0))
+        lk.decide(True, wrap(-lk.offset_rad), wrap(-lk.offset_rad), False, True, True, math.radians(30.0))
 
     yaw = turn(look, 0.0, 110, blocked)  # 3.7 s: turned (~2 s) and held 1 s: now the other side
     assert look.kind == "search" and look.target_rad == pytest.approx(math.radians(90.0))
@@ -88,32 +88,32 @@ def test_a_search_starts_when_stopped_looks_one_side_then_the_other_then_holds()
     assert look.kind == "held" and look.target_rad == 0.0  # both sides seen: where the operator pushes
     yaw = turn(look, yaw, 90, blocked)
     assert abs(look.offset_rad) < math.radians(2.0) and look.kind == "held"  # no endless turning
-    look.decide(True, math.radians(90.0), False, True, True, 0.5)  # the operator asks for another direction
+    look.decide(True, math.radians(90.0), math.radians(90.0), False, True, True, 0.5)  # the operator asks for another direction
     assert look.kind == "search"
 
 
 def test_a_search_ends_once_a_way_is_known_for_a_few_steps_not_at_one_flicker():
     look = Look()
     look.begin_step(0.0, 0.0, DT)
-    look.decide(True, 0.0, False, True, True, 1.0)
+    look.decide(True, 0.0, 0.0, False, True, True, 1.0)
     assert look.kind == "search"
-    look.decide(True, 0.0, False, False, False, None)  # one step with a way: a flicker
-    look.decide(True, 0.0, False, True, True, 1.0)
+    look.decide(True, 0.0, 0.0, False, False, False, None)  # one step with a way: a flicker
+    look.decide(True, 0.0, 0.0, False, True, True, 1.0)
     assert look.kind == "search"
     for _ in range(5):
-        look.decide(True, 0.0, False, False, False, None)
+        look.decide(True, 0.0, 0.0, False, False, False, None)
     assert look.kind == "" and look.target_rad is None
 
 
 def test_a_target_behind_is_approached_from_one_side_without_flipping():
     look = Look()
     look.begin_step(0.0, 0.0, DT)
-    look.decide(True, math.pi - 0.01, True, False, False, None)  # straight back: clamped to 175 degrees left
+    look.decide(True, math.pi - 0.01, math.pi - 0.01, True, False, False, None)  # straight back: clamped to 175 degrees left
     yaw, rates = 0.0, []
     for _ in range(400):
         rates.append(look.yaw_rate(0.0))
         yaw += rates[-1] * DT
         offset = look.begin_step(yaw, 0.0, DT)
-        look.decide(True, wrap(math.pi - 0.01 - offset), False, False, False, None)
+        look.decide(True, wrap(math.pi - 0.01 - offset), wrap(math.pi - 0.01 - offset), False, False, False, None)
     assert min(rates) >= 0.0
     assert look.offset_rad == pytest.approx(math.radians(175.0), abs=math.radians(1.5))
