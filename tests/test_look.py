@@ -49,7 +49,8 @@ def test_it_leads_toward_an_unknown_direction_turns_there_and_keeps_it_while_the
         # seen now, the strafe is ahead in H; the lead stays latched while the operator strafes
         look.decide(True, wrap(math.pi / 2 - offset), wrap(math.pi / 2 - offset), False, False, False, None)
     assert look.offset_rad == pytest.approx(math.pi / 2, abs=math.radians(1.5))
-    look.decide(True, wrap(0.0 - look.offset_rad), wrap(0.0 - look.offset_rad), False, False, False, None)  # the operator flies forward again
+    forward_h = wrap(0.0 - look.offset_rad)  # the operator flies forward again
+    look.decide(True, forward_h, forward_h, False, False, False, None)
     assert look.target_rad is None and look.yaw_rate(0.0) < 0.0  # back toward the operator's heading
 
 
@@ -88,7 +89,8 @@ def test_a_search_starts_when_stopped_looks_one_side_then_the_other_then_holds()
     assert look.kind == "held" and look.target_rad == 0.0  # both sides seen: where the operator pushes
     yaw = turn(look, yaw, 90, blocked)
     assert abs(look.offset_rad) < math.radians(2.0) and look.kind == "held"  # no endless turning
-    look.decide(True, math.radians(90.0), math.radians(90.0), False, True, True, 0.5)  # the operator asks for another direction
+    # the operator asks for another direction
+    look.decide(True, math.radians(90.0), math.radians(90.0), False, True, True, 0.5)
     assert look.kind == "search"
 
 
@@ -108,7 +110,8 @@ def test_a_search_ends_once_a_way_is_known_for_a_few_steps_not_at_one_flicker():
 def test_a_target_behind_is_approached_from_one_side_without_flipping():
     look = Look()
     look.begin_step(0.0, 0.0, DT)
-    look.decide(True, math.pi - 0.01, math.pi - 0.01, True, False, False, None)  # straight back: clamped to 175 degrees left
+    # straight back: clamped to 175 degrees left
+    look.decide(True, math.pi - 0.01, math.pi - 0.01, True, False, False, None)
     yaw, rates = 0.0, []
     for _ in range(400):
         rates.append(look.yaw_rate(0.0))
