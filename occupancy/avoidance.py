@@ -186,8 +186,9 @@ class AvoidanceResult:
     heading_offset_rad: float = 0.0
     """The vehicle's yaw minus the operator's heading (the look, occupancy/look.py); 0 with it off."""
     look: str = ""
-    """Why the camera is turned: "lead" (toward the operator's direction, not seen free), "search"
-    (toward where a way might be) or ""."""
+    """Why the camera is turned: "lead" (toward the direction of motion, not seen free), "search" (to
+    the sides, for a way), "found" (where a search saw the way), "held" (both sides searched, no way:
+    along the operator's direction) or "" (the operator's heading). See occupancy/look.py."""
 
 
 def stop_distance(speed_mps: float, latency_s: float, brake_mps2: float) -> float:
@@ -341,11 +342,11 @@ class Avoidance:
         return self._plan_out
 
     def _search_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:
-        """Where a way might be (the first step of the plan through unknown space too), in H; None if nowhere.
+        """Where a way might be (the plan through unknown space too, toward its first unknown cell), in H.
 
         A forward camera sees nothing of the space beside the vehicle: where no way through seen-free
         space exists, the look turns the camera toward where one might be (occupancy/look.py), then
-        the way planner takes over again.
+        the way planner takes over again. None where no such plan exists either.
         """
         out = self._plan(count, goal_x, goal_y, (math.nan, math.nan), unknown_blocks=False)
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
@@ -426,8 +427,6 @@ class Avoidance:
                               stop_base + s.w_z * abs(command[2]))
         best_flat = int(np.argmin(cost))
         best_stop = int(np.argmin(stop_cost))
-        # The command's own direction is limited by space not seen free rather than by an obstacle:
-        # where the camera should look (occupancy/look.py).
         # The direction of motion (the way, or the command where it is open) is limited by space not
         # seen free rather than by an obstacle: where the camera should look (occupancy/look.py).
         way_dir = int(np.argmin(np.abs(_wrap(self._directions - way))))
