@@ -371,10 +371,10 @@ CI_SCENES = ("thin_pole", "zigzag_1_5", "door_1_1_30deg", "pillars_0_5", "corrid
 CI_TRAP_DURATION_S = 25.0
 """A trap flies until duration_s whatever happens; in CI it is cut to this (long after the vehicle has been
 stopped at the closed end), so that the run stays within its budget."""
-MUST_COMPLETE = ("thin_pole", "beam_flight_height", "corridor_1_3", "appear_in_flight")
-"""Scenes the avoidance completes in every seed of the full suite today. The others stall in some or all
-seeds (docs/occupancy.md, Scenario suite): the forward camera does not see the way round a pillar or a
-zigzag's bend from where the vehicle stops."""
+MUST_COMPLETE = ("thin_pole", "beam_flight_height", "corridor_1_3", "appear_in_flight", "pillars_0_5",
+                 "door_1_1_30deg")
+"""Scenes the avoidance completes in every seed of the full suite today (docs/occupancy.md, Scenario
+suite). The 1.5 m zig-zag still stalls in one seed of five (both sides searched, no way seen)."""
 NARROW_PASSAGES = ("door_1_1_30deg", "corridor_1_3")
 """Narrower than the planning clearance: flown on the hard margin, where the memory of the walls beside
 the body (seen seconds earlier, drifting with the velocity estimate) decides."""
