@@ -186,9 +186,9 @@ class AvoidanceResult:
     heading_offset_rad: float = 0.0
     """The vehicle's yaw minus the operator's heading (the look, occupancy/look.py); 0 with it off."""
     look: str = ""
-    """Why the camera is turned: "lead" (toward the direction of motion, not seen free), "search" (to
-    the sides, for a way), "found" (where a search saw the way), "held" (both sides searched, no way:
-    along the operator's direction) or "" (the operator's heading). See occupancy/look.py."""
+    """Why the camera is turned: "lead" (toward the direction of motion, not seen free), "search" (side
+    to side, for a way), "found" (where a search saw the way) or "" (the operator's heading). See
+    occupancy/look.py."""
 
 
 def stop_distance(speed_mps: float, latency_s: float, brake_mps2: float) -> float:
@@ -419,7 +419,9 @@ class Avoidance:
         opens = (self._l_end[command_dir] >= max(needed, here + s.climb_gain_m)) & (here < needed)
         # ...judged by what the camera sees there now: turned away (the look), the wall's memory fades
         # and its unseen upper part would pass for open (a climb in place, into a ceiling never seen).
-        opens &= math.cos(heading) >= self._view_cos
+        # Not while searching either: each pass of the camera across the wall would climb a step more,
+        # up through a ceiling never seen.
+        opens &= math.cos(heading) >= self._view_cos and self.look.kind != "search"
         climb_cost = (np.where(opens, s.w_rho_blocked * s.climb_in_place_factor, stop_base)
                       + s.w_z * np.abs(self._climbs))
         climb_cost[0] = stop_base

@@ -14,11 +14,11 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
   moving that way (within `release_deg`), so it does not turn back as soon as the space is seen.
 - **Search**: where no way through seen-free space is known and the vehicle has stopped, the camera
   looks `search_max_deg` to one side of the operator's direction (first the side where the plan
-  through unknown space too would go), holds there `dwell_s`, then the other side; the planner takes
-  over as soon as a way is known (the camera stays where it saw it until the vehicle moves, at
-  most `dwell_s`). With both sides seen and no way, the camera looks along the
-  operator's direction (what blocks it stays in view) and the vehicle holds ("held") until the
-  operator asks for another direction: no endless turning in front of a dead end.
+  through unknown space too would go), holds there `dwell_s`, then the other side, and on, side to
+  side, for as long as no way is known and the operator keeps the direction: what is near is seen
+  again every few seconds (held still with the camera on one wall, a vehicle drifting with a biased
+  estimate crabbed unseen into a dead end's side). The planner takes over as soon as a way is known
+  (the camera stays where it saw it until the vehicle moves, at most `dwell_s`).
 - Otherwise (or with no horizontal command) the offset returns to 0: the operator's view.
 
 The offset never exceeds `max_deg`, and turns at most `rate_radps`: a P law on the offset
@@ -72,10 +72,9 @@ class Look:
         """Where the camera is turned to, in O (relative to the operator's heading), or None."""
         self.kind = ""
         """"lead", "search", "found" (a search's way, held in view until the vehicle moves, dwell_s at
-        most), "held" (both sides searched, no way: looking where the operator pushes) or ""."""
+        most) or ""."""
         self._search_command_o = 0.0
         self._side = 1.0
-        self._second_side = False
         self._held_s = 0.0
         self._unblocked = 0
 
@@ -123,7 +122,7 @@ class Look:
             return
         command_o = wrap(command_h_rad + self.offset_rad)
         turned = abs(wrap(command_o - self._search_command_o)) > math.radians(s.release_deg)
-        if self.kind in ("search", "held"):
+        if self.kind == "search":
             self._unblocked = 0 if blocked else self._unblocked + 1
             if turned:
                 self._release()  # the operator wants another way
@@ -138,12 +137,10 @@ class Look:
             return
         if self.kind == "search":
             self._continue_search()
-        elif self.kind == "held":
-            pass
         elif blocked and stopped and search_h_rad is not None:
             self._start_search(command_o, search_h_rad)
         motion_o = wrap(motion_h_rad + self.offset_rad)
-        if self.kind in ("search", "held", "found"):
+        if self.kind == "search":
             pass
         elif unknown_ahead and abs(motion_h_rad) > math.radians(s.deadband_deg):
             self.target_rad, self.kind = self._clamped(motion_o), "lead"
@@ -158,24 +155,21 @@ class Look:
         would go (never behind the direction: a way is wanted toward the goal)."""
         self._search_command_o = command_o
         self._side = 1.0 if wrap(search_h_rad + self.offset_rad - command_o) >= 0.0 else -1.0
-        self._second_side = False
         self._held_s = 0.0
         self._unblocked = 0
         self.kind = "search"
         self.target_rad = self._clamped(command_o + self._side * math.radians(self.settings.search_max_deg))
 
     def _continue_search(self) -> None:
-        """Hold each side for dwell_s once there, then the other; after both, look along the operator's direction."""
+        """Hold each side for dwell_s once there, then the other, and on."""
         assert self.target_rad is not None
         if abs(self.target_rad - self.offset_rad) < math.radians(3.0):
             self._held_s += self._dt_s
         if self._held_s < self.settings.dwell_s:
             return
-        if self._second_side:
-            # Looking where the operator pushes keeps what blocks it in view (and in memory).
-            self.kind, self.target_rad = "held", self._clamped(self._search_command_o)
-            return
-        self._second_side, self._side, self._held_s = True, -self._side, 0.0
+        # Both sides and on: what is near is seen again every few seconds, so that a vehicle drifting with
+        # a biased estimate sees the walls it drifts toward (held still, it crabbed into a dead end's side).
+        self._side, self._held_s = -self._side, 0.0
         side = math.radians(self.settings.search_max_deg)
         self.target_rad = self._clamped(self._search_command_o + self._side * side)
 

@@ -72,7 +72,7 @@ def turn(look: Look, yaw: float, steps: int, decide) -> float:
     return yaw
 
 
-def test_a_search_starts_when_stopped_looks_one_side_then_the_other_then_holds():
+def test_a_search_starts_when_stopped_and_looks_side_to_side_while_no_way_is_known():
     look = Look(LookSettings(search_max_deg=90.0, dwell_s=1.0))
     look.begin_step(0.0, 0.0, DT)
     look.decide(True, 0.0, 0.0, False, False, True, math.radians(-60.0))  # blocked but still moving: no search
@@ -85,13 +85,12 @@ def test_a_search_starts_when_stopped_looks_one_side_then_the_other_then_holds()
 
     yaw = turn(look, 0.0, 110, blocked)  # 3.7 s: turned (~2 s) and held 1 s: now the other side
     assert look.kind == "search" and look.target_rad == pytest.approx(math.radians(90.0))
-    yaw = turn(look, yaw, 150, blocked)
-    assert look.kind == "held" and look.target_rad == 0.0  # both sides seen: where the operator pushes
-    yaw = turn(look, yaw, 90, blocked)
-    assert abs(look.offset_rad) < math.radians(2.0) and look.kind == "held"  # no endless turning
-    # the operator asks for another direction
-    look.decide(True, math.radians(90.0), math.radians(90.0), False, True, True, 0.5)
-    assert look.kind == "search"
+    yaw = turn(look, yaw, 150, blocked)  # and back again: what is near is seen every few seconds
+    assert look.kind == "search" and look.target_rad == pytest.approx(math.radians(-90.0))
+    # the operator asks for another direction: a new search, beside that one
+    look.decide(True, math.radians(90.0) - look.offset_rad, math.radians(90.0) - look.offset_rad, False, True, True,
+                0.5)
+    assert look.kind == "search" and abs(look.target_rad - math.radians(90.0)) > math.radians(80.0)
 
 
 def test_a_search_ends_once_a_way_is_known_for_a_few_steps_not_at_one_flicker():
