@@ -173,10 +173,10 @@ def test_a_strafe_into_open_space_is_flown_with_the_look_and_refused_without():
     without = fly(World(()), constant((0.0, 0.5, 0.0)), 10.0, avoid=AvoidanceSettings(look_rate_radps=0.0))
     assert with_look.position_ned_m[-1][1] > 3.0  # most of the 5 m asked for
     assert without.position_ned_m[-1][1] < 1.0  # unknown is not free: sideways into never-seen space
-    # The operator's frame held: the motion stayed along the operator's right, whatever the yaw (while
-    # the camera turns, the vehicle moves where it sees: a little forward at first).
+    # The operator's frame held: the motion stayed along the operator's right, whatever the yaw (the
+    # vehicle waits while the camera turns, then strafes).
     end = with_look.position_ned_m[-1]
-    assert math.degrees(math.atan2(end[1], end[0])) == pytest.approx(90.0, abs=10.0)
+    assert math.degrees(math.atan2(end[1], end[0])) == pytest.approx(90.0, abs=3.0)
 
 
 def doorway(distance_m: float, width_m: float, offset_m: float) -> World:
