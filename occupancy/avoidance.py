@@ -46,6 +46,7 @@ from occupancy.look import Look, LookSettings
 from occupancy.map import ObstacleMap
 
 Vector3 = tuple[float, float, float]
+_LOOK = LookSettings()
 
 
 @dataclass(frozen=True, slots=True)
@@ -129,19 +130,15 @@ class AvoidanceSettings:
     keep_m: float = 0.3
     min_gain_m: float = 0.3
     lookahead_m: float = 0.6
-    look_rate_radps: float = 1.0
-    """The largest yaw rate the look adds to turn the camera toward where the vehicle must see
-    (occupancy/look.py); 0 turns it off: the operator's commands are then in H, the paper's frame."""
-    look_gain_per_s: float = 4.0
-    look_max_deg: float = 175.0
-    """The camera is never turned further than this from the operator's heading."""
-    look_deadband_deg: float = 15.0
-    look_release_deg: float = 45.0
-    """A lead toward the operator's direction is kept while that direction stays this close to it."""
-    look_search_max_deg: float = 90.0
-    """Searching for a way, the camera turns at most this far beside the operator's direction."""
-    look_dwell_s: float = 1.0
-    """A search keeps the side it looks at until it has looked there this long."""
+    # The look (occupancy/look.py; its LookSettings hold the defaults and their meaning).
+    look_rate_radps: float = _LOOK.rate_radps
+    """0 turns the look off: the operator's commands are then in H, the paper's frame."""
+    look_gain_per_s: float = _LOOK.gain_per_s
+    look_max_deg: float = _LOOK.max_deg
+    look_deadband_deg: float = _LOOK.deadband_deg
+    look_release_deg: float = _LOOK.release_deg
+    look_search_max_deg: float = _LOOK.search_max_deg
+    look_dwell_s: float = _LOOK.dwell_s
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1

@@ -43,11 +43,12 @@ class LookSettings:
     deadband_deg: float = 15.0
     """A direction this close to the camera's axis is in view: no turn for it."""
     release_deg: float = 45.0
-    """A lead is kept while the operator's direction stays this close to where it leads."""
+    """A lead is kept while the direction of motion stays this close to where it leads; a search ends
+    once the operator's direction has moved further than this from where it began."""
     search_max_deg: float = 90.0
     """A search looks at most this far to the side of the operator's direction."""
     dwell_s: float = 1.0
-    """A search keeps its side until it has looked there this long."""
+    """A search holds each side this long; a way it found is held in view at most this long."""
 
 
 def wrap(angle: float) -> float:
@@ -137,12 +138,12 @@ class Look:
             return
         if self.kind == "search":
             self._continue_search()
-        elif blocked and stopped and search_h_rad is not None:
+            return
+        if blocked and stopped and search_h_rad is not None:
             self._start_search(command_o, search_h_rad)
+            return
         motion_o = wrap(motion_h_rad + self.offset_rad)
-        if self.kind == "search":
-            pass
-        elif unknown_ahead and abs(motion_h_rad) > math.radians(s.deadband_deg):
+        if unknown_ahead and abs(motion_h_rad) > math.radians(s.deadband_deg):
             self.target_rad, self.kind = self._clamped(motion_o), "lead"
         elif self.kind == "lead":
             if abs(wrap(motion_o - (self.target_rad or 0.0))) > math.radians(s.release_deg):

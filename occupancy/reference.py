@@ -240,7 +240,8 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
                     l_free[d, c] = min(l_free[d, c], run)
                     if squeeze < math.inf:
                         stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
-                        beside[1 if lateral > 0 else 0, d, c] = min(beside[1 if lateral > 0 else 0, d, c], stop)
+                        side = 1 if lateral > 0 else 0
+                        beside[side, d, c] = min(beside[side, d, c], stop)
                     l_known[d, c] = min(l_known[d, c], run_known)
                 if (unk_end if beyond_unknown else unk) & bit:
                     l_known[d, c] = min(l_known[d, c], run_known)
