@@ -396,14 +396,17 @@ def erode_known(known, prob, threshold, p_occ, fresh, scratch):
 
 
 @kernel
-def decay(prob, survival, birth, eps, pose, blind_rho, view_cos, ring_rho, sector_cos, sector_sin):
+def decay(prob, survival, birth, eps, pose, blind_rho, ring_rho, sector_cos, sector_sin):
     """The BOF's Markov prediction without motion: p = survival p + birth (1 - p), clipped.
 
-    Bins within `blind_rho` of the vehicle and in front of the camera (the cosine of their bearing
-    from X_H above `view_cos`) are left alone: the camera looks there but cannot see that close, so
-    nothing can be confirmed or cleared, and forgetting the obstacle the vehicle stopped in front of
-    would let it fly into it. Beside and behind, memory fades like everywhere else: the estimate's
-    drift would carry it away from the world anyway (what is forgotten is unknown, not free).
+    Bins within `blind_rho` of the vehicle (horizontally, any bearing, any height) are left alone.
+    Ahead, the camera looks there but cannot see that close; beside, above and below, it does not
+    look at all: in neither can anything be confirmed or cleared, and an obstacle forgotten there
+    would pass for free space beside the body (the avoidance asks knowledge of the body's centre line
+    only, since a forward camera never sees its flanks). A door's edges beside a vehicle holding in
+    front of it faded within 10 s, and a climb took it through where they had been. Further out,
+    memory fades: the estimate's drift would carry it away from the world anyway, and what is
+    forgotten there is unknown, not free (knowledge is asked along the path).
     """
     n_rho, n_psi, n_z = prob.shape
     blind2 = blind_rho * blind_rho
@@ -411,11 +414,8 @@ def decay(prob, survival, birth, eps, pose, blind_rho, view_cos, ring_rho, secto
         rho = ring_rho[i]
         for j in range(n_psi):
             ex, ey = rho * sector_cos[j] - pose[0], rho * sector_sin[j] - pose[1]
-            d2 = ex * ex + ey * ey
-            if d2 < blind2:
-                forward = pose[3] * ex + pose[4] * ey  # along X_H: the grid's axes turned by the heading
-                if d2 == 0.0 or forward > view_cos * math.sqrt(d2):
-                    continue
+            if ex * ex + ey * ey < blind2:
+                continue
             for k in range(n_z):
                 p = survival * prob[i, j, k] + birth * (1.0 - prob[i, j, k])
                 prob[i, j, k] = min(max(p, eps), 1.0 - eps)

@@ -144,8 +144,6 @@ class ObstacleMap:
         assert len(self._upd) == k.UPD_SIZE
         self.pose = np.array([0.0, 0.0, 0.0, 1.0, 0.0])
         self._blind_rho = camera.range_min_m + float(np.linalg.norm(camera.p_q_c_m)) + settings.blind_margin_m
-        # The camera's horizontal half field of view, widened by 10 degrees: the blind cone ahead.
-        self._blind_view_cos = math.cos(math.atan2(camera.width / 2.0, camera.fx) + math.radians(10.0))
         self._heading = 0.0
         self._spread_var = 0.0
         self.recentres = 0
@@ -250,11 +248,11 @@ class ObstacleMap:
         self._spread_var += (velocity_sigma_mps * dt_s) ** 2
         survival = s.survival_per_s ** dt_s
         birth = 1.0 - (1.0 - s.birth_per_s) ** dt_s
-        k.decay(self.prob, survival, birth, s.eps, self.pose, self._blind_rho, self._blind_view_cos, self.ring_rho,
+        k.decay(self.prob, survival, birth, s.eps, self.pose, self._blind_rho, self.ring_rho,
                 self.sector_cos, self.sector_sin)
         # Knowledge ages everywhere, next to the vehicle too: there the camera renews what it can see
         # every frame, and what it cannot see drifts with the estimate like the rest.
-        k.decay(self.known, s.known_survival_per_s ** dt_s, 0.0, 0.0, self.pose, 0.0, 1.0, self.ring_rho,
+        k.decay(self.known, s.known_survival_per_s ** dt_s, 0.0, 0.0, self.pose, 0.0, self.ring_rho,
                 self.sector_cos, self.sector_sin)
         if s.known_erosion_mps > 0.0:
             self._erosion_s += dt_s

@@ -165,16 +165,20 @@ def test_wrappers_refuse_bad_input():
         Avoidance(obstacle_map).step(OperatorCommand((math.nan, 0.0, 0.0), 0.0), 0.03)
 
 
-def test_memory_in_front_of_the_camera_but_too_close_for_it_does_not_fade():
+def test_memory_closer_than_the_camera_can_see_does_not_fade_in_any_direction():
     obstacle_map = ObstacleMap()
-    near = obstacle_map.region.index_of(np.array([0.55, 0.0, 0.0]))  # ahead, closer than the camera can see
-    beside = obstacle_map.region.index_of(np.array([0.0, 0.55, 0.0]))  # as close, but outside the view
-    far = obstacle_map.region.index_of(np.array([2.0, 0.0, 0.0]))
-    obstacle_map.prob[near] = obstacle_map.prob[beside] = obstacle_map.prob[far] = 0.99
+    index = obstacle_map.region.index_of
+    near = index(np.array([0.55, 0.0, 0.0]))  # ahead, closer than the camera can see
+    beside = index(np.array([0.0, 0.55, 0.0]))  # as close, where the camera does not look at all
+    above = index(np.array([-0.3, -0.4, -1.0]))  # behind, a metre over the body
+    far = index(np.array([2.0, 0.0, 0.0]))
+    for cell in (near, beside, above, far):
+        obstacle_map.prob[cell] = 0.99
     for _ in range(300):  # 10 s
         obstacle_map.predict((0.0, 0.0, 0.0), 0.0, 1 / 30)
-    assert obstacle_map.prob[near] == pytest.approx(0.99)
-    assert obstacle_map.prob[far] < 0.3 and obstacle_map.prob[beside] < 0.3  # drift would carry them off
+    for cell in (near, beside, above):
+        assert obstacle_map.prob[cell] == pytest.approx(0.99)
+    assert obstacle_map.prob[far] < 0.3  # drift would carry it off
 
 
 def test_state_stays_well_under_one_megabyte():

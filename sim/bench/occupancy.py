@@ -132,10 +132,9 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         offset += rot_z(heading) @ np.array([0.5, 0.0, 0.0]) / RATE_HZ
         heading += 0.3 / RATE_HZ
         ex, ey = centres[..., 0] - offset[0], centres[..., 1] - offset[1]
-        forward = math.cos(heading) * ex + math.sin(heading) * ey
-        blind = (np.hypot(ex, ey) < m._blind_rho) & (forward > m._blind_view_cos * np.hypot(ex, ey))  # noqa: SLF001
+        blind = np.hypot(ex, ey) < m._blind_rho  # noqa: SLF001
         prob = np.where(blind, prob, np.clip(survival * prob, s.eps, 1 - s.eps))
-        known = np.where(blind, known, known_survival * known)
+        known = known_survival * known
         if math.hypot(offset[0], offset[1]) > s.recentre_m:
             dx, dy, dz = offset
             prob = ref.recentre(prob, region, dx, dy, dz, heading, s.prior, s.eps, s.recentre_nearest)
