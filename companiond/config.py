@@ -380,6 +380,9 @@ class AvoidanceConfig(Section):
                                          "deg", ge=0.0, le=179.0)
     look_dwell_s: float = setting(_AVOID.look_dwell_s, "A search holds each side this long before the other.",
                                   "s", ge=0.0, le=10.0)
+    look_lead_overshoot_deg: float = setting(_AVOID.look_lead_overshoot_deg, "A turn toward the direction of "
+                                             "motion first goes this far past it, then back (the path's far flank "
+                                             "is seen before moving).", "deg", ge=0.0, le=90.0)
     unknown_cost: float = setting(_AVOID.unknown_cost, "Where to look: the plan through unknown space counts an "
                                   "unknown cell this many times its length (a wall's seen end is likelier a way "
                                   "than its unseen rest).", "-", ge=1.0, le=100.0)

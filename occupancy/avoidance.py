@@ -139,6 +139,7 @@ class AvoidanceSettings:
     look_release_deg: float = _LOOK.release_deg
     look_search_max_deg: float = _LOOK.search_max_deg
     look_dwell_s: float = _LOOK.dwell_s
+    look_lead_overshoot_deg: float = _LOOK.lead_overshoot_deg
     active_gain_mps: float = 0.3
     """a of (22)."""
     active_p_min: float = 0.1
@@ -265,7 +266,8 @@ class Avoidance:
         self.look = Look(LookSettings(
             rate_radps=s.look_rate_radps, gain_per_s=s.look_gain_per_s,
             max_deg=s.look_max_deg, deadband_deg=s.look_deadband_deg, release_deg=s.look_release_deg,
-            search_max_deg=s.look_search_max_deg, dwell_s=s.look_dwell_s))
+            search_max_deg=s.look_search_max_deg, dwell_s=s.look_dwell_s,
+            lead_overshoot_deg=s.look_lead_overshoot_deg))
 
     def reset(self) -> None:
         self._previous_offset = 0.0

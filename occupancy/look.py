@@ -12,6 +12,9 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
   obstacle) and lies outside the camera's central view, the camera turns toward it, the vehicle
   holding its place until the camera is within the deadband of it; latched while the operator keeps
   moving that way (within `release_deg`), so it does not turn back as soon as the space is seen.
+  A lead first turns `lead_overshoot_deg` past its direction, then back: the turn itself swept the
+  side it came from, the overshoot shows the other flank of the path before the vehicle moves (a
+  box's corner 0.6 m away on that side stayed outside the view and was hit).
 - **Search**: where no way through seen-free space is known and the vehicle has stopped, the camera
   looks `search_max_deg` to one side of the operator's direction (first the side where the plan
   through unknown space too would go), holds there `dwell_s`, then the other side, and on, side to
@@ -49,6 +52,8 @@ class LookSettings:
     """A search looks at most this far to the side of the operator's direction."""
     dwell_s: float = 1.0
     """A search holds each side this long; a way it found is held in view at most this long."""
+    lead_overshoot_deg: float = 20.0
+    """A lead turns this far past its direction first (on the side it turns toward), then back."""
 
 
 def wrap(angle: float) -> float:
@@ -78,6 +83,8 @@ class Look:
         self._side = 1.0
         self._held_s = 0.0
         self._unblocked = 0
+        self._overshoot_rad = 0.0
+        """Where a lead's target lies past its direction while it overshoots (0 once it has turned back)."""
 
     @property
     def enabled(self) -> bool:
@@ -103,7 +110,8 @@ class Look:
         vehicle waits, so that what its flanks will sweep has been seen first (moving while the camera
         swung, it went where it could see and passed a box's corner seen only at the edge of the view)."""
         return (self.kind == "lead" and self.target_rad is not None
-                and abs(self.target_rad - self.offset_rad) > math.radians(self.settings.deadband_deg))
+                and (self._overshoot_rad != 0.0
+                     or abs(self.target_rad - self.offset_rad) > math.radians(self.settings.deadband_deg)))
 
     def to_h(self, x_o: float, y_o: float) -> tuple[float, float]:
         """A horizontal vector of O in H (the vehicle is turned by the offset from O)."""
@@ -143,13 +151,32 @@ class Look:
             self._start_search(command_o, search_h_rad)
             return
         motion_o = wrap(motion_h_rad + self.offset_rad)
-        if unknown_ahead and abs(motion_h_rad) > math.radians(s.deadband_deg):
-            self.target_rad, self.kind = self._clamped(motion_o), "lead"
-        elif self.kind == "lead":
-            if abs(wrap(motion_o - (self.target_rad or 0.0))) > math.radians(s.release_deg):
+        if self.kind == "lead":
+            if abs(wrap(motion_o - self._lead_direction())) > math.radians(s.release_deg):
                 self._release()
             else:
-                self.target_rad = self._clamped(motion_o)  # follow the motion while it keeps this direction
+                self._lead(motion_o)  # follow the motion while it keeps this direction
+        elif unknown_ahead and abs(motion_h_rad) > math.radians(s.deadband_deg):
+            self.kind = "lead"
+            self._overshoot_rad = math.copysign(math.radians(s.lead_overshoot_deg), motion_h_rad)
+            self._lead(motion_o)
+
+    def _lead_direction(self) -> float:
+        """The direction the lead follows (its target, without the overshoot), in O."""
+        return (self.target_rad or 0.0) - self._overshoot_rad
+
+    def _lead(self, motion_o: float) -> None:
+        """Target the direction of motion; at first past it by the overshoot, held there (the way the plan
+        finds moves toward what the camera sees: following it, the overshoot chased itself) until the
+        camera has got there."""
+        if self.target_rad is None:
+            self.target_rad = self._clamped(motion_o + self._overshoot_rad)
+            return
+        if self._overshoot_rad != 0.0:
+            if abs(self.target_rad - self.offset_rad) >= math.radians(3.0):
+                return
+            self._overshoot_rad = 0.0  # the far flank has been seen: back to the direction itself
+        self.target_rad = self._clamped(motion_o)
 
     def _start_search(self, command_o: float, search_h_rad: float) -> None:
         """Look beside the operator's direction, first on the side where the plan through unknown space
@@ -182,6 +209,7 @@ class Look:
 
     def _release(self) -> None:
         self.target_rad, self.kind = None, ""
+        self._overshoot_rad = 0.0
         self._held_s = 0.0
         self._unblocked = 0
 

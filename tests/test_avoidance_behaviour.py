@@ -163,7 +163,8 @@ def test_a_strafe_into_never_seen_space_turns_the_camera_to_lead_and_stops_at_wh
     wall = World((Box((-3.0, 1.3, -3.0), (3.0, 1.5, 0.0)),))
     flight = fly(wall, constant((0.0, 0.5, 0.0)), 15.0)
     assert flight.clearance_m.min() >= RESTRICTED_RHO_M
-    assert math.degrees(flight.yaw_rad[-1]) > 60.0  # the camera turned toward the strafe (NED: right)
+    # the camera turned toward the strafe (NED: right); stopped at the wall, it then searches side to side
+    assert np.degrees(flight.yaw_rad).max() > 60.0
     assert flight.position_ned_m[-1][1] > 0.3  # and the vehicle went that way, up to what it saw
     assert {r.look for r in flight.results} >= {"lead"}
 

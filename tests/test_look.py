@@ -40,15 +40,22 @@ def test_it_leads_toward_an_unknown_direction_turns_there_and_keeps_it_while_the
     look = Look()
     look.begin_step(0.0, 0.0, DT)
     look.decide(True, math.pi / 2, math.pi / 2, True, False, False, None)  # a strafe left into space not seen free
-    assert look.kind == "lead" and look.target_rad == pytest.approx(math.pi / 2)
+    # first past the direction (the far flank of the path), then back
+    assert look.kind == "lead" and look.target_rad == pytest.approx(math.radians(90.0 + 20.0))
+    assert look.turning_to_lead()
     assert look.yaw_rate(0.0) == pytest.approx(1.0)  # at most rate_radps
-    yaw = 0.0
+    yaw, furthest, waited = 0.0, 0.0, 0
     for _ in range(200):
         yaw += look.yaw_rate(0.0) * DT
         offset = look.begin_step(yaw, 0.0, DT)
+        furthest = max(furthest, offset)
+        waited += look.turning_to_lead()
         # seen now, the strafe is ahead in H; the lead stays latched while the operator strafes
         look.decide(True, wrap(math.pi / 2 - offset), wrap(math.pi / 2 - offset), False, False, False, None)
+    assert furthest == pytest.approx(math.radians(90.0 + 20.0), abs=math.radians(3.5))
     assert look.offset_rad == pytest.approx(math.pi / 2, abs=math.radians(1.5))
+    assert 60 < waited < 120  # 110 degrees out at 1 rad/s, then back within the deadband: 2-4 s, not for ever
+    assert not look.turning_to_lead() and look.kind == "lead"
     forward_h = wrap(0.0 - look.offset_rad)  # the operator flies forward again
     look.decide(True, forward_h, forward_h, False, False, False, None)
     assert look.target_rad is None and look.yaw_rate(0.0) < 0.0  # back toward the operator's heading
