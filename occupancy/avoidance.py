@@ -96,7 +96,7 @@ class AvoidanceSettings:
     hard_margin_m: float = 0.06
     """A vehicle already closer than the margin may still move as long as it keeps this, and a passage
     the body passes with this (narrower than the planning clearance) is flown at squeeze_mps."""
-    squeeze_mps: float = 0.15
+    squeeze_mps: float = 0.3
     """Speed through a passage narrower than the planning clearance (body + clearance_margin_m)."""
     flank_from_deg: float = 120.0
     """Moving this far or further from the heading (backward), the whole body's width must be known

@@ -17,10 +17,10 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
   box's corner 0.6 m away on that side stayed outside the view and was hit).
 - **Search**: where no way through seen-free space is known and the vehicle has stopped, the camera
   looks `search_max_deg` to one side of the operator's direction (first the side where the plan
-  through unknown space too would go), holds there `dwell_s`, then the other side, and on, side to
-  side, for as long as no way is known and the operator keeps the direction: what is near is seen
-  again every few seconds (held still with the camera on one wall, a vehicle drifting with a biased
-  estimate crabbed unseen into a dead end's side). The planner takes over as soon as a way is known
+  through unknown space too would go, if there is one), holds there `dwell_s`, then the other side,
+  and on, side to side, for as long as no way is known and the operator keeps the direction: what is
+  near is seen again every few seconds (held still with the camera on one wall, a vehicle drifting
+  with a biased estimate crabbed unseen into a dead end's side). The planner takes over as soon as a way is known
   (the camera stays where it saw it until the vehicle moves, at most `dwell_s`).
 - Otherwise (or with no horizontal command) the offset returns to 0: the operator's view.
 
@@ -147,7 +147,7 @@ class Look:
         if self.kind == "search":
             self._continue_search()
             return
-        if blocked and stopped and search_h_rad is not None:
+        if blocked and stopped:
             self._start_search(command_o, search_h_rad)
             return
         motion_o = wrap(motion_h_rad + self.offset_rad)
@@ -178,11 +178,14 @@ class Look:
             self._overshoot_rad = 0.0  # the far flank has been seen: back to the direction itself
         self.target_rad = self._clamped(motion_o)
 
-    def _start_search(self, command_o: float, search_h_rad: float) -> None:
+    def _start_search(self, command_o: float, search_h_rad: float | None) -> None:
         """Look beside the operator's direction, first on the side where the plan through unknown space
-        would go (never behind the direction: a way is wanted toward the goal)."""
+        would go (never behind the direction: a way is wanted toward the goal); where there is no such
+        plan, on the side searched last. Searched even then: held still and looking ahead, a vehicle
+        whose estimate drifted 6 cm/s crabbed unseen into the corridor wall beside it."""
         self._search_command_o = command_o
-        self._side = 1.0 if wrap(search_h_rad + self.offset_rad - command_o) >= 0.0 else -1.0
+        if search_h_rad is not None:
+            self._side = 1.0 if wrap(search_h_rad + self.offset_rad - command_o) >= 0.0 else -1.0
         self._held_s = 0.0
         self._unblocked = 0
         self.kind = "search"

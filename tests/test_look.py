@@ -100,6 +100,22 @@ def test_a_search_starts_when_stopped_and_looks_side_to_side_while_no_way_is_kno
     assert look.kind == "search" and abs(look.target_rad - math.radians(90.0)) > math.radians(80.0)
 
 
+def test_a_search_without_a_plan_through_unknown_space_still_looks_side_to_side():
+    # No way, not even through unknown space: held still and looking ahead, a vehicle whose estimate
+    # drifts crabs unseen into what is beside it. It looks at both sides in turn all the same.
+    look = Look(LookSettings(search_max_deg=90.0, dwell_s=1.0))
+    look.begin_step(0.0, 0.0, DT)
+
+    def blocked(lk: Look) -> None:
+        lk.decide(True, wrap(-lk.offset_rad), wrap(-lk.offset_rad), False, True, True, None)
+
+    blocked(look)
+    assert look.kind == "search" and abs(look.target_rad) == pytest.approx(math.radians(90.0))
+    first = look.target_rad
+    turn(look, 0.0, 110, blocked)
+    assert look.kind == "search" and look.target_rad == pytest.approx(-first)
+
+
 def test_a_search_ends_once_a_way_is_known_for_a_few_steps_not_at_one_flicker():
     look = Look()
     look.begin_step(0.0, 0.0, DT)
