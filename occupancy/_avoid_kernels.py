@@ -115,8 +115,8 @@ def _contact(a, lateral, radius):
 
 
 @kernel
-def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank_cos, r_front, r_body, standoff,
-          view_cos, max_run, climb_run, end_unseen, l_free, l_end, l_known, l_squeeze):
+def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_flank, flank_cos, r_front, r_body,
+          standoff, view_cos, max_run, climb_run, end_unseen, l_free, l_end, l_known, l_squeeze):
     """For every direction d and slice c: how far the body can move straight along d.
 
     l_free[d, c]: before a disc of r_plan + half touches an occupied column (one it is already within
@@ -133,7 +133,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
     risen above by then. l_end[d, c]: how far the way is open at slice c's end height alone, obstacles
     and knowledge (beyond `end_unseen`: the camera sees too little right ahead at another height) both:
     is there a way up there, seen free? l_squeeze[d, c]: before the body comes within r_plan + half
-    of a column it passes with at least r_hard + half, where such columns lie on both sides of the
+    of a column it passes with at least r_squeeze + half, where such columns lie on both sides of the
     path (a passage narrower than the planning clearance, a door): those do not stop the motion, they
     slow it (the caller's squeeze speed). On one side only they stop it as any other column: an
     obstacle beside the path is passed with the planning clearance, not the hard margin.
@@ -183,7 +183,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_known, r_flank, flank
             if occ_bits:
                 run = _contact(a, lateral, reach)
                 squeeze = math.inf
-                if 0.0 <= run < math.inf and abs(lateral) >= r_hard + half:
+                if 0.0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
                     # Passed with the hard margin: if the path has such columns on both sides, entering
                     # their planning margin only slows the motion (a vehicle stopped at a door's margin
                     # stalled until drift took it in, then went through on drifted memory).

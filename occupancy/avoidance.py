@@ -98,6 +98,11 @@ class AvoidanceSettings:
     the body passes with this (narrower than the planning clearance) is flown at squeeze_mps."""
     squeeze_mps: float = 0.3
     """Speed through a passage narrower than the planning clearance (body + clearance_margin_m)."""
+    squeeze_margin_m: float = 0.1
+    """A passage is flown (at squeeze_mps) only where the body keeps this on both sides; narrower, the
+    vehicle stops at the planning margin. Inside a 1.0 m door (0.06 m to spare beyond the hard margin,
+    less than the map's bins resolve) vehicles stopped, "no way", and the estimate's drift carried
+    the edges beside them onto the body."""
     flank_from_deg: float = 120.0
     """Moving this far or further from the heading (backward), the whole body's width must be known
     free, not only the centre line: the flanks then sweep space behind the camera."""
@@ -249,6 +254,7 @@ class Avoidance:
         # bottom layer, straddling its edge, cannot be seen just ahead of it (vertical field of view).
         self._known_half_m = max(s.body_half_height_m - 0.5 * region.d_z_m, 0.25 * region.d_z_m)
         self._r_hard = s.body_radius_m + s.hard_margin_m
+        self._r_squeeze = s.body_radius_m + max(s.squeeze_margin_m, s.hard_margin_m)
         # The body's front stops a bin short of space not seen free: the map marks the body's own
         # footprint free, and a front allowed up to unknown space would ratchet into it bin by bin.
         self._r_front = s.body_radius_m + region.d_rho_m
@@ -367,7 +373,7 @@ class Avoidance:
         # A climb is done within speed * (horizon + latency) along the path (a slower candidate
         # finishes sooner): what the body reaches later is in the way only at the end height.
         self._climb_run[:] = np.where(vz == 0.0, 0.0, speed * (s.horizon_s + s.latency_s))
-        ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard,
+        ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard, self._r_squeeze,
                  s.centre_line_m, s.body_radius_m, self._flank_cos, self._r_front, self._r_body_columns,
                  self._standoff, self._view_cos, self._max_run, self._climb_run, self._standoff + s.climb_unseen_m,
                  self._l_free, self._l_end, self._l_known, self._l_squeeze)

@@ -188,8 +188,8 @@ def column_summary(prob, known, region, pose, reach, slices, floor_z, ceiling_z,
     return np.array(rows).reshape(-1, 8)
 
 
-def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_cos, r_front, r_body, standoff,
-          view_cos, max_run, climb_run, end_unseen):
+def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flank, flank_cos, r_front, r_body,
+          standoff, view_cos, max_run, climb_run, end_unseen):
     """(l_free, l_end, l_known, l_squeeze): the kernel's straight-line runs, written point by point for clarity."""
     n = len(directions)
     l_free, l_end, l_known, l_squeeze = (np.full((n, n_slices), float(max_run)) for _ in range(4))
@@ -222,7 +222,7 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_known, r_flank, flank_co
             run = reached = squeeze = math.inf
             if occ:
                 run = contact(a, lateral, r_plan + half)
-                if 0 <= run < math.inf and abs(lateral) >= r_hard + half:
+                if 0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
                     squeeze, run = run, math.inf  # passed with the hard margin: a passage if both sides
                 elif run < 0:
                     run = max(contact(a, lateral, r_hard + half), 0.0)

@@ -145,25 +145,26 @@ def test_sweep_matches_the_reference(seed: int) -> None:
     directions = np.linspace(-math.pi, math.pi, 37)[:-1]
     climb_run = np.array([0.0, 0.6, 0.6])
     got = [np.empty((len(directions), 3)) for _ in range(4)]
-    radii = (0.45, 0.38, 0.1, 0.35, -0.3, 0.45, 0.35, 0.67)  # plan, hard, known, flank (and its cosine), front,
-    # body, standoff
+    radii = (0.45, 0.38, 0.41, 0.1, 0.35, -0.3, 0.45, 0.35, 0.67)  # plan, hard, squeeze, known, flank (and its
+    # cosine), front, body, standoff
     ak.sweep(cols, n, np.cos(directions), np.sin(directions), *radii, math.cos(0.5), 3.0, climb_run, 1.17, *got)
     expected = ref.sweep(cols, directions, 3, *radii, math.cos(0.5), 3.0, climb_run, 1.17)
     for kernel_run, reference_run in zip(got, expected, strict=True):
         np.testing.assert_allclose(kernel_run, reference_run, rtol=1e-12, atol=1e-12)
 
 
-def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_than_the_hard_margin_stops():
-    # Door edges 1.0 m ahead; forward (direction 0) passes them at lateral 0.47 m (between the hard
-    # radius 0.41 and the planning radius 0.5, each plus the column's half 0.02) or at 0.40 (inside).
+def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_than_the_squeeze_margin_stops():
+    # Door edges 1.0 m ahead; forward (direction 0) passes them at lateral 0.47 m (between the squeeze
+    # radius 0.44 and the planning radius 0.5, each plus the column's half 0.02), at 0.44 (between the
+    # hard radius 0.41 and the squeeze radius) or at 0.40 (inside the hard radius).
     def runs(laterals: tuple[float, ...], standoff: float = 0.2) -> tuple[float, float]:
         # occupied at this height and (no climb: the same) at the end height
         cols = np.array([[1.0, y, 0.02, 1, 0, 1, 0, 0] for y in laterals], dtype=np.float64)
         out = [np.empty((1, 1)) for _ in range(4)]
-        ak.sweep(cols, len(cols), np.array([1.0]), np.array([0.0]), 0.5, 0.41, 0.1, 0.35, -0.5, 0.45, 0.4,
+        ak.sweep(cols, len(cols), np.array([1.0]), np.array([0.0]), 0.5, 0.41, 0.44, 0.1, 0.35, -0.5, 0.45, 0.4,
                  standoff, 0.85, 3.0, np.zeros(1), 1.0, *out)
-        expected = ref.sweep(cols, np.array([0.0]), 1, 0.5, 0.41, 0.1, 0.35, -0.5, 0.45, 0.4, standoff, 0.85, 3.0,
-                             np.zeros(1), 1.0)
+        expected = ref.sweep(cols, np.array([0.0]), 1, 0.5, 0.41, 0.44, 0.1, 0.35, -0.5, 0.45, 0.4, standoff, 0.85,
+                             3.0, np.zeros(1), 1.0)
         for got, want in zip(out, expected, strict=True):
             np.testing.assert_allclose(got, want)
         return float(out[0][0, 0]), float(out[3][0, 0])
@@ -177,6 +178,8 @@ def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_t
     assert free == pytest.approx(entered) and squeeze == 3.0  # one side only: passed with the clearance
     free, squeeze = runs((-0.40, 0.40))
     assert free < 1.0 and squeeze == 3.0  # within the hard margin: a stop
+    free, squeeze = runs((-0.44, 0.44))  # beyond the hard margin but not the squeeze margin (0.44 + 0.02)
+    assert free == pytest.approx(1.0 - math.sqrt(0.52**2 - 0.44**2)) and squeeze == 3.0  # stopped at the margin
 
 
 @pytest.mark.parametrize("unknown_blocks", (True, False))
