@@ -20,8 +20,8 @@ the wall it stopped at, could only wait for the operator to turn it. The look tu
   through unknown space too would go, if there is one), holds there `dwell_s`, then the other side,
   and on, side to side, for as long as no way is known and the operator keeps the direction: what is
   near is seen again every few seconds (held still with the camera on one wall, a vehicle drifting
-  with a biased estimate crabbed unseen into a dead end's side). The planner takes over as soon as a way is known
-  (the camera stays where it saw it until the vehicle moves, at most `dwell_s`).
+  with a biased estimate crabbed unseen into a dead end's side). The planner takes over as soon as
+  a way is known (the camera stays where it saw it until the vehicle moves, at most `dwell_s`).
 - Otherwise (or with no horizontal command) the offset returns to 0: the operator's view.
 
 The offset never exceeds `max_deg`, and turns at most `rate_radps`: a P law on the offset
