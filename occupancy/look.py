@@ -176,7 +176,9 @@ class Look:
             if abs(self.target_rad - self.offset_rad) >= math.radians(3.0):
                 return
             self._overshoot_rad = 0.0  # the far flank has been seen: back to the direction itself
-        self.target_rad = self._clamped(motion_o)
+        # On the target's side of the back: a direction straight behind, wrapped, flips between +-180
+        # degrees, and the camera swung 350 degrees round and back for as long as the operator backed.
+        self.target_rad = self._clamped(self.target_rad + wrap(motion_o - self.target_rad))
 
     def _start_search(self, command_o: float, search_h_rad: float | None) -> None:
         """Look beside the operator's direction, first on the side where the plan through unknown space

@@ -129,6 +129,21 @@ def test_a_search_ends_once_a_way_is_known_for_a_few_steps_not_at_one_flicker():
     assert look.kind == "" and look.target_rad is None
 
 
+def test_a_lead_straight_behind_settles_on_one_side_when_the_direction_flips_across_the_back():
+    look = Look()
+    look.begin_step(0.0, 0.0, DT)
+    yaw, offsets = 0.0, []
+    for step in range(400):  # backing straight away: the direction in O wobbles across +-180 degrees
+        behind_o = math.pi - 0.02 if step % 2 else -math.pi + 0.02
+        look.decide(True, wrap(behind_o - look.offset_rad), wrap(behind_o - look.offset_rad), True, False, False, None)
+        yaw += look.yaw_rate(0.0) * DT
+        offsets.append(look.begin_step(yaw, 0.0, DT))
+    settled = offsets[-100:]
+    assert max(settled) - min(settled) < math.radians(2.0)  # still, not swinging round
+    assert abs(settled[-1]) == pytest.approx(math.radians(175.0), abs=math.radians(1.5))
+    assert not look.turning_to_lead()  # so the vehicle may go
+
+
 def test_a_target_behind_is_approached_from_one_side_without_flipping():
     look = Look()
     look.begin_step(0.0, 0.0, DT)
