@@ -184,7 +184,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                 run = _contact(a, lateral, reach)
                 squeeze = math.inf
                 if 0.0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
-                    # Passed with the hard margin: if the path has such columns on both sides, entering
+                    # Passed with the squeeze margin: if the path has such columns on both sides, entering
                     # their planning margin only slows the motion (a vehicle stopped at a door's margin
                     # stalled until drift took it in, then went through on drifted memory).
                     squeeze = run

@@ -94,8 +94,7 @@ class AvoidanceSettings:
     clearance_margin_m: float = 0.15
     """Kept between the body and the (inflated) obstacles when planning."""
     hard_margin_m: float = 0.06
-    """A vehicle already closer than the margin may still move as long as it keeps this, and a passage
-    the body passes with this (narrower than the planning clearance) is flown at squeeze_mps."""
+    """A vehicle already closer than the margin may still move as long as it keeps this."""
     squeeze_mps: float = 0.3
     """Speed through a passage narrower than the planning clearance (body + clearance_margin_m)."""
     squeeze_margin_m: float = 0.1
@@ -392,7 +391,7 @@ class Avoidance:
         run = np.minimum(self._l_free, self._l_known)  # (n_dir, n_slices)
         cap = stopping_speed(run, s.latency_s, s.brake_mps2)
         # Each scale of the operator's speed, but never faster than the vehicle can stop from.
-        # Through a passage narrower than the planning clearance (one the body passes with the hard
+        # Through a passage narrower than the planning clearance (one the body passes with the squeeze
         # margin): at squeeze_mps, slowing down to it before entering.
         cap = np.minimum(cap, np.maximum(stopping_speed(self._l_squeeze, s.latency_s, s.brake_mps2), s.squeeze_mps))
         speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)

@@ -223,7 +223,7 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
             if occ:
                 run = contact(a, lateral, r_plan + half)
                 if 0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
-                    squeeze, run = run, math.inf  # passed with the hard margin: a passage if both sides
+                    squeeze, run = run, math.inf  # passed with the squeeze margin: a passage if both sides
                 elif run < 0:
                     run = max(contact(a, lateral, r_hard + half), 0.0)
                 reached = min(run, squeeze)  # where the body touches it: a climb must be done before that
