@@ -42,7 +42,7 @@ import numpy as np
 
 from occupancy import _avoid_kernels as ak
 from occupancy import _kernels as k
-from occupancy.look import Look, LookSettings
+from occupancy.look import Look, LookSettings, wrap
 from occupancy.map import ObstacleMap
 
 Vector3 = tuple[float, float, float]
@@ -207,10 +207,6 @@ def stopping_speed(distance_m: np.ndarray, latency_s: float, brake_mps2: float) 
 def _wrap(angle: np.ndarray) -> np.ndarray:
     """Angles into [-pi, pi)."""
     return np.asarray((angle + math.pi) % (2.0 * math.pi) - math.pi)
-
-
-def _wrap_angle(angle: float) -> float:
-    return (angle + math.pi) % (2.0 * math.pi) - math.pi
 
 
 class Avoidance:
@@ -439,7 +435,7 @@ class Avoidance:
         known_way = self._l_known[way_dir, 0]
         unknown_ahead = known_way < self._l_free[way_dir, 0] and float(
             stopping_speed(np.array(known_way), s.latency_s, s.brake_mps2)) < 0.9 * speed
-        info = {"way": _wrap_angle(way - heading), "blocked": 0.0 if open_way else 1.0,
+        info = {"way": wrap(way - heading), "blocked": 0.0 if open_way else 1.0,
                 "unknown_ahead": 1.0 if unknown_ahead else 0.0, "way_h": way}
         if cost.flat[best_flat] < stop_cost[best_stop]:
             d, sc, c = np.unravel_index(best_flat, cost.shape)
