@@ -136,7 +136,11 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
     of a column it passes with at least r_squeeze + half, where such columns lie on both sides of the
     path (a passage narrower than the planning clearance, a door): those do not stop the motion, they
     slow it (the caller's squeeze speed). On one side only they stop it as any other column: an
-    obstacle beside the path is passed with the planning clearance, not the hard margin.
+    obstacle beside the path is passed with the planning clearance, not the hard margin. A passage
+    too narrow for that (columns ahead passed closer than r_squeeze + half, off the centre line, on
+    both sides) ends l_free `standoff` before its entrance (the first column of the side that begins
+    later), in view or not: the vehicle waits in front of it, not at its margin with the body half
+    inside, where the camera no longer sees the edges and the estimate's drift carried them onto it.
     """
     n_dir = dir_cos.shape[0]
     n_slices = l_free.shape[1]
@@ -147,6 +151,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
             l_known[d, c] = max_run
             l_squeeze[d, c] = max_run
     beside = np.full((2, n_dir, n_slices), max_run)  # squeeze columns on the right (0) and left (1)
+    narrow = np.full((2, n_dir, n_slices), max_run)  # columns passed closer than the squeeze margin, per side
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         occ_bits, unk_bits, end_bits = int(cols[o, C_OCC]), int(cols[o, C_UNK]), int(cols[o, C_OCC_END])
@@ -183,6 +188,12 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
             if occ_bits:
                 run = _contact(a, lateral, reach)
                 squeeze = math.inf
+                # Passed closer than the squeeze margin, ahead and off the centre line: with such a column
+                # on the other side too, a passage too narrow to fly, whose edges the camera loses
+                # before the body reaches them. The vehicle waits in front of it, not inside it.
+                ahead_narrow = math.inf
+                if 0.0 <= run < math.inf and half < abs(lateral) < r_squeeze + half:
+                    ahead_narrow = max(a - standoff, 0.0)
                 if 0.0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
                     # Passed with the squeeze margin: if the path has such columns on both sides, entering
                     # their planning margin only slows the motion (a vehicle stopped at a door's margin
@@ -204,6 +215,8 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                     if bits & (1 << c):
                         if run < l_free[d, c]:
                             l_free[d, c] = run
+                        if ahead_narrow < narrow[1 if lateral > 0.0 else 0, d, c]:
+                            narrow[1 if lateral > 0.0 else 0, d, c] = ahead_narrow
                         if squeeze < math.inf:
                             side = 1 if lateral > 0.0 else 0
                             stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
@@ -223,6 +236,8 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                         l_end[d, c] = run_known
     for d in range(n_dir):
         for c in range(n_slices):
+            if narrow[0, d, c] < max_run and narrow[1, d, c] < max_run:
+                l_free[d, c] = min(l_free[d, c], max(narrow[0, d, c], narrow[1, d, c]))
             right, left = beside[0, d, c], beside[1, d, c]
             if right < max_run and left < max_run:
                 l_squeeze[d, c] = min(right, left)  # a passage: slowed from where it is entered

@@ -194,6 +194,7 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
     n = len(directions)
     l_free, l_end, l_known, l_squeeze = (np.full((n, n_slices), float(max_run)) for _ in range(4))
     beside = np.full((2, n, n_slices), float(max_run))  # squeeze columns right (0) and left (1) of the path
+    narrow = np.full((2, n, n_slices), float(max_run))  # columns passed closer than the squeeze margin
 
     def contact(a, lateral, radius):
         if abs(lateral) >= radius:
@@ -219,9 +220,11 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                     run_known = a - front
                 elif a > 0 and dist > r_body:
                     run_known = 0.0
-            run = reached = squeeze = math.inf
+            run = reached = squeeze = ahead_narrow = math.inf
             if occ:
                 run = contact(a, lateral, r_plan + half)
+                if 0 <= run < math.inf and half < abs(lateral) < r_squeeze + half:
+                    ahead_narrow = max(a - standoff, 0.0)  # a passage too narrow if both sides: wait outside
                 if 0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
                     squeeze, run = run, math.inf  # passed with the squeeze margin: a passage if both sides
                 elif run < 0:
@@ -238,6 +241,8 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                     l_end[d, c] = min(l_end[d, c], run_known)
                 if (end if beyond else occ) & bit:
                     l_free[d, c] = min(l_free[d, c], run)
+                    side = 1 if lateral > 0 else 0
+                    narrow[side, d, c] = min(narrow[side, d, c], ahead_narrow)
                     if squeeze < math.inf:
                         stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
                         side = 1 if lateral > 0 else 0
@@ -245,6 +250,8 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                     l_known[d, c] = min(l_known[d, c], run_known)
                 if (unk_end if beyond_unknown else unk) & bit:
                     l_known[d, c] = min(l_known[d, c], run_known)
+    too_narrow = (narrow[0] < max_run) & (narrow[1] < max_run)
+    l_free = np.where(too_narrow, np.minimum(l_free, narrow.max(axis=0)), l_free)
     both = (beside[0] < max_run) & (beside[1] < max_run)
     l_squeeze = np.where(both, beside.min(axis=0), l_squeeze)
     l_free = np.where(both, l_free, np.minimum(l_free, beside.min(axis=0)))

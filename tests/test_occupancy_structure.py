@@ -157,14 +157,14 @@ def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_t
     # Door edges 1.0 m ahead; forward (direction 0) passes them at lateral 0.47 m (between the squeeze
     # radius 0.44 and the planning radius 0.5, each plus the column's half 0.02), at 0.44 (between the
     # hard radius 0.41 and the squeeze radius) or at 0.40 (inside the hard radius).
-    def runs(laterals: tuple[float, ...], standoff: float = 0.2) -> tuple[float, float]:
+    def runs(laterals: tuple[float, ...], standoff: float = 0.2, view_cos: float = 0.85) -> tuple[float, float]:
         # occupied at this height and (no climb: the same) at the end height
         cols = np.array([[1.0, y, 0.02, 1, 0, 1, 0, 0] for y in laterals], dtype=np.float64)
         out = [np.empty((1, 1)) for _ in range(4)]
         ak.sweep(cols, len(cols), np.array([1.0]), np.array([0.0]), 0.5, 0.41, 0.44, 0.1, 0.35, -0.5, 0.45, 0.4,
-                 standoff, 0.85, 3.0, np.zeros(1), 1.0, *out)
-        expected = ref.sweep(cols, np.array([0.0]), 1, 0.5, 0.41, 0.44, 0.1, 0.35, -0.5, 0.45, 0.4, standoff, 0.85,
-                             3.0, np.zeros(1), 1.0)
+                 standoff, view_cos, 3.0, np.zeros(1), 1.0, *out)
+        expected = ref.sweep(cols, np.array([0.0]), 1, 0.5, 0.41, 0.44, 0.1, 0.35, -0.5, 0.45, 0.4, standoff,
+                             view_cos, 3.0, np.zeros(1), 1.0)
         for got, want in zip(out, expected, strict=True):
             np.testing.assert_allclose(got, want)
         return float(out[0][0, 0]), float(out[3][0, 0])
@@ -180,6 +180,14 @@ def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_t
     assert free < 1.0 and squeeze == 3.0  # within the hard margin: a stop
     free, squeeze = runs((-0.44, 0.44))  # beyond the hard margin but not the squeeze margin (0.44 + 0.02)
     assert free == pytest.approx(1.0 - math.sqrt(0.52**2 - 0.44**2)) and squeeze == 3.0  # stopped at the margin
+    # Too narrow, out of the camera's view (a door whose edges it loses on the way in): the vehicle waits
+    # the standoff in front of it, not at its margin with the body half inside.
+    free, squeeze = runs((-0.44, 0.44), standoff=0.6, view_cos=0.99)
+    assert free == pytest.approx(0.4) and squeeze == 3.0
+    free, squeeze = runs((0.44,), standoff=0.6, view_cos=0.99)  # one side: a corner, passed at the margin
+    assert free == pytest.approx(1.0 - math.sqrt(0.52**2 - 0.44**2)) and squeeze == 3.0
+    free, squeeze = runs((-0.47, 0.47), standoff=0.6, view_cos=0.99)  # wide enough to squeeze: entered
+    assert free == 3.0 and squeeze == pytest.approx(entered)
 
 
 @pytest.mark.parametrize("unknown_blocks", (True, False))
