@@ -215,10 +215,10 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                     if bits & (1 << c):
                         if run < l_free[d, c]:
                             l_free[d, c] = run
-                        if ahead_narrow < narrow[1 if lateral > 0.0 else 0, d, c]:
-                            narrow[1 if lateral > 0.0 else 0, d, c] = ahead_narrow
+                        side = 1 if lateral > 0.0 else 0
+                        if ahead_narrow < narrow[side, d, c]:
+                            narrow[side, d, c] = ahead_narrow
                         if squeeze < math.inf:
-                            side = 1 if lateral > 0.0 else 0
                             stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
                             if stop < beside[side, d, c]:
                                 beside[side, d, c] = stop

@@ -245,7 +245,6 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                     narrow[side, d, c] = min(narrow[side, d, c], ahead_narrow)
                     if squeeze < math.inf:
                         stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
-                        side = 1 if lateral > 0 else 0
                         beside[side, d, c] = min(beside[side, d, c], stop)
                     l_known[d, c] = min(l_known[d, c], run_known)
                 if (unk_end if beyond_unknown else unk) & bit:
