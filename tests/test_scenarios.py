@@ -365,16 +365,17 @@ def test_a_flight_reports_completion_time_and_the_reference_is_free():
 
 # --- closed-loop flights of the suite ----------------------------------------------------------------------
 
-CI_SCENES = ("thin_pole", "zigzag_1_5", "door_1_1_30deg", "pillars_0_5", "corridor_1_3", "beam_flight_height",
-             "appear_in_flight", "dead_end_0_7", "sidestep_into_box", "backward_into_wall")
-"""One scene of each class, one seed: about 35 s of wall time on the 2-core machine (2 processes)."""
+CI_SCENES = ("thin_pole", "zigzag_1_5", "door_1_1_30deg", "door_1_2_0deg", "pillars_0_5", "corridor_1_3",
+             "beam_flight_height", "appear_in_flight", "dead_end_0_7", "sidestep_into_box", "backward_into_wall")
+"""One scene of each class (two doors), one seed: about 40 s of wall time on the 2-core machine (2 processes)."""
 CI_TRAP_DURATION_S = 25.0
 """A trap flies until duration_s whatever happens; in CI it is cut to this (long after the vehicle has been
 stopped at the closed end), so that the run stays within its budget."""
 MUST_COMPLETE = ("thin_pole", "beam_flight_height", "corridor_1_3", "appear_in_flight", "pillars_0_5",
-                 "door_1_1_30deg")
+                 "door_1_1_30deg", "door_1_2_0deg", "zigzag_1_5")
 """Scenes the avoidance completes in every seed of the full suite today (docs/occupancy.md, Scenario
-suite). The 1.5 m zig-zag still stalls in one seed of five (both sides searched, no way seen)."""
+suite). Not the 1.2 m zig-zag (stalls in every seed), nor, in one seed of five, the offset corridor and
+the 60 degree door."""
 NARROW_PASSAGES = ("door_1_1_30deg", "corridor_1_3")
 """Narrower than the planning clearance: flown on the hard margin, where the memory of the walls beside
 the body (seen seconds earlier, drifting with the velocity estimate) decides."""
