@@ -346,8 +346,8 @@ class AvoidanceConfig(Section):
                                  "margin but not the clearance margin (a door).", "m/s", gt=0.0, le=1.0)
     squeeze_margin_m: float = setting(_AVOID.squeeze_margin_m, "A passage narrower than the clearance margin is "
                                       "flown only where the body keeps this on both sides (at least the hard "
-                                      "margin); narrower, the vehicle stops at the clearance margin.", "m", ge=0.0,
-                                      le=1.0)
+                                      "margin); narrower, the vehicle waits in front of it (the camera's standoff).",
+                                      "m", ge=0.0, le=1.0)
     vertical_margin_m: float = setting(_AVOID.vertical_margin_m, "Vertical clearance above and below the body.",
                                        "m", ge=0.0, le=1.0)
     centre_line_m: float = setting(_AVOID.centre_line_m, "Half-width of the path that must have been seen free.",

@@ -99,9 +99,10 @@ class AvoidanceSettings:
     """Speed through a passage narrower than the planning clearance (body + clearance_margin_m)."""
     squeeze_margin_m: float = 0.1
     """A passage is flown (at squeeze_mps) only where the body keeps this on both sides; narrower, the
-    vehicle stops at the planning margin. Inside a 1.0 m door (0.06 m to spare beyond the hard margin,
-    less than the map's bins resolve) vehicles stopped, "no way", and the estimate's drift carried
-    the edges beside them onto the body."""
+    vehicle waits `standoff` in front of its entrance (ak.sweep). Inside a 1.0 m door (0.06 m to spare
+    beyond the hard margin, less than the map's bins resolve) vehicles stopped, "no way", and the
+    estimate's drift carried the edges beside them onto the body; stopped at the door's planning
+    margin, the body stood half inside it, beside edges the camera no longer saw."""
     flank_from_deg: float = 120.0
     """Moving this far or further from the heading (backward), the whole body's width must be known
     free, not only the centre line: the flanks then sweep space behind the camera."""
