@@ -187,19 +187,21 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                 continue  # this direction passes the column by
             if occ_bits:
                 run = _contact(a, lateral, reach)
-                squeeze = math.inf
-                # Passed closer than the squeeze margin, ahead and off the centre line: with such a column
-                # on the other side too, a passage too narrow to fly, whose edges the camera loses
-                # before the body reaches them. The vehicle waits in front of it, not inside it.
-                ahead_narrow = math.inf
-                if 0.0 <= run < math.inf and half < abs(lateral) < r_squeeze + half:
-                    ahead_narrow = max(a - standoff, 0.0)
-                if 0.0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
-                    # Passed with the squeeze margin: if the path has such columns on both sides, entering
-                    # their planning margin only slows the motion (a vehicle stopped at a door's margin
-                    # stalled until drift took it in, then went through on drifted memory).
-                    squeeze = run
-                    run = math.inf
+                squeeze = ahead_narrow = math.inf
+                side = 1 if lateral > 0.0 else 0
+                held_off = max(a - standoff, 0.0)  # stopped here, the camera still sees the column
+                if 0.0 <= run < math.inf:
+                    if abs(lateral) >= r_squeeze + half:
+                        # Passed with the squeeze margin: if the path has such columns on both sides, entering
+                        # their planning margin only slows the motion (a vehicle stopped at a door's margin
+                        # stalled until drift took it in, then went through on drifted memory).
+                        squeeze = run
+                        run = math.inf
+                    elif abs(lateral) > half:
+                        # Passed closer than the squeeze margin, off the centre line: with such a column on
+                        # the other side too, a passage too narrow to fly, whose edges the camera loses
+                        # before the body reaches them. The vehicle waits in front of it, not inside it.
+                        ahead_narrow = held_off
                 elif run < 0.0:
                     run = _contact(a, lateral, r_hard + half)
                     run = 0.0 if run < 0.0 else run
@@ -207,7 +209,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                 # goes over it (the column's own distance would let the body's front in first).
                 contact = min(run, squeeze)
                 if in_view and run < math.inf:
-                    run = min(run, max(a - standoff, 0.0))
+                    run = min(run, held_off)
                 for c in range(n_slices):
                     if end_bits & (1 << c) and run < l_end[d, c]:
                         l_end[d, c] = run
@@ -215,11 +217,10 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                     if bits & (1 << c):
                         if run < l_free[d, c]:
                             l_free[d, c] = run
-                        side = 1 if lateral > 0.0 else 0
                         if ahead_narrow < narrow[side, d, c]:
                             narrow[side, d, c] = ahead_narrow
                         if squeeze < math.inf:
-                            stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
+                            stop = min(squeeze, held_off) if in_view else squeeze
                             if stop < beside[side, d, c]:
                                 beside[side, d, c] = stop
                         if run_known < l_known[d, c]:

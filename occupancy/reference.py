@@ -221,17 +221,19 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                 elif a > 0 and dist > r_body:
                     run_known = 0.0
             run = reached = squeeze = ahead_narrow = math.inf
+            side = 1 if lateral > 0 else 0
+            held_off = max(a - standoff, 0.0)  # stopped here, the camera still sees the column
             if occ:
                 run = contact(a, lateral, r_plan + half)
-                if 0 <= run < math.inf and half < abs(lateral) < r_squeeze + half:
-                    ahead_narrow = max(a - standoff, 0.0)  # a passage too narrow if both sides: wait outside
                 if 0 <= run < math.inf and abs(lateral) >= r_squeeze + half:
                     squeeze, run = run, math.inf  # passed with the squeeze margin: a passage if both sides
+                elif 0 <= run < math.inf and abs(lateral) > half:
+                    ahead_narrow = held_off  # passed closer: a passage too narrow if both sides, wait outside
                 elif run < 0:
                     run = max(contact(a, lateral, r_hard + half), 0.0)
                 reached = min(run, squeeze)  # where the body touches it: a climb must be done before that
                 if in_view and run < math.inf:
-                    run = min(run, max(a - standoff, 0.0))
+                    run = min(run, held_off)
             for c in range(n_slices):
                 bit = 1 << c
                 beyond, beyond_unknown = reached > climb_run[c], run_known > climb_run[c]
@@ -241,10 +243,9 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                     l_end[d, c] = min(l_end[d, c], run_known)
                 if (end if beyond else occ) & bit:
                     l_free[d, c] = min(l_free[d, c], run)
-                    side = 1 if lateral > 0 else 0
                     narrow[side, d, c] = min(narrow[side, d, c], ahead_narrow)
                     if squeeze < math.inf:
-                        stop = min(squeeze, max(a - standoff, 0.0)) if in_view else squeeze
+                        stop = min(squeeze, held_off) if in_view else squeeze
                         beside[side, d, c] = min(beside[side, d, c], stop)
                     l_known[d, c] = min(l_known[d, c], run_known)
                 if (unk_end if beyond_unknown else unk) & bit:
