@@ -283,30 +283,45 @@ def _heap_pop(heap_cost, heap_node, size):
 
 @kernel
 def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cost, goal_x, goal_y, prev_x, prev_y,
-         keep_m, kappa, min_gain_m, lookahead_m, unknown_from_m, unknown_blocks, grid, dist, pred, heap_cost, heap_node,
-         out):
+         keep_m, kappa, min_gain_m, soft_gain_m, lookahead_m, unknown_from_m, unknown_blocks, behind_m, grid, factor,
+         dist, length, pred, heap_cost, heap_node, out):
     """The way toward the operator's goal through space the map has seen free (slice 0), on a raster in H.
 
     A square raster of (2 half_cells + 1)^2 cells of cell_m around the vehicle: a cell within
-    r_hard + half of an occupied column is blocked, within r_soft + half it costs `soft_cost` times
-    its length (the plan keeps its distance where it can); a cell on an unknown column is blocked
+    r_hard + half of an occupied column is blocked, within r_soft + half it is soft (1) and costs
+    `factor` times its length, 1 + (soft_cost - 1) f^2 with f its depth into that zone (0 at
+    r_soft + half, 1 at r_hard + half; the deepest column counts): the plan keeps its distance where
+    it can, and through a passage narrower than two soft zones takes its middle (a flat cost let it cut
+    the corner at the hard radius, where the memory's drift took the body onto the edge); a cell on
+    an unknown column is blocked
     too (a passage is one the map holds, not a hope) unless `unknown_blocks` is false (the optimistic
     plan: where might a way be, so that the camera can be turned to look; its unknown cells are 3,
     passable at `unknown_cost` times their length: a way past the seen end of a wall is likelier
-    than one through the wall's unseen rest). Dijkstra from the vehicle's cell, then
-    the target: the reachable cell with the least |cell - goal| + kappa * path length; the previous
-    target (prev_x, prev_y; NaN for none) is kept while it is reachable and no more than keep_m
+    than one through the wall's unseen rest; but not those of columns more than behind_m behind the
+    vehicle, measured along the goal's direction: a hope of a way back out through the never-seen
+    part of a wall beside the start sent the vehicle to look behind it, where the search never
+    looks). Dijkstra from the vehicle's cell (`dist` the path's
+    cost, `length` its length), then the target: the reachable cell with the least
+    |cell - goal| + kappa * path length (the length, not the cost: a passage's soft cost chooses the
+    path to a cell, not which cell), a soft cell only where it comes soft_gain_m closer to the goal (a
+    step into a dead end's pocket, up to its wall's margin, is not a way: taken for one, it carried
+    a vehicle whose camera was searching elsewhere onto the wall); the previous
+    target (prev_x, prev_y; NaN for none) is kept while it qualifies and is no more than keep_m
     worse, so the side chosen around an obstacle does not flip. out = [found, target x, y, lookahead
     x, y, gain, unknown x, y]: found is 0 when no reachable cell comes min_gain_m closer to the goal
-    than the vehicle is (no way). The lookahead point is the first point of the path lookahead_m from
-    the vehicle; the unknown point the path's first unknown cell at least unknown_from_m from the
-    vehicle (NaN if none): where to look (nearer, the camera cannot see it).
+    than the vehicle is (no way). The lookahead point is the first point of the path lookahead_m along
+    it (length, not cost: in a soft zone the cost put it a few centimetres off, a noisy direction);
+    the unknown point the path's first unknown cell at least unknown_from_m from the vehicle (NaN if
+    none): where to look (nearer, the camera cannot see it).
     """
     n = 2 * half_cells + 1
     for a in range(n):
         for b in range(n):
             grid[a, b] = 0
+            factor[a, b] = 1.0
     span = half_cells * cell_m
+    depth = r_soft - r_hard
+    goal_norm = max(math.sqrt(goal_x * goal_x + goal_y * goal_y), 1e-9)
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         if not int(cols[o, C_OCC]) & 1:
@@ -316,9 +331,10 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                 hi_a = min(int(math.floor((x + reach) / cell_m)) + half_cells, n - 1)
                 lo_b = max(int(math.ceil((y - reach) / cell_m)) + half_cells, 0)
                 hi_b = min(int(math.floor((y + reach) / cell_m)) + half_cells, n - 1)
+                behind = (x * goal_x + y * goal_y) / goal_norm < -behind_m
                 for a in range(lo_a, hi_a + 1):
                     for b in range(lo_b, hi_b + 1):
-                        if unknown_blocks:
+                        if unknown_blocks or behind:
                             grid[a, b] = 2
                         elif grid[a, b] == 0:
                             grid[a, b] = 3
@@ -338,14 +354,18 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                 d2 = cx * cx + cy * cy
                 if d2 < hard2:
                     grid[a, b] = 2
-                elif d2 < outer * outer and (grid[a, b] == 0 or grid[a, b] == 3):
+                elif d2 < outer * outer and grid[a, b] != 2:
                     grid[a, b] = 1
+                    f = (outer - math.sqrt(d2)) / depth
+                    factor[a, b] = max(factor[a, b], 1.0 + (soft_cost - 1.0) * f * f)
     for a in range(n):
         for b in range(n):
             dist[a, b] = math.inf
+            length[a, b] = math.inf
             pred[a, b] = -1
     start = half_cells * n + half_cells
     dist[half_cells, half_cells] = 0.0
+    length[half_cells, half_cells] = 0.0
     grid[half_cells, half_cells] = 0  # the vehicle is where it is
     size = _heap_push(heap_cost, heap_node, 0, 0.0, start)
     diagonal = math.sqrt(2.0) * cell_m
@@ -361,29 +381,37 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                 na, nb = a + da, b + db
                 if na < 0 or nb < 0 or na >= n or nb >= n or grid[na, nb] == 2:
                     continue
-                length = diagonal if da != 0 and db != 0 else cell_m
+                step = diagonal if da != 0 and db != 0 else cell_m
+                weighted = step
                 if grid[na, nb] == 1:
-                    length *= soft_cost
+                    weighted *= factor[na, nb]
                 elif grid[na, nb] == 3:
-                    length *= unknown_cost
-                new = cost + length
+                    weighted *= unknown_cost
+                new = cost + weighted
                 if new < dist[na, nb]:
                     dist[na, nb] = new
+                    length[na, nb] = length[a, b] + step
                     pred[na, nb] = node
                     size = _heap_push(heap_cost, heap_node, size, new, na * n + nb)
     best, best_score = start, math.inf
+    goal_d = math.sqrt(goal_x * goal_x + goal_y * goal_y)
     for a in range(n):
         for b in range(n):
             if dist[a, b] < math.inf:
                 gx, gy = (a - half_cells) * cell_m - goal_x, (b - half_cells) * cell_m - goal_y
-                score = math.sqrt(gx * gx + gy * gy) + kappa * dist[a, b]
+                to_goal = math.sqrt(gx * gx + gy * gy)
+                if grid[a, b] == 1 and goal_d - to_goal < soft_gain_m:
+                    continue
+                score = to_goal + kappa * length[a, b]
                 if score < best_score:
                     best, best_score = a * n + b, score
     if not math.isnan(prev_x):
         pa, pb = int(round(prev_x / cell_m)) + half_cells, int(round(prev_y / cell_m)) + half_cells
         if 0 <= pa < n and 0 <= pb < n and dist[pa, pb] < math.inf:
             gx, gy = (pa - half_cells) * cell_m - goal_x, (pb - half_cells) * cell_m - goal_y
-            if math.sqrt(gx * gx + gy * gy) + kappa * dist[pa, pb] <= best_score + keep_m:
+            to_goal = math.sqrt(gx * gx + gy * gy)
+            if (to_goal + kappa * length[pa, pb] <= best_score + keep_m
+                    and (grid[pa, pb] != 1 or goal_d - to_goal >= soft_gain_m)):
                 best = pa * n + pb
     ta, tb = best // n, best % n
     tx, ty = (ta - half_cells) * cell_m, (tb - half_cells) * cell_m
@@ -396,7 +424,7 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
     unknown = -1
     while node != start and node >= 0:
         a, b = node // n, node % n
-        if dist[a, b] >= lookahead_m:
+        if length[a, b] >= lookahead_m:
             look = node
         if grid[a, b] == 3:
             ux, uy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
@@ -409,3 +437,82 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
         out[6], out[7] = (unknown // n - half_cells) * cell_m, (unknown % n - half_cells) * cell_m
     else:
         out[6], out[7] = math.nan, math.nan
+
+
+@kernel
+def viewpoint(cols, count, cell_m, half_cells, grid, dist, length, pred, ux, uy, r_min, r_max, lookahead_m, out):
+    """Where to go to see the point (ux, uy) (H): the cell of a seen-free plan's raster (`grid`, `dist`,
+    `length`, `pred` as plan left them with unknown_blocks) that is reachable, free (0: outside every obstacle's
+    soft zone, so the vehicle waits there with room around it), between r_min and r_max from the point
+    and in sight of it (no occupied column of slice 0 within its half-diagonal of the segment, short of
+    the point's own cell), with the least path length plus distance to the point. With ux NaN: the
+    nearest such free cell (a place to wait with room around it). out = [found, x, y, lookahead x, y]
+    (route_to's).
+    """
+    n = 2 * half_cells + 1
+    score = np.full(n * n, math.inf)
+    anywhere = math.isnan(ux)
+    for a in range(n):
+        for b in range(n):
+            if grid[a, b] != 0 or dist[a, b] == math.inf or (a == half_cells and b == half_cells):
+                continue  # (the vehicle's own cell is free in the raster whatever is near it)
+            if anywhere:
+                score[a * n + b] = dist[a, b]
+                continue
+            vx, vy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
+            r = math.sqrt((ux - vx) ** 2 + (uy - vy) ** 2)
+            if r_min <= r <= r_max:
+                score[a * n + b] = dist[a, b] + r
+    order = np.argsort(score)
+    out[0] = 0.0
+    for q in range(n * n):
+        node = order[q]
+        if score[node] == math.inf:
+            return
+        vx, vy = (node // n - half_cells) * cell_m, (node % n - half_cells) * cell_m
+        if anywhere or _in_sight(cols, count, vx, vy, ux, uy, cell_m):
+            route_to(grid, length, pred, half_cells, cell_m, vx, vy, lookahead_m, out)
+            return
+
+
+@kernel
+def route_to(grid, length, pred, half_cells, cell_m, tx, ty, lookahead_m, out):
+    """The seen-free path (plan's raster and path lengths, as in viewpoint) to the cell at (tx, ty) (H),
+    if that cell is reachable and free (0). out = [found, x, y, lookahead x, y]: the cell, and the
+    path's first point lookahead_m along it (the cell itself when nearer)."""
+    n = 2 * half_cells + 1
+    ta, tb = int(round(tx / cell_m)) + half_cells, int(round(ty / cell_m)) + half_cells
+    out[0] = 0.0
+    if not (0 <= ta < n and 0 <= tb < n) or grid[ta, tb] != 0 or length[ta, tb] == math.inf:
+        return
+    start = half_cells * n + half_cells
+    node = ta * n + tb
+    look = node
+    while node != start and node >= 0:
+        if length[node // n, node % n] >= lookahead_m:
+            look = node
+        node = pred[node // n, node % n]
+    out[0] = 1.0
+    out[1], out[2] = (ta - half_cells) * cell_m, (tb - half_cells) * cell_m
+    out[3], out[4] = (look // n - half_cells) * cell_m, (look % n - half_cells) * cell_m
+
+
+@kernel
+def _in_sight(cols, count, vx, vy, ux, uy, cell_m):
+    """No occupied column (slice 0) within its half-diagonal of the segment from (vx, vy) to (ux, uy),
+    short of the target's own cell (whose neighbours may be the edge it lies beside)."""
+    dx, dy = ux - vx, uy - vy
+    length = math.sqrt(dx * dx + dy * dy)
+    if length <= 0.0:
+        return True
+    dx, dy = dx / length, dy / length
+    end = length - 1.5 * cell_m
+    for o in range(count):
+        if not int(cols[o, C_OCC]) & 1:
+            continue
+        px, py, half = cols[o, C_X] - vx, cols[o, C_Y] - vy, cols[o, C_HALF]
+        t = min(max(px * dx + py * dy, 0.0), max(end, 0.0))
+        ex, ey = px - t * dx, py - t * dy
+        if ex * ex + ey * ey < half * half:
+            return False
+    return True

@@ -124,17 +124,42 @@ class AvoidanceSettings:
     the way planner decides (toward a passage seen early, not at the wall)."""
     plan_cell_m: float = 0.1
     plan_half_cells: int = 30
-    soft_cost: float = 3.0
+    soft_cost: float = 6.0
+    """A cell at the hard radius of an obstacle costs this many times its length, less further out
+    (quadratically, to 1 at the planning clearance plus plan_soft_m): the way keeps its distance, and
+    takes a passage's middle."""
     plan_soft_m: float = 0.15
-    """The way keeps this much more than the planning clearance where it can (cells within it cost
-    soft_cost times their length); it never goes where the motion's clearance would not let it."""
+    """The way keeps this much more than the planning clearance where it can; it never goes where the
+    motion's clearance would not let it."""
     unknown_cost: float = 2.0
     """The plan through unknown space too (where to look) counts an unknown cell this many times its
     length: it prefers passing where the map has seen free, e.g. past a wall's seen end."""
+    hope_behind_m: float = 0.5
+    """The plan through unknown space (where to look, where to go to see) does not pass never-seen
+    space more than this behind the vehicle (along the operator's direction): the search does not look there."""
     kappa: float = 0.15
     keep_m: float = 0.3
     min_gain_m: float = 0.3
+    soft_gain_m: float = 1.0
+    """A target inside an obstacle's soft zone is a way only where it comes this much closer to the
+    goal (along a corridor, through a door): a short step toward a wall is not a way."""
     lookahead_m: float = 0.6
+    viewpoints: bool = False
+    """Where no way is seen free, go where the camera can see the next unknown space of the plan
+    through unknown space too (_way; docs/occupancy.md, Viewpoints), and first out of an obstacle's
+    planning clearance. Off by default: it completes the 1.2 m zig-zag (0/5 -> 4/5) but the
+    remaining seed collided there after a minute's search beside a gap's edge, inside the camera's
+    blind range, where the estimate's drift carried the body onto it (and a 1.1 m door lost a seed)."""
+    view_extra_m: float = 0.3
+    """A viewpoint (where the vehicle goes to see past what blocks it) lies at least the standoff plus
+    this from the space it is to see: inside the camera's range, not at its edge."""
+    view_range_m: float = 2.0
+    """...and at most this far from it (the depth is coarse and sparse further off)."""
+    view_arrived_m: float = 0.25
+    """A viewpoint nearer than this is reached: the vehicle searches there."""
+    retreat_after_s: float = 1.0
+    """With no way known this long and an obstacle inside the planning clearance, the vehicle goes
+    where it has room around it (outside every soft zone of the plan) before it searches."""
     # The look (occupancy/look.py; its LookSettings hold the defaults and their meaning).
     look_rate_radps: float = _LOOK.rate_radps
     """0 turns the look off: the operator's commands are then in H, the paper's frame."""
@@ -235,12 +260,16 @@ class Avoidance:
         self._l_known = np.empty((s.n_directions, n_slices))
         self._l_squeeze = np.empty((s.n_directions, n_slices))
         n = 2 * s.plan_half_cells + 1
-        self._grid = np.zeros((n, n), dtype=np.int8)
-        self._dist = np.empty((n, n))
-        self._pred = np.empty((n, n), dtype=np.int64)
+        # Two rasters: the seen-free plan's stays for the viewpoint after the optimistic plan has run.
+        self._grid, self._grid_optimistic = np.zeros((n, n), dtype=np.int8), np.zeros((n, n), dtype=np.int8)
+        self._factor, self._factor_optimistic = np.ones((n, n)), np.ones((n, n))
+        self._dist, self._dist_optimistic = np.empty((n, n)), np.empty((n, n))
+        self._length, self._length_optimistic = np.empty((n, n)), np.empty((n, n))
+        self._pred, self._pred_optimistic = np.empty((n, n), dtype=np.int64), np.empty((n, n), dtype=np.int64)
         self._heap_cost = np.empty(8 * n * n)
         self._heap_node = np.empty(8 * n * n, dtype=np.int64)
         self._plan_out = np.empty(8)
+        self._view_out = np.empty(5)
         # The camera's view in the horizontal plane (half angle), and how far it is blind ahead.
         half_fov = math.atan2(camera.width / 2.0, camera.fx)
         self._view_cos = math.cos(half_fov)
@@ -263,6 +292,13 @@ class Avoidance:
         self._previous_offset = 0.0
         self._previous_output = np.zeros(3)
         self._target_world: tuple[float, float] | None = None
+        self._viewpoint_world: tuple[float, float] | None = None
+        self._blocked_s = 0.0
+        """How long no way toward the operator's goal has been known."""
+        self._exploring = False
+        """Going from viewpoint to viewpoint: one lost on the way is replaced without a search first."""
+        self._dt_s = 0.0
+        """Where the vehicle goes to see past what blocks it (world), or None (occupancy/avoidance.py: _way)."""
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
         self.look = Look(LookSettings(
@@ -275,6 +311,9 @@ class Avoidance:
         self._previous_offset = 0.0
         self._previous_output[:] = 0.0
         self._target_world = None
+        self._viewpoint_world = None
+        self._exploring = False
+        self._blocked_s = 0.0
         self.look.reset()
 
     # ---------------------------------------------------------------- the map around the vehicle
@@ -318,36 +357,108 @@ class Avoidance:
         return c * dx + sn * dy, -sn * dx + c * dy
 
     def _way(self, count: int, heading: float) -> tuple[float, bool]:
-        """(direction of the way toward the operator's goal, whether one exists through seen-free space)."""
+        """(direction of the way toward the operator's goal, whether one exists through seen-free space).
+
+        Where none does, the vehicle holds and the look searches. With `viewpoints` on, where the plan
+        through unknown space too has a way, the way leads to a viewpoint instead: the nearest
+        seen-free place, with room around it, from which the first unknown space on that plan is in
+        sight and in the camera's range (a gap round a wall's end, behind the wall from where the
+        vehicle stopped). It goes there through seen-free space like any way, and searches once
+        there; without the look (which turns the camera to it) the vehicle only searches.
+        """
         s = self.settings
         goal_x, goal_y = s.goal_distance_m * math.cos(heading), s.goal_distance_m * math.sin(heading)
         prev = self._h_from_world(*self._target_world) if self._target_world is not None else (math.nan, math.nan)
         out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
-        if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
-            self._target_world = None
-            self._search = self._search_direction(count, goal_x, goal_y) if self.look.enabled else None
+        if out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0):
+            self._search = None
+            self._viewpoint_world = None
+            self._exploring = False
+            self._blocked_s = 0.0
+            self._target_world = self._world_from_h(float(out[1]), float(out[2]))
+            return math.atan2(out[4], out[3]), True
+        self._target_world = None
+        self._blocked_s += self._dt_s
+        unknown = self._unknown_on_the_way(count, goal_x, goal_y) if self.look.enabled else None
+        self._search = None if unknown is None else math.atan2(unknown[1], unknown[0])
+        route = self._route_to_viewpoint(count, unknown) if s.viewpoints else None
+        if route is None:
             return heading, False
-        self._search = None
-        self._target_world = self._world_from_h(float(out[1]), float(out[2]))
-        return math.atan2(out[4], out[3]), True
+        return math.atan2(route[1], route[0]), True
+
+    def _route_to_viewpoint(self, count: int, unknown: tuple[float, float] | None) -> tuple[float, float] | None:
+        """The lookahead point (H) of the seen-free path to the viewpoint, or None: the vehicle waits
+        (and searches) where it is.
+
+        A viewpoint, once chosen, is kept until reached or no longer reachable with room around it (chosen
+        afresh each step it followed the plan's unknown cell about and the vehicle dithered). Inside
+        the planning margin of an obstacle the vehicle goes to the nearest place with room around it
+        first, before any search: beside it, that close, is what the camera cannot see (too near, out
+        of the view), and held still there the estimate's drift carried the body onto it unseen (a
+        zig-zag's gap, 20 s of search, a collision); but only once no way has been known for
+        `retreat_after_s` (a way that flickers at the edge of the plan, in a passage, is followed
+        through: retreating at each flicker, the vehicle shuttled in a gap for 10 s, drifting onto its
+        edge). Otherwise a new viewpoint is chosen only once the
+        look has searched both sides from here: a turn of the camera is cheaper than a trip.
+        """
+        s, out = self.settings, self._view_out
+        if self._viewpoint_world is not None:
+            tx, ty = self._h_from_world(*self._viewpoint_world)
+            ak.route_to(self._grid, self._length, self._pred, s.plan_half_cells, s.plan_cell_m, tx, ty, s.lookahead_m,
+                        out)
+            if out[0] >= 0.5 and math.hypot(out[1], out[2]) >= s.view_arrived_m:
+                return float(out[3]), float(out[4])
+            self._viewpoint_world = None
+            if out[0] >= 0.5:
+                self._exploring = False
+                return None  # there: search
+        retreat = self._blocked_s >= s.retreat_after_s and self._nearest_gap_m(count) < self._r_plan
+        if retreat:
+            target = (math.nan, math.nan)
+        elif unknown is not None and (self._exploring or self.look.searched_around):
+            # (A viewpoint lost on the way, its path no longer seen free, is replaced at once.)
+            target = unknown
+        else:
+            return None
+        ak.viewpoint(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._grid, self._dist, self._length,
+                     self._pred, target[0], target[1], self._standoff + s.view_extra_m, s.view_range_m, s.lookahead_m,
+                     out)
+        if out[0] < 0.5 or math.hypot(out[1], out[2]) < s.view_arrived_m:
+            return None
+        self._viewpoint_world = self._world_from_h(float(out[1]), float(out[2]))
+        self._exploring = not math.isnan(target[0])
+        return float(out[3]), float(out[4])
+
+    def _nearest_gap_m(self, count: int) -> float:
+        """The least distance from the vehicle to an occupied column (slice 0) less its half-diagonal."""
+        cols = self._columns[:count]
+        occupied = (cols[:, ak.C_OCC].astype(np.int64) & 1) != 0
+        gaps = np.hypot(cols[occupied, ak.C_X], cols[occupied, ak.C_Y]) - cols[occupied, ak.C_HALF]
+        return float(gaps.min()) if gaps.size else math.inf
 
     def _plan(self, count: int, goal_x: float, goal_y: float, previous: tuple[float, float],
               unknown_blocks: bool) -> np.ndarray:
         """ak.plan over this step's columns toward the goal (H), into the one output buffer: the seen-free
-        way (unknown_blocks) or the optimistic one through unknown space too (where to look)."""
+        way (unknown_blocks) or the optimistic one through unknown space too (where to look), each on
+        its own raster."""
         s = self.settings
+        grid, factor, dist, length, pred = (
+            (self._grid, self._factor, self._dist, self._length, self._pred) if unknown_blocks else
+            (self._grid_optimistic, self._factor_optimistic, self._dist_optimistic, self._length_optimistic,
+             self._pred_optimistic))
         ak.plan(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._r_hard, self._r_plan + s.plan_soft_m,
                 s.soft_cost, s.unknown_cost, goal_x, goal_y, previous[0], previous[1], s.keep_m, s.kappa, s.min_gain_m,
-                s.lookahead_m, self._standoff, unknown_blocks, self._grid, self._dist, self._pred, self._heap_cost,
-                self._heap_node, self._plan_out)
+                s.soft_gain_m, s.lookahead_m, self._standoff, unknown_blocks, s.hope_behind_m, grid, factor, dist,
+                length, pred, self._heap_cost, self._heap_node, self._plan_out)
         return self._plan_out
 
-    def _search_direction(self, count: int, goal_x: float, goal_y: float) -> float | None:
+    def _unknown_on_the_way(self, count: int, goal_x: float, goal_y: float) -> tuple[float, float] | None:
         """Where a way might be (the plan through unknown space too, toward its first unknown cell), in H.
 
         A forward camera sees nothing of the space beside the vehicle: where no way through seen-free
-        space exists, the look turns the camera toward where one might be (occupancy/look.py), then
-        the way planner takes over again. None where no such plan exists either.
+        space exists, the look turns the camera toward where one might be (occupancy/look.py), or the
+        vehicle goes where it can see it (the viewpoint), then the way planner takes over again. None
+        where no such plan exists either.
         """
         out = self._plan(count, goal_x, goal_y, (math.nan, math.nan), unknown_blocks=False)
         if out[0] < 0.5 or (out[3] == 0.0 and out[4] == 0.0):
@@ -355,8 +466,8 @@ class Avoidance:
         # Toward the first space on that path not seen free: what the camera must see before moving.
         # (The path's first step may lead away from it: backing off a wall before sliding along it.)
         if math.isfinite(out[6]):
-            return math.atan2(out[7], out[6])
-        return math.atan2(out[4], out[3])
+            return float(out[6]), float(out[7])
+        return float(out[3]), float(out[4])
 
     # ---------------------------------------------------------------- (21)
 
@@ -382,6 +493,9 @@ class Avoidance:
         else:
             way, open_way = heading, True
             self._target_world = None
+            self._viewpoint_world = None
+            self._exploring = False
+            self._blocked_s = 0.0
         # Candidates: direction d, scale, climb c (plus stops for each climb).
         offsets = _wrap(self._directions - heading)
         allowed_dir = np.abs(offsets) <= math.radians(s.max_deflection_deg) + 1e-9
@@ -471,6 +585,7 @@ class Avoidance:
         if math.isnan(ground_distance_m):
             ground_distance_m = math.inf
         # The command is in the operator's frame: into H by the look's offset (0 with the look off).
+        self._dt_s = max(dt_s, 0.0)
         self.look.begin_step(m.odometry[2], command.yaw_rate_radps, dt_s)
         wanted[0], wanted[1] = self.look.to_h(wanted[0], wanted[1])
         info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0,
@@ -484,6 +599,9 @@ class Avoidance:
             passive = np.zeros(3)
             self._previous_offset = 0.0
             self._target_world = None
+            self._viewpoint_world = None
+            self._exploring = False
+            self._blocked_s = 0.0
         region = m.region
         ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m,
                              region.restricted_z_min_m, region.restricted_z_max_m, s.active_p_min, s.active_gain_mps,

@@ -83,12 +83,18 @@ class Look:
         self._side = 1.0
         self._held_s = 0.0
         self._unblocked = 0
+        self._sides_searched = 0
         self._overshoot_rad = 0.0
         """Where a lead's target lies past its direction while it overshoots (0 once it has turned back)."""
 
     @property
     def enabled(self) -> bool:
         return self.settings.rate_radps > 0.0
+
+    @property
+    def searched_around(self) -> bool:
+        """The search has held both sides (dwell_s each) since it began: what a turn shows, it has seen."""
+        return self.kind == "search" and self._sides_searched >= 2
 
     def reset(self) -> None:
         self._operator_yaw = None
@@ -190,6 +196,7 @@ class Look:
             self._side = 1.0 if wrap(search_h_rad + self.offset_rad - command_o) >= 0.0 else -1.0
         self._held_s = 0.0
         self._unblocked = 0
+        self._sides_searched = 0
         self.kind = "search"
         self.target_rad = self._clamped(command_o + self._side * math.radians(self.settings.search_max_deg))
 
@@ -203,6 +210,7 @@ class Look:
         # Both sides and on: what is near is seen again every few seconds, so that a vehicle drifting with
         # a biased estimate sees the walls it drifts toward (held still, it crabbed into a dead end's side).
         self._side, self._held_s = -self._side, 0.0
+        self._sides_searched += 1
         side = math.radians(self.settings.search_max_deg)
         self.target_rad = self._clamped(self._search_command_o + self._side * side)
 

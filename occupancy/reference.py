@@ -258,28 +258,36 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
     return l_free, l_end, l_known, l_squeeze
 
 
-def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True):
-    """The plan's raster: 2 blocked (an occupied column's hard zone, or an unknown column), 1 soft
-    (within r_soft of an occupied column), 0 free, 3 unknown where unknown does not block (the
-    optimistic plan; soft and blocked win); the vehicle's own cell is free."""
+def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True, soft_cost=1.0, goal=(1.0, 0.0),
+                behind_m=math.inf):
+    """The plan's raster and each cell's cost factor: 2 blocked (an occupied column's hard zone, or an
+    unknown column), 1 soft (within r_soft of an occupied column; factor 1 + (soft_cost - 1) f^2, f the
+    depth into the deepest column's soft zone), 0 free, 3 unknown where unknown does not block (the
+    optimistic plan; soft and blocked win), blocked there too for columns more than behind_m behind the
+    vehicle along the goal's direction; the vehicle's own cell is free."""
     n = 2 * half_cells + 1
     a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     cx, cy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
     grid = np.zeros((n, n), dtype=np.int8)
+    factor = np.ones((n, n))
     for x, y, half, occ, unk, _, _, _ in cols:
         if int(occ) & 1:
-            d2 = (cx - x) ** 2 + (cy - y) ** 2
-            soft = (d2 < (r_soft + half) ** 2) & ((grid == 0) | (grid == 3))
-            grid = np.where(d2 < (r_hard + half) ** 2, 2, np.where(soft, 1, grid))
+            d = np.hypot(cx - x, cy - y)
+            soft = (d < r_soft + half) & (grid != 2)
+            f = (r_soft + half - d) / (r_soft - r_hard)
+            factor = np.where(soft & (d >= r_hard + half), np.maximum(factor, 1.0 + (soft_cost - 1.0) * f * f), factor)
+            grid = np.where(d < r_hard + half, 2, np.where(soft, 1, grid))
         elif int(unk) & 1:
             reach = half + 0.5 * cell_m
             inside = (np.abs(cx - x) <= reach + 1e-12) & (np.abs(cy - y) <= reach + 1e-12)
-            grid = np.where(inside, 2, grid) if unknown_blocks else np.where(inside & (grid == 0), 3, grid)
+            behind = (x * goal[0] + y * goal[1]) / math.hypot(*goal) < -behind_m
+            blocks = unknown_blocks or behind
+            grid = np.where(inside, 2, grid) if blocks else np.where(inside & (grid == 0), 3, grid)
     grid[half_cells, half_cells] = 0
-    return grid
+    return grid, factor
 
 
-def plan_distances(grid, cell_m, soft_cost, unknown_cost=1.0):
+def plan_distances(grid, cell_m, factor, unknown_cost=1.0):
     """Dijkstra from the centre cell over 8 neighbours (heapq): the path cost to every cell (inf: unreachable)."""
     import heapq
 
@@ -296,9 +304,44 @@ def plan_distances(grid, cell_m, soft_cost, unknown_cost=1.0):
             for db in (-1, 0, 1):
                 na, nb = a + da, b + db
                 if (da or db) and 0 <= na < n and 0 <= nb < n and grid[na, nb] != 2:
-                    factor = soft_cost if grid[na, nb] == 1 else unknown_cost if grid[na, nb] == 3 else 1.0
-                    step = (math.sqrt(2.0) if da and db else 1.0) * cell_m * factor
+                    cost_of = factor[na, nb] if grid[na, nb] == 1 else unknown_cost if grid[na, nb] == 3 else 1.0
+                    step = (math.sqrt(2.0) if da and db else 1.0) * cell_m * cost_of
                     if cost + step < dist[na, nb]:
                         dist[na, nb] = cost + step
                         heapq.heappush(queue, (cost + step, na, nb))
     return dist
+
+
+def in_sight(cols, vx, vy, ux, uy, cell_m):
+    """No occupied column (slice 0) within its half-diagonal of the segment from (vx, vy) to (ux, uy), short
+    of the last 1.5 cells."""
+    d = np.array([ux - vx, uy - vy])
+    length = float(np.hypot(*d))
+    if length <= 0.0:
+        return True
+    d /= length
+    occ = cols[(cols[:, 3].astype(np.int64) & 1) != 0]
+    p = occ[:, :2] - np.array([vx, vy])
+    t = np.clip(p @ d, 0.0, max(length - 1.5 * cell_m, 0.0))
+    gap = p - t[:, None] * d[None, :]
+    return not np.any(np.hypot(gap[:, 0], gap[:, 1]) < occ[:, 2])
+
+
+def viewpoint_scores(cols, grid, dist, cell_m, half_cells, ux, uy, r_min, r_max):
+    """Each cell's viewpoint score (occupancy/_avoid_kernels.py: viewpoint): path cost plus distance to
+    (ux, uy) for reachable free cells other than the vehicle's, between r_min and r_max from it and in
+    sight of it (with ux NaN: the path cost of every reachable free cell); inf elsewhere."""
+    n = 2 * half_cells + 1
+    score = np.full((n, n), math.inf)
+    for a in range(n):
+        for b in range(n):
+            if grid[a, b] != 0 or not np.isfinite(dist[a, b]) or (a == half_cells and b == half_cells):
+                continue
+            vx, vy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
+            if math.isnan(ux):
+                score[a, b] = dist[a, b]
+                continue
+            r = math.hypot(ux - vx, uy - vy)
+            if r_min <= r <= r_max and in_sight(cols, vx, vy, ux, uy, cell_m):
+                score[a, b] = dist[a, b] + r
+    return score

@@ -240,3 +240,20 @@ def test_backing_away_diagonally_does_not_sweep_the_body_into_a_box_never_seen(a
     for seed in range(2):
         flight = fly(box, command, 12.0, seed=seed, avoid=AvoidanceSettings(look_rate_radps=look_rate_radps))
         assert flight.clearance_m.min() >= keep
+
+
+def test_a_gap_hidden_behind_a_walls_end_is_gone_to_see_and_passed():
+    # The paper's zig-zag, one cell of it: on the right (NED +y) of a 3.2 m corridor, a wall 1.9 m
+    # ahead with its 1.2 m gap on the far left, 2 m to the side. From where the vehicle stops, the
+    # gap is behind the wall's end at every turn of the camera: no way seen free exists there, and a
+    # search (side to side) alone never finds one (it searched for the whole flight). It must go
+    # where it can see past the end, through space seen free, and then through.
+    side_walls = (Box((-2.0, -1.75, -3.0), (6.0, -1.6, 0.0)), Box((-2.0, 1.6, -3.0), (6.0, 1.75, 0.0)))
+    wall = Box((1.9, -0.4, -3.0), (2.05, 1.6, 0.0))  # from the right side wall to 0.4 m left of centre
+    settings = AvoidanceSettings(climb_offsets_mps=(0.0,), viewpoints=True)  # off by default: docs/occupancy.md
+    flight = fly(World((*side_walls, wall, CEILING)), constant((0.5, 0.0, 0.0)), 35.0, start_ned_m=(0.0, 1.0, -1.0),
+                 avoid=settings)
+    assert flight.clearance_m.min() >= HARD_RHO_M
+    passed = flight.position_ned_m[:, 0] > 2.6
+    assert passed.any(), f"stopped at {flight.position_ned_m[-1]}"
+    assert np.all(flight.position_ned_m[passed, 1] < 0.0)  # through the gap, not over the wall

@@ -90,14 +90,18 @@ def test_a_search_starts_when_stopped_and_looks_side_to_side_while_no_way_is_kno
     def blocked(lk: Look) -> None:  # the command stays forward in O: in H it is minus the offset
         lk.decide(True, wrap(-lk.offset_rad), wrap(-lk.offset_rad), False, True, True, math.radians(30.0))
 
+    assert not look.searched_around
     yaw = turn(look, 0.0, 110, blocked)  # 3.7 s: turned (~2 s) and held 1 s: now the other side
     assert look.kind == "search" and look.target_rad == pytest.approx(math.radians(90.0))
+    assert not look.searched_around  # one side seen: the avoidance does not go elsewhere to look yet
     yaw = turn(look, yaw, 150, blocked)  # and back again: what is near is seen every few seconds
     assert look.kind == "search" and look.target_rad == pytest.approx(math.radians(-90.0))
+    assert look.searched_around  # both sides seen from here: a viewpoint may be worth the trip
     # the operator asks for another direction: a new search, beside that one
     look.decide(True, math.radians(90.0) - look.offset_rad, math.radians(90.0) - look.offset_rad, False, True, True,
                 0.5)
     assert look.kind == "search" and abs(look.target_rad - math.radians(90.0)) > math.radians(80.0)
+    assert not look.searched_around
 
 
 def test_a_search_without_a_plan_through_unknown_space_still_looks_side_to_side():

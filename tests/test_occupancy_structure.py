@@ -202,21 +202,33 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: boo
     avoidance = Avoidance(ObstacleMap())
     out = np.empty(8)
     ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, s.soft_cost, s.unknown_cost, 2.5, 0.0,
-            math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.lookahead_m, 0.5, unknown_blocks, avoidance._grid,
-            avoidance._dist, avoidance._pred, avoidance._heap_cost, avoidance._heap_node, out)
-    grid = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, unknown_blocks)
+            math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.soft_gain_m, s.lookahead_m, 0.5, unknown_blocks, 0.5,
+            avoidance._grid, avoidance._factor, avoidance._dist, avoidance._length, avoidance._pred,
+            avoidance._heap_cost, avoidance._heap_node, out)
+    grid, factor = ref.plan_raster(cols, s.plan_cell_m, s.plan_half_cells, 0.38, 0.45, unknown_blocks, s.soft_cost,
+                                   (2.5, 0.0), 0.5)
     np.testing.assert_array_equal(avoidance._grid, grid)
-    dist = ref.plan_distances(grid, s.plan_cell_m, s.soft_cost, s.unknown_cost)
+    soft = grid == 1
+    np.testing.assert_allclose(avoidance._factor[soft], factor[soft], rtol=1e-12)
+    assert np.all(factor[soft] >= 1.0) and np.all(factor[soft] <= s.soft_cost + 1e-9)
+    dist = ref.plan_distances(grid, s.plan_cell_m, factor, s.unknown_cost)
     reachable = np.isfinite(dist)
     np.testing.assert_allclose(np.where(reachable, avoidance._dist, 0.0), np.where(reachable, dist, 0.0),
                                rtol=1e-9, atol=1e-9)
     assert np.array_equal(np.isfinite(avoidance._dist), np.isfinite(dist))
-    # The target is the reachable cell nearest the goal (with the path-length term), and reachable.
+    # The path lengths: at least the straight line, at most the cost (every factor is 1 or more).
     half = s.plan_half_cells
+    a, b = np.meshgrid(np.arange(grid.shape[0]), np.arange(grid.shape[0]), indexing="ij")
+    length = avoidance._length
+    assert np.array_equal(np.isfinite(length), reachable)
+    straight = np.hypot(a - half, b - half) * s.plan_cell_m
+    assert np.all(length[reachable] >= straight[reachable] - 1e-9)
+    assert np.all(length[reachable] <= dist[reachable] + 1e-9)
+    # The target is the reachable cell nearest the goal (with the path-length term), and reachable.
     ta, tb = round(out[1] / s.plan_cell_m) + half, round(out[2] / s.plan_cell_m) + half
     assert np.isfinite(dist[ta, tb])
-    a, b = np.meshgrid(np.arange(grid.shape[0]), np.arange(grid.shape[0]), indexing="ij")
-    score = np.hypot((a - half) * s.plan_cell_m - 2.5, (b - half) * s.plan_cell_m) + s.kappa * dist
+    to_goal = np.hypot((a - half) * s.plan_cell_m - 2.5, (b - half) * s.plan_cell_m)
+    score = np.where((grid == 1) & (2.5 - to_goal < s.soft_gain_m), np.inf, to_goal + s.kappa * length)
     assert score[ta, tb] == pytest.approx(np.min(score), abs=1e-9)
     # The optimistic plan names the first unknown cell on its path (where to look); the strict one none.
     if unknown_blocks:
@@ -267,3 +279,50 @@ def test_the_column_buffer_holds_every_column_of_s() -> None:
         avoidance = Avoidance(obstacle_map)
         count = avoidance._summarise(np.zeros(len(AvoidanceSettings().climb_offsets_mps)), math.inf)
         assert count <= len(avoidance._columns) == region.n_rho * region.n_psi
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_the_viewpoint_is_the_best_scoring_place_in_sight_like_numpy(seed: int) -> None:
+    """Where the vehicle goes to see past what blocks it: of the reachable places seen free with room
+    around them, in range of the unknown point and in sight of it, the one with the least path cost
+    plus distance; its route starts on the seen-free path to it."""
+    rng = np.random.default_rng(300 + seed)
+    n = 60
+    cols = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.05, 0.16, n), rng.integers(0, 2, n),
+                            rng.integers(0, 2, n), np.zeros(n), np.zeros(n), np.zeros(n)]).astype(np.float64)
+    cols = cols[np.hypot(cols[:, 0], cols[:, 1]) > 0.8]
+    s = AvoidanceSettings()
+    a = Avoidance(ObstacleMap())
+    ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.41, 0.65, s.soft_cost, s.unknown_cost, 2.5, 0.0,
+            math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.soft_gain_m, s.lookahead_m, 0.5, True, 0.5, a._grid,
+            a._factor, a._dist,
+            a._length, a._pred, a._heap_cost, a._heap_node, np.empty(8))
+    half, cell = s.plan_half_cells, s.plan_cell_m
+    for ux, uy in ((2.0, 1.0), (-1.5, 2.2), (0.5, -2.5), (math.nan, math.nan)):
+        out = np.empty(5)
+        ak.viewpoint(cols, len(cols), cell, half, a._grid, a._dist, a._length, a._pred, ux, uy, 0.97, 2.0,
+                     s.lookahead_m, out)
+        score = ref.viewpoint_scores(cols, a._grid, a._dist, cell, half, ux, uy, 0.97, 2.0)
+        if not np.isfinite(score).any():
+            assert out[0] == 0.0
+            continue
+        assert out[0] == 1.0
+        va, vb = round(out[1] / cell) + half, round(out[2] / cell) + half
+        assert score[va, vb] == pytest.approx(score.min(), abs=1e-9)
+        # The route's lookahead point lies on the path to it: its predecessor chain reaches the vehicle's
+        # cell, and it is lookahead_m along (or the viewpoint itself, nearer than that).
+        la, lb = round(out[3] / cell) + half, round(out[4] / cell) + half
+        assert a._length[la, lb] >= s.lookahead_m - 1e-9 or (la, lb) == (va, vb)
+        node, chain = va * a._grid.shape[0] + vb, set()
+        while node >= 0:
+            chain.add(node)
+            node = a._pred[node // a._grid.shape[0], node % a._grid.shape[0]]
+        assert la * a._grid.shape[0] + lb in chain and half * a._grid.shape[0] + half in chain
+
+
+def test_a_wall_between_blocks_the_sight_and_a_way_round_it_does_not() -> None:
+    wall = np.array([[1.0, y, 0.06, 1, 0, 0, 0, 0] for y in np.arange(-1.0, 1.01, 0.1)], dtype=np.float64)
+    cases = ((0.0, 0.0, False), (0.0, 1.8, False), (0.0, 3.0, True), (0.0, -3.0, True), (1.6, 0.0, True))
+    for vx, vy, visible in cases:
+        assert ak._in_sight(wall, len(wall), vx, vy, 2.0, 0.0, 0.1) == visible
+        assert ref.in_sight(wall, vx, vy, 2.0, 0.0, 0.1) == visible
