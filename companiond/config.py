@@ -390,6 +390,10 @@ class AvoidanceConfig(Section):
     unknown_cost: float = setting(_AVOID.unknown_cost, "Where to look: the plan through unknown space counts an "
                                   "unknown cell this many times its length (a wall's seen end is likelier a way "
                                   "than its unseen rest).", "-", ge=1.0, le=100.0)
+    viewpoints: bool = setting(_AVOID.viewpoints, "Where no way is seen free, go where the camera can see past "
+                               "what blocks it (a gap behind a wall's end), and first out of an obstacle's margin. "
+                               "Off by default: it completes the 1.2 m zig-zag in 4 of 5 seeds, and the fifth "
+                               "collided (docs/occupancy.md, Viewpoints).", "-")
     active_gain_mps: float = setting(_AVOID.active_gain_mps, "a of (22).", "m/s", ge=0.0, le=2.0)
     active_p_min: float = setting(_AVOID.active_p_min, "S_O of (22): bins of S_Rb above this occupancy.", "-",
                                   ge=0.0, lt=1.0)

@@ -511,3 +511,12 @@ def test_the_one_factory_carries_the_avoidance_settings_the_map_shares_with_it()
     assert (shared.body_radius_m, shared.body_half_height_m) == (0.3, 0.2)
     assert (shared.known_erosion_min_known, shared.known_erosion_p_occupied) == (0.4, 0.35)
     assert avoidance.settings.hard_margin_m == 0.05 and avoidance.settings.known_min == 0.4
+
+
+def test_viewpoints_are_off_unless_the_config_turns_them_on():
+    from companiond.perception import build_avoidance
+
+    assert not build_avoidance(Config()).settings.viewpoints
+    assert build_avoidance(Config.model_validate({"avoidance": {"viewpoints": True}})).settings.viewpoints
+    with pytest.raises(ValueError, match="viewpoints"):
+        Config.model_validate({"avoidance": {"viewpoints": "sometimes"}})

@@ -373,9 +373,8 @@ CI_TRAP_DURATION_S = 25.0
 stopped at the closed end), so that the run stays within its budget."""
 MUST_COMPLETE = ("thin_pole", "beam_flight_height", "corridor_1_3", "appear_in_flight", "pillars_0_5",
                  "door_1_1_30deg", "door_1_2_0deg", "zigzag_1_5")
-"""Scenes the avoidance completes in every seed of the full suite today (docs/occupancy.md, Scenario
-suite). Not the 1.2 m zig-zag (stalls in every seed), nor, in one seed of five, the offset corridor and
-the 60 degree door."""
+"""Scenes of CI_SCENES the avoidance completes in every seed of the full suite today (docs/occupancy.md,
+Scenario suite). The 1.2 m zig-zag, which stalls in every seed, is not in CI_SCENES."""
 NARROW_PASSAGES = ("door_1_1_30deg", "corridor_1_3")
 """Narrower than the planning clearance: flown on the hard margin, where the memory of the walls beside
 the body (seen seconds earlier, drifting with the velocity estimate) decides."""
