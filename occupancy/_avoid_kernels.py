@@ -442,11 +442,11 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
 @kernel
 def viewpoint(cols, count, cell_m, half_cells, grid, dist, length, pred, ux, uy, r_min, r_max, lookahead_m, out):
     """Where to go to see the point (ux, uy) (H): the cell of a seen-free plan's raster (`grid`, `dist`,
-    `length`, `pred` as plan left them with unknown_blocks) that is reachable, free (0: outside every obstacle's
-    soft zone, so the vehicle waits there with room around it), between r_min and r_max from the point
-    and in sight of it (no occupied column of slice 0 within its half-diagonal of the segment, short of
-    the point's own cell), with the least path length plus distance to the point. With ux NaN: the
-    nearest such free cell (a place to wait with room around it). out = [found, x, y, lookahead x, y]
+    `length`, `pred` as plan left them with unknown_blocks) that is reachable, free (0: outside every
+    obstacle's soft zone, so the vehicle waits there with room around it), between r_min and r_max from
+    the point and in sight of it (no occupied column of slice 0 within its half-diagonal of the segment,
+    short of the point's own cell), with the least path cost plus distance to the point. With ux NaN:
+    the nearest such free cell by path cost (a place to wait with room around it). out = [found, x, y, lookahead x, y]
     (route_to's).
     """
     n = 2 * half_cells + 1

@@ -21,6 +21,8 @@ plus stopping. Each candidate is judged on the map's columns around the vehicle:
   plan) toward a goal `goal_distance_m` along the command finds the passage and the direction to
   it; the candidates' deviation cost w_psi is measured from that direction, so the vehicle slides
   toward the passage and through. The target is kept while it stays nearly as good: no ping-pong.
+  With `viewpoints` on, where no way is seen free the way leads where the camera can see past what
+  blocks it (occupancy/_avoid_kernels.py: viewpoint).
 - The costs of changing the operator's input follow (21): w_psi |d psi| + w_z |d u_z|, plus
   w_cmd |d psi from the command| (the least deviation among equal ways), w_rho (1 - scale) (slowing
   is not free) and w_switch when the side changes.
@@ -293,12 +295,12 @@ class Avoidance:
         self._previous_output = np.zeros(3)
         self._target_world: tuple[float, float] | None = None
         self._viewpoint_world: tuple[float, float] | None = None
+        """Where the vehicle goes to see past what blocks it (world), or None (_route_to_viewpoint)."""
         self._blocked_s = 0.0
         """How long no way toward the operator's goal has been known."""
         self._exploring = False
         """Going from viewpoint to viewpoint: one lost on the way is replaced without a search first."""
         self._dt_s = 0.0
-        """Where the vehicle goes to see past what blocks it (world), or None (occupancy/avoidance.py: _way)."""
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
         self.look = Look(LookSettings(
@@ -398,8 +400,8 @@ class Avoidance:
         zig-zag's gap, 20 s of search, a collision); but only once no way has been known for
         `retreat_after_s` (a way that flickers at the edge of the plan, in a passage, is followed
         through: retreating at each flicker, the vehicle shuttled in a gap for 10 s, drifting onto its
-        edge). Otherwise a new viewpoint is chosen only once the
-        look has searched both sides from here: a turn of the camera is cheaper than a trip.
+        edge). Otherwise a new viewpoint is chosen only once the look has searched both sides from
+        here: a turn of the camera is cheaper than a trip.
         """
         s, out = self.settings, self._view_out
         if self._viewpoint_world is not None:
