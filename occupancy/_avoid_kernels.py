@@ -321,7 +321,8 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
             factor[a, b] = 1.0
     span = half_cells * cell_m
     depth = r_soft - r_hard
-    goal_norm = max(math.sqrt(goal_x * goal_x + goal_y * goal_y), 1e-9)
+    goal_d = math.sqrt(goal_x * goal_x + goal_y * goal_y)
+    goal_norm = max(goal_d, 1e-9)
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         if not int(cols[o, C_OCC]) & 1:
@@ -394,38 +395,27 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                     pred[na, nb] = node
                     size = _heap_push(heap_cost, heap_node, size, new, na * n + nb)
     best, best_score = start, math.inf
-    goal_d = math.sqrt(goal_x * goal_x + goal_y * goal_y)
     for a in range(n):
         for b in range(n):
-            if dist[a, b] < math.inf:
-                gx, gy = (a - half_cells) * cell_m - goal_x, (b - half_cells) * cell_m - goal_y
-                to_goal = math.sqrt(gx * gx + gy * gy)
-                if grid[a, b] == 1 and goal_d - to_goal < soft_gain_m:
-                    continue
-                score = to_goal + kappa * length[a, b]
-                if score < best_score:
-                    best, best_score = a * n + b, score
+            score = _target_score(grid, length, a, b, half_cells, cell_m, goal_x, goal_y, goal_d, kappa, soft_gain_m)
+            if score < best_score:
+                best, best_score = a * n + b, score
     if not math.isnan(prev_x):
         pa, pb = int(round(prev_x / cell_m)) + half_cells, int(round(prev_y / cell_m)) + half_cells
-        if 0 <= pa < n and 0 <= pb < n and dist[pa, pb] < math.inf:
-            gx, gy = (pa - half_cells) * cell_m - goal_x, (pb - half_cells) * cell_m - goal_y
-            to_goal = math.sqrt(gx * gx + gy * gy)
-            if (to_goal + kappa * length[pa, pb] <= best_score + keep_m
-                    and (grid[pa, pb] != 1 or goal_d - to_goal >= soft_gain_m)):
-                best = pa * n + pb
+        if 0 <= pa < n and 0 <= pb < n and _target_score(grid, length, pa, pb, half_cells, cell_m, goal_x, goal_y,
+                                                         goal_d, kappa, soft_gain_m) <= best_score + keep_m:
+            best = pa * n + pb
     ta, tb = best // n, best % n
     tx, ty = (ta - half_cells) * cell_m, (tb - half_cells) * cell_m
     gain = math.sqrt(goal_x * goal_x + goal_y * goal_y) - math.sqrt((tx - goal_x) ** 2 + (ty - goal_y) ** 2)
     out[0] = 1.0 if gain >= min_gain_m else 0.0
     out[1], out[2], out[5] = tx, ty, gain
-    # Walk back from the target; the lookahead point is the path's first cell lookahead_m away.
+    # Walk back from the target: the path's first unknown cell far enough off to be seen.
+    look = _lookahead_node(length, pred, start, best, lookahead_m)
     node = best
-    look = best
     unknown = -1
     while node != start and node >= 0:
         a, b = node // n, node % n
-        if length[a, b] >= lookahead_m:
-            look = node
         if grid[a, b] == 3:
             ux, uy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
             if ux * ux + uy * uy >= unknown_from_m * unknown_from_m:
@@ -440,14 +430,40 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
 
 
 @kernel
+def _target_score(grid, length, a, b, half_cells, cell_m, goal_x, goal_y, goal_d, kappa, soft_gain_m):
+    """plan's score of cell (a, b) as its target: distance to the goal plus kappa times the path's length;
+    inf where it cannot be one (unreachable, or soft without coming soft_gain_m closer to the goal)."""
+    if length[a, b] == math.inf:
+        return math.inf
+    gx, gy = (a - half_cells) * cell_m - goal_x, (b - half_cells) * cell_m - goal_y
+    to_goal = math.sqrt(gx * gx + gy * gy)
+    if grid[a, b] == 1 and goal_d - to_goal < soft_gain_m:
+        return math.inf
+    return to_goal + kappa * length[a, b]
+
+
+@kernel
+def _lookahead_node(length, pred, start, node, lookahead_m):
+    """Walking the path back from `node` to `start`: its first node lookahead_m along (the node itself
+    when the whole path is shorter)."""
+    n = length.shape[1]
+    look = node
+    while node != start and node >= 0:
+        if length[node // n, node % n] >= lookahead_m:
+            look = node
+        node = pred[node // n, node % n]
+    return look
+
+
+@kernel
 def viewpoint(cols, count, cell_m, half_cells, grid, dist, length, pred, ux, uy, r_min, r_max, lookahead_m, out):
     """Where to go to see the point (ux, uy) (H): the cell of a seen-free plan's raster (`grid`, `dist`,
     `length`, `pred` as plan left them with unknown_blocks) that is reachable, free (0: outside every
     obstacle's soft zone, so the vehicle waits there with room around it), between r_min and r_max from
     the point and in sight of it (no occupied column of slice 0 within its half-diagonal of the segment,
     short of the point's own cell), with the least path cost plus distance to the point. With ux NaN:
-    the nearest such free cell by path cost (a place to wait with room around it). out = [found, x, y, lookahead x, y]
-    (route_to's).
+    the nearest such free cell by path cost (a place to wait with room around it). out = [found, x, y,
+    lookahead x, y] (route_to's).
     """
     n = 2 * half_cells + 1
     score = np.full(n * n, math.inf)
@@ -485,13 +501,7 @@ def route_to(grid, length, pred, half_cells, cell_m, tx, ty, lookahead_m, out):
     out[0] = 0.0
     if not (0 <= ta < n and 0 <= tb < n) or grid[ta, tb] != 0 or length[ta, tb] == math.inf:
         return
-    start = half_cells * n + half_cells
-    node = ta * n + tb
-    look = node
-    while node != start and node >= 0:
-        if length[node // n, node % n] >= lookahead_m:
-            look = node
-        node = pred[node // n, node % n]
+    look = _lookahead_node(length, pred, half_cells * n + half_cells, ta * n + tb, lookahead_m)
     out[0] = 1.0
     out[1], out[2] = (ta - half_cells) * cell_m, (tb - half_cells) * cell_m
     out[3], out[4] = (look // n - half_cells) * cell_m, (look % n - half_cells) * cell_m

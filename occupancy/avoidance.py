@@ -313,9 +313,7 @@ class Avoidance:
         self._previous_offset = 0.0
         self._previous_output[:] = 0.0
         self._target_world = None
-        self._viewpoint_world = None
-        self._exploring = False
-        self._blocked_s = 0.0
+        self._forget_viewpoint()
         self.look.reset()
 
     # ---------------------------------------------------------------- the map around the vehicle
@@ -374,9 +372,7 @@ class Avoidance:
         out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
         if out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0):
             self._search = None
-            self._viewpoint_world = None
-            self._exploring = False
-            self._blocked_s = 0.0
+            self._forget_viewpoint()
             self._target_world = self._world_from_h(float(out[1]), float(out[2]))
             return math.atan2(out[4], out[3]), True
         self._target_world = None
@@ -430,6 +426,12 @@ class Avoidance:
         self._viewpoint_world = self._world_from_h(float(out[1]), float(out[2]))
         self._exploring = not math.isnan(target[0])
         return float(out[3]), float(out[4])
+
+    def _forget_viewpoint(self) -> None:
+        """A way is known, or none is asked for: no viewpoint, and the time without a way starts again."""
+        self._viewpoint_world = None
+        self._exploring = False
+        self._blocked_s = 0.0
 
     def _nearest_gap_m(self, count: int) -> float:
         """The least distance from the vehicle to an occupied column (slice 0) less its half-diagonal."""
@@ -495,9 +497,7 @@ class Avoidance:
         else:
             way, open_way = heading, True
             self._target_world = None
-            self._viewpoint_world = None
-            self._exploring = False
-            self._blocked_s = 0.0
+            self._forget_viewpoint()
         # Candidates: direction d, scale, climb c (plus stops for each climb).
         offsets = _wrap(self._directions - heading)
         allowed_dir = np.abs(offsets) <= math.radians(s.max_deflection_deg) + 1e-9
@@ -601,9 +601,7 @@ class Avoidance:
             passive = np.zeros(3)
             self._previous_offset = 0.0
             self._target_world = None
-            self._viewpoint_world = None
-            self._exploring = False
-            self._blocked_s = 0.0
+            self._forget_viewpoint()
         region = m.region
         ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m,
                              region.restricted_z_min_m, region.restricted_z_max_m, s.active_p_min, s.active_gain_mps,

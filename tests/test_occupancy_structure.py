@@ -295,8 +295,7 @@ def test_the_viewpoint_is_the_best_scoring_place_in_sight_like_numpy(seed: int) 
     a = Avoidance(ObstacleMap())
     ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.41, 0.65, s.soft_cost, s.unknown_cost, 2.5, 0.0,
             math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.soft_gain_m, s.lookahead_m, 0.5, True, 0.5, a._grid,
-            a._factor, a._dist,
-            a._length, a._pred, a._heap_cost, a._heap_node, np.empty(8))
+            a._factor, a._dist, a._length, a._pred, a._heap_cost, a._heap_node, np.empty(8))
     half, cell = s.plan_half_cells, s.plan_cell_m
     for ux, uy in ((2.0, 1.0), (-1.5, 2.2), (0.5, -2.5), (math.nan, math.nan)):
         out = np.empty(5)
