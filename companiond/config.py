@@ -394,6 +394,12 @@ class AvoidanceConfig(Section):
                                "what blocks it (a gap behind a wall's end), and first out of an obstacle's margin. "
                                "Off by default: it completes the 1.2 m zig-zag in 4 of 5 seeds, and the fifth "
                                "collided (docs/occupancy.md, Viewpoints).", "-")
+    stuck_after_s: float = setting(_AVOID.stuck_after_s, "A way followed this long without the vehicle getting "
+                                   "progress_m further counts as none: it holds and searches (the motion rules "
+                                   "would not fly it, and held still the estimate's drift is unseen).", "s",
+                                   gt=0.0, le=600.0)
+    progress_m: float = setting(_AVOID.progress_m, "What counts as getting further along a way (odometry).", "m",
+                                gt=0.0, le=5.0)
     active_gain_mps: float = setting(_AVOID.active_gain_mps, "a of (22).", "m/s", ge=0.0, le=2.0)
     active_p_min: float = setting(_AVOID.active_p_min, "S_O of (22): bins of S_Rb above this occupancy.", "-",
                                   ge=0.0, lt=1.0)

@@ -141,6 +141,9 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
     both sides) ends l_free `standoff` before its entrance (the first column of the side that begins
     later), in view or not: the vehicle waits in front of it, not at its margin with the body half
     inside, where the camera no longer sees the edges and the estimate's drift carried them onto it.
+    Not once the body is inside such a passage (columns that close beside it, within r_body behind its
+    centre, on both sides): there waiting is what lets the drift carry the edges onto it, and the way on
+    (or back out) is the way out; the hard radius still holds each column off.
     """
     n_dir = dir_cos.shape[0]
     n_slices = l_free.shape[1]
@@ -152,6 +155,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
             l_squeeze[d, c] = max_run
     beside = np.full((2, n_dir, n_slices), max_run)  # squeeze columns on the right (0) and left (1)
     narrow = np.full((2, n_dir, n_slices), max_run)  # columns passed closer than the squeeze margin, per side
+    inside = np.zeros((2, n_dir, n_slices), dtype=np.bool_)  # such columns beside the body already, per side
     for o in range(count):
         x, y, half = cols[o, C_X], cols[o, C_Y], cols[o, C_HALF]
         occ_bits, unk_bits, end_bits = int(cols[o, C_OCC]), int(cols[o, C_UNK]), int(cols[o, C_OCC_END])
@@ -208,6 +212,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                 # The body reaches the column after `contact` of path: only a climb done by then
                 # goes over it (the column's own distance would let the body's front in first).
                 contact = min(run, squeeze)
+                alongside = half < abs(lateral) < r_squeeze + half and -r_body <= a <= 0.0
                 if in_view and run < math.inf:
                     run = min(run, held_off)
                 for c in range(n_slices):
@@ -219,6 +224,8 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                             l_free[d, c] = run
                         if ahead_narrow < narrow[side, d, c]:
                             narrow[side, d, c] = ahead_narrow
+                        if alongside:
+                            inside[side, d, c] = True
                         if squeeze < math.inf:
                             stop = min(squeeze, held_off) if in_view else squeeze
                             if stop < beside[side, d, c]:
@@ -237,7 +244,7 @@ def sweep(cols, count, dir_cos, dir_sin, r_plan, r_hard, r_squeeze, r_known, r_f
                         l_end[d, c] = run_known
     for d in range(n_dir):
         for c in range(n_slices):
-            if narrow[0, d, c] < max_run and narrow[1, d, c] < max_run:
+            if narrow[0, d, c] < max_run and narrow[1, d, c] < max_run and not (inside[0, d, c] and inside[1, d, c]):
                 l_free[d, c] = min(l_free[d, c], max(narrow[0, d, c], narrow[1, d, c]))
             right, left = beside[0, d, c], beside[1, d, c]
             if right < max_run and left < max_run:
@@ -288,7 +295,8 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
     """The way toward the operator's goal through space the map has seen free (slice 0), on a raster in H.
 
     A square raster of (2 half_cells + 1)^2 cells of cell_m around the vehicle: a cell within
-    r_hard + half of an occupied column is blocked, within r_soft + half it is soft (1) and costs
+    r_hard + half of an occupied column is blocked (2; its `factor` is its depth into that zone, the deepest
+    column's), within r_soft + half it is soft (1) and costs
     `factor` times its length, 1 + (soft_cost - 1) f^2 with f its depth into that zone (0 at
     r_soft + half, 1 at r_hard + half; the deepest column counts): the plan keeps its distance where
     it can, and through a passage narrower than two soft zones takes its middle (a flat cost let it cut
@@ -301,7 +309,8 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
     vehicle, measured along the goal's direction: a hope of a way back out through the never-seen
     part of a wall beside the start sent the vehicle to look behind it, where the search never
     looks). Dijkstra from the vehicle's cell (`dist` the path's
-    cost, `length` its length), then the target: the reachable cell with the least
+    cost, `length` its length; blocked cells only on the way out of the zone the vehicle is in, each
+    step less deep, at soft_cost), then the target: the reachable unblocked cell with the least
     |cell - goal| + kappa * path length (the length, not the cost: a passage's soft cost chooses the
     path to a cell, not which cell), a soft cell only where it comes soft_gain_m closer to the goal (a
     step into a dead end's pocket, up to its wall's margin, is not a way: taken for one, it carried
@@ -337,6 +346,7 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                     for b in range(lo_b, hi_b + 1):
                         if unknown_blocks or behind:
                             grid[a, b] = 2
+                            factor[a, b] = math.inf  # never entered, not even to escape
                         elif grid[a, b] == 0:
                             grid[a, b] = 3
             continue
@@ -354,6 +364,8 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                 cy = (b - half_cells) * cell_m - y
                 d2 = cx * cx + cy * cy
                 if d2 < hard2:
+                    into = r_hard + half - math.sqrt(d2)  # depth into the blocked zone
+                    factor[a, b] = max(factor[a, b], into) if grid[a, b] == 2 else into
                     grid[a, b] = 2
                 elif d2 < outer * outer and grid[a, b] != 2:
                     grid[a, b] = 1
@@ -367,7 +379,6 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
     start = half_cells * n + half_cells
     dist[half_cells, half_cells] = 0.0
     length[half_cells, half_cells] = 0.0
-    grid[half_cells, half_cells] = 0  # the vehicle is where it is
     size = _heap_push(heap_cost, heap_node, 0, 0.0, start)
     diagonal = math.sqrt(2.0) * cell_m
     while size > 0:
@@ -380,11 +391,19 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                 if da == 0 and db == 0:
                     continue
                 na, nb = a + da, b + db
-                if na < 0 or nb < 0 or na >= n or nb >= n or grid[na, nb] == 2:
+                if na < 0 or nb < 0 or na >= n or nb >= n:
+                    continue
+                # A blocked cell is entered only on the way out of the blocked zone the vehicle is in
+                # (from its own cell, or a blocked cell so entered), each step less deep: a vehicle the
+                # memory's drift has put inside an edge's zone could plan no way at all, waited, and
+                # the drift took it onto the edge.
+                if grid[na, nb] == 2 and not (grid[a, b] == 2 and factor[na, nb] < factor[a, b]):
                     continue
                 step = diagonal if da != 0 and db != 0 else cell_m
                 weighted = step
-                if grid[na, nb] == 1:
+                if grid[na, nb] == 2:
+                    weighted *= soft_cost
+                elif grid[na, nb] == 1:
                     weighted *= factor[na, nb]
                 elif grid[na, nb] == 3:
                     weighted *= unknown_cost
@@ -394,7 +413,9 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
                     length[na, nb] = length[a, b] + step
                     pred[na, nb] = node
                     size = _heap_push(heap_cost, heap_node, size, new, na * n + nb)
-    best, best_score = start, math.inf
+    # Staying is the first candidate, whatever the vehicle's own cell: a way must score better (a long
+    # path that gains less than kappa times its length is no way).
+    best, best_score = start, goal_d
     for a in range(n):
         for b in range(n):
             score = _target_score(grid, length, a, b, half_cells, cell_m, goal_x, goal_y, goal_d, kappa, soft_gain_m)
@@ -432,8 +453,9 @@ def plan(cols, count, cell_m, half_cells, r_hard, r_soft, soft_cost, unknown_cos
 @kernel
 def _target_score(grid, length, a, b, half_cells, cell_m, goal_x, goal_y, goal_d, kappa, soft_gain_m):
     """plan's score of cell (a, b) as its target: distance to the goal plus kappa times the path's length;
-    inf where it cannot be one (unreachable, or soft without coming soft_gain_m closer to the goal)."""
-    if length[a, b] == math.inf:
+    inf where it cannot be one (unreachable, blocked: only passed on the way out, or soft without coming
+    soft_gain_m closer to the goal)."""
+    if length[a, b] == math.inf or grid[a, b] == 2:
         return math.inf
     gx, gy = (a - half_cells) * cell_m - goal_x, (b - half_cells) * cell_m - goal_y
     to_goal = math.sqrt(gx * gx + gy * gy)

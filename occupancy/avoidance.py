@@ -162,6 +162,10 @@ class AvoidanceSettings:
     retreat_after_s: float = 1.0
     """With no way known this long and an obstacle inside the planning clearance, the vehicle goes
     where it has room around it (outside every soft zone of the plan) before it searches."""
+    stuck_after_s: float = 5.0
+    """A way followed this long without the vehicle getting `progress_m` further (by its odometry) is
+    no way: the vehicle holds and searches (and, with the viewpoints, first goes where it has room)."""
+    progress_m: float = 0.2
     # The look (occupancy/look.py; its LookSettings hold the defaults and their meaning).
     look_rate_radps: float = _LOOK.rate_radps
     """0 turns the look off: the operator's commands are then in H, the paper's frame."""
@@ -300,6 +304,10 @@ class Avoidance:
         """How long no way toward the operator's goal has been known."""
         self._exploring = False
         """Going from viewpoint to viewpoint: one lost on the way is replaced without a search first."""
+        self._progress_from: tuple[float, float] | None = None
+        """Where (odometry) the vehicle was when it last got progress_m further along a way, or None."""
+        self._stuck_s = 0.0
+        """How long a way has been followed since then."""
         self._dt_s = 0.0
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
@@ -314,6 +322,7 @@ class Avoidance:
         self._previous_output[:] = 0.0
         self._target_world = None
         self._forget_viewpoint()
+        self._progress_from = None
         self.look.reset()
 
     # ---------------------------------------------------------------- the map around the vehicle
@@ -370,7 +379,7 @@ class Avoidance:
         goal_x, goal_y = s.goal_distance_m * math.cos(heading), s.goal_distance_m * math.sin(heading)
         prev = self._h_from_world(*self._target_world) if self._target_world is not None else (math.nan, math.nan)
         out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
-        if out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0):
+        if out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0) and self._getting_on():
             self._search = None
             self._forget_viewpoint()
             self._target_world = self._world_from_h(float(out[1]), float(out[2]))
@@ -426,6 +435,21 @@ class Avoidance:
         self._viewpoint_world = self._world_from_h(float(out[1]), float(out[2]))
         self._exploring = not math.isnan(target[0])
         return float(out[3]), float(out[4])
+
+    def _getting_on(self) -> bool:
+        """Whether the vehicle is getting on along the way it follows: it got progress_m further (by its
+        odometry) within the last stuck_after_s of following one. A way the plan finds but the motion
+        rules will not fly (the body stopped a few centimetres short of an edge, the active term pushing
+        it back) held a vehicle in a gap's mouth for 30 s with the camera ahead, never searching, while
+        the estimate's drift carried it 0.6 m sideways onto the wall beside it, unseen."""
+        s = self.settings
+        x, y = float(self.map.odometry[0]), float(self.map.odometry[1])
+        if self._progress_from is None or math.hypot(x - self._progress_from[0],
+                                                     y - self._progress_from[1]) >= s.progress_m:
+            self._progress_from, self._stuck_s = (x, y), 0.0
+        else:
+            self._stuck_s += self._dt_s
+        return self._stuck_s < s.stuck_after_s
 
     def _forget_viewpoint(self) -> None:
         """A way is known, or none is asked for: no viewpoint, and the time without a way starts again."""
@@ -498,6 +522,7 @@ class Avoidance:
             way, open_way = heading, True
             self._target_world = None
             self._forget_viewpoint()
+            self._progress_from = None
         # Candidates: direction d, scale, climb c (plus stops for each climb).
         offsets = _wrap(self._directions - heading)
         allowed_dir = np.abs(offsets) <= math.radians(s.max_deflection_deg) + 1e-9
@@ -533,7 +558,12 @@ class Avoidance:
         # the camera sees no more from higher up), and only toward a way open up there.
         needed = stop_distance(speed, s.latency_s, s.brake_mps2)
         here = self._l_free[command_dir, 0]
-        opens = (self._l_end[command_dir] >= max(needed, here + s.climb_gain_m)) & (here < needed)
+        # The gain is judged on one measure: l_end (obstacles at one height only) at the height the climb
+        # leads to against l_end here. l_free here is also cut by the narrow-passage and one-sided
+        # squeeze rules, which l_end does not apply: against it, every height "opened" the way where a
+        # passage looked narrow, and a vehicle between two pillars bobbed up and down in place for good.
+        here_end = max(here, self._l_end[command_dir, 0])
+        opens = (self._l_end[command_dir] >= max(needed, here_end + s.climb_gain_m)) & (here < needed)
         # ...judged by what the camera sees there now: turned away (the look), the wall's memory fades
         # and its unseen upper part would pass for open (a climb in place, into a ceiling never seen).
         # Not while searching either: each pass of the camera across the wall would climb a step more,
@@ -602,6 +632,7 @@ class Avoidance:
             self._previous_offset = 0.0
             self._target_world = None
             self._forget_viewpoint()
+            self._progress_from = None
         region = m.region
         ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m,
                              region.restricted_z_min_m, region.restricted_z_max_m, s.active_p_min, s.active_gain_mps,

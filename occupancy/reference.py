@@ -195,6 +195,7 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
     l_free, l_end, l_known, l_squeeze = (np.full((n, n_slices), float(max_run)) for _ in range(4))
     beside = np.full((2, n, n_slices), float(max_run))  # squeeze columns right (0) and left (1) of the path
     narrow = np.full((2, n, n_slices), float(max_run))  # columns passed closer than the squeeze margin
+    inside = np.zeros((2, n, n_slices), dtype=bool)  # such columns beside the body already
 
     def contact(a, lateral, radius):
         if abs(lateral) >= radius:
@@ -234,6 +235,7 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                 reached = min(run, squeeze)  # where the body touches it: a climb must be done before that
                 if in_view and run < math.inf:
                     run = min(run, held_off)
+            alongside = occ and half < abs(lateral) < r_squeeze + half and -r_body <= a <= 0.0
             for c in range(n_slices):
                 bit = 1 << c
                 beyond, beyond_unknown = reached > climb_run[c], run_known > climb_run[c]
@@ -244,13 +246,14 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
                 if (end if beyond else occ) & bit:
                     l_free[d, c] = min(l_free[d, c], run)
                     narrow[side, d, c] = min(narrow[side, d, c], ahead_narrow)
+                    inside[side, d, c] |= alongside
                     if squeeze < math.inf:
                         stop = min(squeeze, held_off) if in_view else squeeze
                         beside[side, d, c] = min(beside[side, d, c], stop)
                     l_known[d, c] = min(l_known[d, c], run_known)
                 if (unk_end if beyond_unknown else unk) & bit:
                     l_known[d, c] = min(l_known[d, c], run_known)
-    too_narrow = (narrow[0] < max_run) & (narrow[1] < max_run)
+    too_narrow = (narrow[0] < max_run) & (narrow[1] < max_run) & ~(inside[0] & inside[1])  # unless already in
     l_free = np.where(too_narrow, np.minimum(l_free, narrow.max(axis=0)), l_free)
     both = (beside[0] < max_run) & (beside[1] < max_run)
     l_squeeze = np.where(both, beside.min(axis=0), l_squeeze)
@@ -260,11 +263,11 @@ def sweep(cols, directions, n_slices, r_plan, r_hard, r_squeeze, r_known, r_flan
 
 def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True, soft_cost=1.0, goal=(1.0, 0.0),
                 behind_m=math.inf):
-    """The plan's raster and each cell's cost factor: 2 blocked (an occupied column's hard zone, or an
-    unknown column), 1 soft (within r_soft of an occupied column; factor 1 + (soft_cost - 1) f^2, f the
-    depth into the deepest column's soft zone), 0 free, 3 unknown where unknown does not block (the
-    optimistic plan; soft and blocked win), blocked there too for columns more than behind_m behind the
-    vehicle along the goal's direction; the vehicle's own cell is free."""
+    """The plan's raster and each cell's cost factor: 2 blocked (an occupied column's hard zone, factor
+    the depth into the deepest one; or an unknown column, factor inf), 1 soft (within r_soft of an
+    occupied column; factor 1 + (soft_cost - 1) f^2, f the depth into the deepest column's soft zone),
+    0 free, 3 unknown where unknown does not block (the optimistic plan; soft and blocked win), blocked
+    there too for columns more than behind_m behind the vehicle along the goal's direction."""
     n = 2 * half_cells + 1
     a, b = np.meshgrid(np.arange(n), np.arange(n), indexing="ij")
     cx, cy = (a - half_cells) * cell_m, (b - half_cells) * cell_m
@@ -276,19 +279,26 @@ def plan_raster(cols, cell_m, half_cells, r_hard, r_soft, unknown_blocks=True, s
             soft = (d < r_soft + half) & (grid != 2)
             f = (r_soft + half - d) / (r_soft - r_hard)
             factor = np.where(soft & (d >= r_hard + half), np.maximum(factor, 1.0 + (soft_cost - 1.0) * f * f), factor)
-            grid = np.where(d < r_hard + half, 2, np.where(soft, 1, grid))
+            hard = d < r_hard + half
+            depth = r_hard + half - d
+            factor = np.where(hard, np.where(grid == 2, np.maximum(factor, depth), depth), factor)
+            grid = np.where(hard, 2, np.where(soft, 1, grid))
         elif int(unk) & 1:
             reach = half + 0.5 * cell_m
             inside = (np.abs(cx - x) <= reach + 1e-12) & (np.abs(cy - y) <= reach + 1e-12)
             behind = (x * goal[0] + y * goal[1]) / math.hypot(*goal) < -behind_m
             blocks = unknown_blocks or behind
-            grid = np.where(inside, 2, grid) if blocks else np.where(inside & (grid == 0), 3, grid)
-    grid[half_cells, half_cells] = 0
+            if blocks:
+                grid, factor = np.where(inside, 2, grid), np.where(inside, math.inf, factor)
+            else:
+                grid = np.where(inside & (grid == 0), 3, grid)
     return grid, factor
 
 
-def plan_distances(grid, cell_m, factor, unknown_cost=1.0):
-    """Dijkstra from the centre cell over 8 neighbours (heapq): the path cost to every cell (inf: unreachable)."""
+def plan_distances(grid, cell_m, factor, unknown_cost=1.0, soft_cost=1.0):
+    """Dijkstra from the centre cell over 8 neighbours (heapq): the path cost to every cell (inf: unreachable).
+    A blocked cell is entered only from a blocked one (the centre's zone) whose depth (factor) is greater,
+    at soft_cost times its length."""
     import heapq
 
     n = grid.shape[0]
@@ -303,12 +313,15 @@ def plan_distances(grid, cell_m, factor, unknown_cost=1.0):
         for da in (-1, 0, 1):
             for db in (-1, 0, 1):
                 na, nb = a + da, b + db
-                if (da or db) and 0 <= na < n and 0 <= nb < n and grid[na, nb] != 2:
-                    cost_of = factor[na, nb] if grid[na, nb] == 1 else unknown_cost if grid[na, nb] == 3 else 1.0
-                    step = (math.sqrt(2.0) if da and db else 1.0) * cell_m * cost_of
-                    if cost + step < dist[na, nb]:
-                        dist[na, nb] = cost + step
-                        heapq.heappush(queue, (cost + step, na, nb))
+                if not ((da or db) and 0 <= na < n and 0 <= nb < n):
+                    continue
+                if grid[na, nb] == 2 and not (grid[a, b] == 2 and factor[na, nb] < factor[a, b]):
+                    continue
+                cost_of = {1: factor[na, nb], 2: soft_cost, 3: unknown_cost}.get(int(grid[na, nb]), 1.0)
+                step = (math.sqrt(2.0) if da and db else 1.0) * cell_m * cost_of
+                if cost + step < dist[na, nb]:
+                    dist[na, nb] = cost + step
+                    heapq.heappush(queue, (cost + step, na, nb))
     return dist
 
 

@@ -1,15 +1,17 @@
 """The scenario suite's runner: fly every scene over several seeds, with and without its obstacles, and report.
 
-    python -m sim.scenarios run [--seeds N] [--jobs J] [--out FILE.md] [PATH ...]
+    python -m sim.scenarios run [--seeds N] [--jobs J] [--out FILE.md] [--config FILE.toml] [PATH ...]
 
 PATH: scene files or folders of them (default: every scenarios/*.toml). Each scene is flown over
 seeds scene.seed + k, k < N (5 by default), through sim/flight.py, once with its obstacles and
 once without (same seed, same disturbances: the reference time). One progress line per flight;
 then a table per scene (docs/scenarios.md says what each column means), written to FILE.md too.
+--config flies the map and the avoidance of a daemon configuration file (its [camera], [occupancy]
+and [avoidance]; the code defaults otherwise): a tuning tried on the suite before it is flown.
 
 Exit codes: 0 all held; 1 a collision (obstacle, ceiling or floor), an error inside the product,
-or a completion missed in a scene that expects one; 78 a scene file is invalid (one line per
-problem, naming the dotted field), like the daemon's configuration.
+or a completion missed in a scene that expects one; 78 a scene file or the configuration is invalid
+(one line per problem, naming the dotted field), like the daemon's.
 """
 
 from __future__ import annotations
@@ -24,7 +26,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 
-from companiond.config import EX_CONFIG
+from companiond.config import EX_CONFIG, Config
+from companiond.config_files import ConfigError, load_config
 from sim.flight import HARSH, IDEAL, FlightResult, Realism, fly_scene
 from sim.scene import Scene, SceneError, load_scene
 
@@ -38,6 +41,7 @@ class Job:
     seed: int
     with_obstacles: bool
     realism: Realism
+    config: Config | None = None
 
 
 def scene_paths(paths: Iterable[str | Path]) -> list[Path]:
@@ -67,16 +71,18 @@ def load_scenes(paths: Iterable[Path]) -> list[Scene]:
 
 
 def _fly(job: Job) -> FlightResult:
-    return fly_scene(job.scene, job.seed, job.with_obstacles, realism=job.realism)
+    return fly_scene(job.scene, job.seed, job.with_obstacles, config=job.config, realism=job.realism)
 
 
 def fly_all(scenes: list[Scene], seeds: int, jobs: int = 1, progress: bool = False,
-            realism: Realism | None = None, references: bool = True) -> list[FlightResult]:
+            realism: Realism | None = None, references: bool = True,
+            config: Config | None = None) -> list[FlightResult]:
     """Every flight of every scene (and its obstacle-free reference unless `references` is False), in `jobs`
-    processes if > 1. Results come back in a fixed order, whatever order the workers finish in."""
+    processes if > 1, with `config`'s map and avoidance (the defaults if None). Results come back in a
+    fixed order, whatever order the workers finish in."""
     realism = realism if realism is not None else Realism()
     kinds = (True, False) if references else (True,)
-    work = [Job(scene, scene.seed + k, with_obstacles, realism) for scene in scenes for k in range(seeds)
+    work = [Job(scene, scene.seed + k, with_obstacles, realism, config) for scene in scenes for k in range(seeds)
             for with_obstacles in kinds]
     results: list[FlightResult] = []
     started = time.perf_counter()
@@ -184,6 +190,8 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--realism", choices=("default", "ideal", "harsh"), default="default",
                      help="ideal: perfect estimates and camera, instant response (to tell method from robustness); "
                           "harsh: the default plus a velocity bias of constant sign (0.02-0.05 m/s)")
+    run.add_argument("--config", type=Path, help="a daemon configuration file: fly its [camera], [occupancy] and "
+                                                 "[avoidance] (default: the code defaults)")
     args = parser.parse_args(argv)
     if args.seeds < 1 or args.jobs < 1:
         parser.error("--seeds and --jobs must be at least 1")
@@ -192,16 +200,23 @@ def main(argv: list[str] | None = None) -> int:
     except SceneError as exc:
         print("\n".join(exc.problems), file=sys.stderr)
         return EX_CONFIG
+    try:
+        config = load_config(args.config) if args.config is not None else None
+    except ConfigError as exc:
+        print("\n".join(line if line.startswith(str(args.config)) else f"{args.config}: {line}"
+                        for line in exc.problems), file=sys.stderr)
+        return EX_CONFIG
     started = time.perf_counter()
     realism = {"ideal": IDEAL, "harsh": HARSH}.get(args.realism, Realism())
-    results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=realism)
+    results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=realism, config=config)
     wall = time.perf_counter() - started
     summaries = summarise(scenes, results)
     flown = sum(r.flown_s for r in results)
     frame_ms = 1000.0 * sum(r.wall_s for r in results) / sum(r.frames for r in results)
     report = "\n".join([table(summaries), "",
                         f"{len(results)} flights ({len(scenes)} scenes x {args.seeds} seeds, with and without "
-                        f"obstacles, {args.realism} realism), {flown:.0f} s simulated in {wall:.0f} s of wall "
+                        f"obstacles, {args.realism} realism{f', {args.config}' if args.config else ''}), "
+                        f"{flown:.0f} s simulated in {wall:.0f} s of wall "
                         f"time with {args.jobs} process(es); {frame_ms:.1f} ms per frame.",
                         *(["", "Failures:", *failures(summaries)] if any(s.failed for s in summaries) else [])])
     print(report)

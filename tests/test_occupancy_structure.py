@@ -157,9 +157,12 @@ def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_t
     # Door edges 1.0 m ahead; forward (direction 0) passes them at lateral 0.47 m (between the squeeze
     # radius 0.44 and the planning radius 0.5, each plus the column's half 0.02), at 0.44 (between the
     # hard radius 0.41 and the squeeze radius) or at 0.40 (inside the hard radius).
-    def runs(laterals: tuple[float, ...], standoff: float = 0.2, view_cos: float = 0.85) -> tuple[float, float]:
-        # occupied at this height and (no climb: the same) at the end height
-        cols = np.array([[1.0, y, 0.02, 1, 0, 1, 0, 0] for y in laterals], dtype=np.float64)
+    def runs(laterals: tuple[float, ...], standoff: float = 0.2, view_cos: float = 0.85,
+             alongside: tuple[float, ...] = ()) -> tuple[float, float]:
+        # occupied at this height and (no climb: the same) at the end height; `alongside`: columns beside
+        # the body (x = 0)
+        cols = np.array([[1.0, y, 0.02, 1, 0, 1, 0, 0] for y in laterals]
+                        + [[0.0, y, 0.02, 1, 0, 1, 0, 0] for y in alongside], dtype=np.float64)
         out = [np.empty((1, 1)) for _ in range(4)]
         ak.sweep(cols, len(cols), np.array([1.0]), np.array([0.0]), 0.5, 0.41, 0.44, 0.1, 0.35, -0.5, 0.45, 0.4,
                  standoff, view_cos, 3.0, np.zeros(1), 1.0, *out)
@@ -188,16 +191,26 @@ def test_a_passage_narrower_than_the_planning_clearance_slows_and_one_narrower_t
     assert free == pytest.approx(1.0 - math.sqrt(0.52**2 - 0.44**2)) and squeeze == 3.0
     free, squeeze = runs((-0.47, 0.47), standoff=0.6, view_cos=0.99)  # wide enough to squeeze: entered
     assert free == 3.0 and squeeze == pytest.approx(entered)
+    # Already inside a passage that narrow (its edges beside the body on both sides): on through, each
+    # edge held off at the planning margin as it comes, not stopped where the vehicle already is.
+    free, squeeze = runs((-0.44, 0.44), standoff=0.6, view_cos=0.99, alongside=(-0.44, 0.44))
+    assert free == pytest.approx(1.0 - math.sqrt(0.52**2 - 0.44**2)) and squeeze == 3.0
+    free, squeeze = runs((-0.44, 0.44), standoff=0.6, view_cos=0.99, alongside=(0.44,))  # one side: not in it
+    assert free == pytest.approx(0.4) and squeeze == 3.0
 
 
+@pytest.mark.parametrize("start_inside", (False, True))
 @pytest.mark.parametrize("unknown_blocks", (True, False))
 @pytest.mark.parametrize("seed", range(3))
-def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: bool) -> None:
+def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: bool, start_inside: bool) -> None:
     rng = np.random.default_rng(90 + seed)
     n = 120
     cols = np.column_stack([rng.uniform(-3.0, 3.0, (n, 2)), rng.uniform(0.05, 0.16, n), rng.integers(0, 2, n),
                             rng.integers(0, 2, n), np.zeros(n), np.zeros(n), np.zeros(n)]).astype(np.float64)
-    cols = cols[np.hypot(cols[:, 0], cols[:, 1]) > 0.6]  # a free start
+    if start_inside:  # the vehicle inside an edge's blocked zone: the plan finds the way out, only out
+        cols = np.vstack([cols[np.hypot(cols[:, 0], cols[:, 1]) > 0.6], [[0.15, 0.32, 0.06, 1, 0, 0, 0, 0]]])
+    else:
+        cols = cols[np.hypot(cols[:, 0], cols[:, 1]) > 0.6]  # a free start
     s = AvoidanceSettings()
     avoidance = Avoidance(ObstacleMap())
     out = np.empty(8)
@@ -210,14 +223,23 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: boo
     np.testing.assert_array_equal(avoidance._grid, grid)
     soft = grid == 1
     np.testing.assert_allclose(avoidance._factor[soft], factor[soft], rtol=1e-12)
+    blocked = grid == 2
+    np.testing.assert_allclose(avoidance._factor[blocked], factor[blocked], rtol=1e-12, atol=1e-12)
     assert np.all(factor[soft] >= 1.0) and np.all(factor[soft] <= s.soft_cost + 1e-9)
-    dist = ref.plan_distances(grid, s.plan_cell_m, factor, s.unknown_cost)
+    dist = ref.plan_distances(grid, s.plan_cell_m, factor, s.unknown_cost, s.soft_cost)
     reachable = np.isfinite(dist)
     np.testing.assert_allclose(np.where(reachable, avoidance._dist, 0.0), np.where(reachable, dist, 0.0),
                                rtol=1e-9, atol=1e-9)
     assert np.array_equal(np.isfinite(avoidance._dist), np.isfinite(dist))
-    # The path lengths: at least the straight line, at most the cost (every factor is 1 or more).
     half = s.plan_half_cells
+    # Blocked cells are reached only from the vehicle's own blocked zone, each less deep than the start.
+    assert (grid[half, half] == 2) == start_inside
+    if start_inside:
+        assert np.any(reachable & ~blocked)
+        assert np.all(factor[reachable & blocked] <= factor[half, half])
+    else:
+        assert not np.any(reachable & blocked)
+    # The path lengths: at least the straight line, at most the cost (every factor is 1 or more).
     a, b = np.meshgrid(np.arange(grid.shape[0]), np.arange(grid.shape[0]), indexing="ij")
     length = avoidance._length
     assert np.array_equal(np.isfinite(length), reachable)
@@ -228,7 +250,8 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: boo
     ta, tb = round(out[1] / s.plan_cell_m) + half, round(out[2] / s.plan_cell_m) + half
     assert np.isfinite(dist[ta, tb])
     to_goal = np.hypot((a - half) * s.plan_cell_m - 2.5, (b - half) * s.plan_cell_m)
-    score = np.where((grid == 1) & (2.5 - to_goal < s.soft_gain_m), np.inf, to_goal + s.kappa * length)
+    score = np.where(((grid == 1) & (2.5 - to_goal < s.soft_gain_m)) | blocked, np.inf, to_goal + s.kappa * length)
+    score[half, half] = 2.5  # staying: the score a way must beat
     assert score[ta, tb] == pytest.approx(np.min(score), abs=1e-9)
     # The optimistic plan names the first unknown cell on its path (where to look); the strict one none.
     if unknown_blocks:
@@ -251,6 +274,53 @@ def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
     result = Avoidance(obstacle_map).step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 0.033, 1.0)
     assert not result.blocked and result.way_offset_rad > math.radians(10)  # toward +y: the gap
     assert result.passive_h_mps[1] > 0.0
+
+
+def test_a_way_the_vehicle_does_not_get_on_along_is_given_up_for_a_search() -> None:
+    """The gap of the test above, but the vehicle does not move (what the motion rules or the active term
+    would not fly, the estimate says it did not fly): after stuck_after_s the way counts as none, so the
+    vehicle holds and the camera searches; moving (the map told of the motion), it keeps the way."""
+    def flight(moving: bool) -> list[bool]:
+        region = Region()
+        obstacle_map = ObstacleMap(region)
+        c = region.centres_h()
+        wall = (np.abs(c[..., 0] - 1.5) < 0.06) & ((c[..., 1] > -2.5) & (c[..., 1] < 0.3) | (c[..., 1] > 1.7)) \
+            & (np.abs(c[..., 2]) < 1.0)
+        obstacle_map.prob[wall] = 0.95
+        obstacle_map.known[~wall] = 1.0
+        avoidance = Avoidance(obstacle_map)
+        blocked = []
+        for _ in range(round(7.0 * 30)):
+            result = avoidance.step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 1 / 30, 1.0)
+            blocked.append(result.blocked)
+            if moving:
+                obstacle_map.predict((0.05, 0.0, 0.0), 0.0, 1 / 30)  # 5 cm/s: 0.2 m in 4 s
+        return blocked
+
+    settings = AvoidanceSettings()
+    still = flight(moving=False)
+    onset = round(settings.stuck_after_s * 30)
+    assert not any(still[:onset - 1]) and all(still[onset + 1:])
+    assert not any(flight(moving=True))
+
+
+def test_a_passage_too_narrow_at_every_height_is_not_climbed_at_in_place() -> None:
+    """Memory of two pillars either side, narrowing ahead below the squeeze margin at every height: the
+    way ahead is stopped at this height and a climb changes nothing, so the vehicle neither climbs in
+    place nor goes on; it waits. (The flight that bobbed up and down between two pillars for good is
+    tests/test_scenarios.py: the pillar field with a perfect estimate.)"""
+    region = Region()
+    obstacle_map = ObstacleMap(region)
+    c = region.centres_h()
+    lateral = np.abs(c[..., 1])
+    pillars = (lateral > 0.5) & (lateral < 0.62) & (np.abs(c[..., 0] - 0.2) < 0.3) & (np.abs(c[..., 2]) < 1.4)
+    obstacle_map.prob[pillars] = 0.95
+    obstacle_map.known[~pillars] = 1.0
+    avoidance = Avoidance(obstacle_map)
+    for _ in range(10):
+        result = avoidance.step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 0.033, 1.0)
+        assert result.climb_offset_mps == 0.0 and result.velocity_h_mps[2] == 0.0
+        assert result.velocity_h_mps[0] <= 0.0
 
 
 def test_unknown_space_is_not_free_and_seen_free_space_is_not_slowed() -> None:

@@ -18,6 +18,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from companiond.config import Config
 from occupancy.avoidance import Avoidance
 from occupancy.geometry import DepthCamera
 from sim import scenarios
@@ -155,6 +156,30 @@ def test_a_bad_file_stops_the_runner_with_exit_78_and_one_line_per_problem(tmp_p
     assert any(line.startswith(f"{broken}: TOML syntax error") for line in err)
     with pytest.raises(SceneError):
         load_scene(tmp_path / "missing.toml")
+
+
+def test_the_runner_flies_a_configuration_file_and_refuses_a_bad_one(tmp_path, capsys, monkeypatch):
+    scene = tmp_path / "short.toml"
+    scene.write_text('name = "short"\nduration_s = 2.0\n[start]\nposition_m = [0.0, 0.0, 0.0]\n'
+                     "[operator]\naltitude_m = 1.0\nspeed_mps = 0.5\nwaypoints_m = [[1.0, 0.0, 1.0]]\n",
+                     encoding="utf-8")
+    bad = tmp_path / "bad.toml"
+    bad.write_text("[avoidance]\nviewpoints = 3\n", encoding="utf-8")
+    assert scenarios.main(["run", "--config", str(bad), str(scene)]) == 78
+    assert any(line.startswith(f"{bad}: avoidance.viewpoints") for line in capsys.readouterr().err.splitlines())
+    flown: list[Config | None] = []
+
+    def recording(*args, config=None, **kwargs):
+        flown.append(config)
+        return fly_scene(*args, config=config, **kwargs)
+
+    monkeypatch.setattr(scenarios, "fly_scene", recording)
+    good = tmp_path / "good.toml"
+    good.write_text("[avoidance]\nviewpoints = true\nbody_radius_m = 0.3\n", encoding="utf-8")
+    scenarios.main(["run", "--seeds", "1", "--jobs", "1", "--config", str(good), str(scene)])
+    assert len(flown) == 2 and all(c is not None and c.avoidance.viewpoints and c.avoidance.body_radius_m == 0.3
+                                   for c in flown)
+    assert str(good) in capsys.readouterr().out
 
 
 def test_the_suite_has_every_class_of_scene_and_every_file_loads():
@@ -418,6 +443,17 @@ def test_narrow_passages_are_flown_without_contact_with_a_perfect_estimate():
         for flight in summary.flights:
             assert flight.error is None and not flight.collided and not flight.floor_contact, \
                 scenarios.table([summary])
+
+
+def test_the_pillar_field_is_completed_with_a_perfect_estimate():
+    # Between two pillars whose memory is a little too near on one side, the planning margin stopped the
+    # way ahead at this height but not at the heights above and below (judged without that margin), so
+    # every height looked like an opening: the vehicle climbed and sank in place until the time ran out.
+    scenes = ci_scenes(("pillars_0_5",))
+    results = scenarios.fly_all(scenes, seeds=1, jobs=1, realism=IDEAL, references=False)
+    for summary in scenarios.summarise(scenes, results):
+        for flight in summary.flights:
+            assert flight.completed and not flight.collided, scenarios.table([summary])
 
 
 @pytest.mark.slow
