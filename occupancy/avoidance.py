@@ -160,8 +160,9 @@ class AvoidanceSettings:
     view_arrived_m: float = 0.25
     """A viewpoint nearer than this is reached: the vehicle searches there."""
     retreat_after_s: float = 1.0
-    """With no way known this long and an obstacle inside the planning clearance, the vehicle goes
-    where it has room around it (outside every soft zone of the plan) before it searches."""
+    """(With the viewpoints.) Got no further (`progress_m`) for this long, no way known, and an obstacle
+    inside the planning clearance: the vehicle goes where it has room around it (outside every soft
+    zone of the plan) before it searches."""
     stuck_after_s: float = 5.0
     """A way followed this long without the vehicle getting `progress_m` further (by its odometry) is
     no way: the vehicle holds and searches (and, with the viewpoints, first goes where it has room)."""
@@ -300,14 +301,15 @@ class Avoidance:
         self._target_world: tuple[float, float] | None = None
         self._viewpoint_world: tuple[float, float] | None = None
         """Where the vehicle goes to see past what blocks it (world), or None (_route_to_viewpoint)."""
-        self._blocked_s = 0.0
-        """How long no way toward the operator's goal has been known."""
         self._exploring = False
         """Going from viewpoint to viewpoint: one lost on the way is replaced without a search first."""
         self._progress_from: tuple[float, float] | None = None
-        """Where (odometry) the vehicle was when it last got progress_m further along a way, or None."""
+        """Where (odometry) the vehicle was when it last got progress_m further while the command was
+        not open, or None (_note_progress)."""
+        self._still_s = 0.0
+        """How long since then (a way known or not)."""
         self._stuck_s = 0.0
-        """How long a way has been followed since then."""
+        """How much of that a way was followed."""
         self._dt_s = 0.0
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
@@ -378,14 +380,15 @@ class Avoidance:
         s = self.settings
         goal_x, goal_y = s.goal_distance_m * math.cos(heading), s.goal_distance_m * math.sin(heading)
         prev = self._h_from_world(*self._target_world) if self._target_world is not None else (math.nan, math.nan)
+        self._note_progress()
         out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
-        if out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0) and self._getting_on():
+        if out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0) and self._stuck_s < s.stuck_after_s:
+            self._stuck_s += self._dt_s
             self._search = None
             self._forget_viewpoint()
             self._target_world = self._world_from_h(float(out[1]), float(out[2]))
             return math.atan2(out[4], out[3]), True
         self._target_world = None
-        self._blocked_s += self._dt_s
         unknown = self._unknown_on_the_way(count, goal_x, goal_y) if self.look.enabled else None
         self._search = None if unknown is None else math.atan2(unknown[1], unknown[0])
         route = self._route_to_viewpoint(count, unknown) if s.viewpoints else None
@@ -402,11 +405,13 @@ class Avoidance:
         the planning margin of an obstacle the vehicle goes to the nearest place with room around it
         first, before any search: beside it, that close, is what the camera cannot see (too near, out
         of the view), and held still there the estimate's drift carried the body onto it unseen (a
-        zig-zag's gap, 20 s of search, a collision); but only once no way has been known for
+        zig-zag's gap, 20 s of search, a collision); but only once it has got no further for
         `retreat_after_s` (a way that flickers at the edge of the plan, in a passage, is followed
         through: retreating at each flicker, the vehicle shuttled in a gap for 10 s, drifting onto its
-        edge). Otherwise a new viewpoint is chosen only once the look has searched both sides from
-        here: a turn of the camera is cheaper than a trip.
+        edge; and timed from the last way known rather than the last progress, a way found for a frame
+        now and then kept a vehicle searching 20 s beside a wall's end, unseen, until its memory had
+        drifted 0.25 m and the way found went through the end). Otherwise a new viewpoint is chosen
+        only once the look has searched both sides from here: a turn of the camera is cheaper than a trip.
         """
         s, out = self.settings, self._view_out
         if self._viewpoint_world is not None:
@@ -419,7 +424,7 @@ class Avoidance:
             if out[0] >= 0.5:
                 self._exploring = False
                 return None  # there: search
-        retreat = self._blocked_s >= s.retreat_after_s and self._nearest_gap_m(count) < self._r_plan
+        retreat = self._still_s >= s.retreat_after_s and self._nearest_gap_m(count) < self._r_plan
         if retreat:
             target = (math.nan, math.nan)
         elif unknown is not None and (self._exploring or self.look.searched_around):
@@ -436,26 +441,24 @@ class Avoidance:
         self._exploring = not math.isnan(target[0])
         return float(out[3]), float(out[4])
 
-    def _getting_on(self) -> bool:
-        """Whether the vehicle is getting on along the way it follows: it got progress_m further (by its
-        odometry) within the last stuck_after_s of following one. A way the plan finds but the motion
-        rules will not fly (the body stopped a few centimetres short of an edge, the active term pushing
-        it back) held a vehicle in a gap's mouth for 30 s with the camera ahead, never searching, while
-        the estimate's drift carried it 0.6 m sideways onto the wall beside it, unseen."""
-        s = self.settings
+    def _note_progress(self) -> None:
+        """Each step the operator's direction is not open: has the vehicle got progress_m further (by its
+        odometry) since the last time it had? Then both clocks start again. A way followed for
+        stuck_after_s without that is no way (_way): one the plan finds but the motion rules will not
+        fly (the body stopped a few centimetres short of an edge, the active term pushing it back) held
+        a vehicle in a gap's mouth for 30 s with the camera ahead, never searching, while the
+        estimate's drift carried it 0.6 m sideways onto the wall beside it, unseen."""
         x, y = float(self.map.odometry[0]), float(self.map.odometry[1])
         if self._progress_from is None or math.hypot(x - self._progress_from[0],
-                                                     y - self._progress_from[1]) >= s.progress_m:
-            self._progress_from, self._stuck_s = (x, y), 0.0
+                                                     y - self._progress_from[1]) >= self.settings.progress_m:
+            self._progress_from, self._still_s, self._stuck_s = (x, y), 0.0, 0.0
         else:
-            self._stuck_s += self._dt_s
-        return self._stuck_s < s.stuck_after_s
+            self._still_s += self._dt_s
 
     def _forget_viewpoint(self) -> None:
-        """A way is known, or none is asked for: no viewpoint, and the time without a way starts again."""
+        """A way is known, or none is asked for: no viewpoint."""
         self._viewpoint_world = None
         self._exploring = False
-        self._blocked_s = 0.0
 
     def _nearest_gap_m(self, count: int) -> float:
         """The least distance from the vehicle to an occupied column (slice 0) less its half-diagonal."""
