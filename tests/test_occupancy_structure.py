@@ -262,6 +262,32 @@ def test_the_way_planner_matches_a_plain_dijkstra(seed: int, unknown_blocks: boo
         assert math.hypot(out[6], out[7]) >= 0.5 - 1e-9
 
 
+def test_a_way_that_gains_less_than_its_detour_costs_is_no_way() -> None:
+    """A pocket open only behind the vehicle, a wall beyond its front: the space between them is 1.2 m
+    nearer the goal but 9 m of path away (kappa times that is more): staying scores better, no way (a
+    vehicle followed such a way in a gap's mouth for 30 s, and drifted onto a wall)."""
+    def line(x0: float, y0: float, x1: float, y1: float) -> list[list[float]]:
+        n = round(math.hypot(x1 - x0, y1 - y0) / 0.05) + 1
+        return [[x0 + (x1 - x0) * t, y0 + (y1 - y0) * t, 0.05, 1, 0, 1, 0, 0] for t in np.linspace(0.0, 1.0, n)]
+
+    s = AvoidanceSettings()
+    avoidance = Avoidance(ObstacleMap())
+    out = np.empty(8)
+
+    def plan(cols: np.ndarray) -> np.ndarray:
+        ak.plan(cols, len(cols), s.plan_cell_m, s.plan_half_cells, 0.41, 0.7, s.soft_cost, s.unknown_cost, 2.5, 0.0,
+                math.nan, math.nan, s.keep_m, s.kappa, s.min_gain_m, s.soft_gain_m, s.lookahead_m, 0.5, True, 0.5,
+                avoidance._grid, avoidance._factor, avoidance._dist, avoidance._length, avoidance._pred,
+                avoidance._heap_cost, avoidance._heap_node, out)
+        return out
+
+    pocket = line(0.5, -0.8, 0.5, 0.8) + line(-2.0, 0.8, 0.5, 0.8) + line(-2.0, -0.8, 0.5, -0.8)
+    assert plan(np.array(pocket + line(1.7, -3.3, 1.7, 3.3)))[0] == 0.0
+    half = s.plan_half_cells
+    assert avoidance._length[half + 12, half] > 8.0  # reachable, round the back, 1.3 m from the goal
+    assert plan(np.array(pocket))[0] == 1.0  # with room beyond, the detour gains enough: a way
+
+
 def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
     """A wall 1.5 m ahead with a 1.4 m gap to the left and known free space: the way turns to the gap."""
     region = Region()
