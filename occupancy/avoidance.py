@@ -149,9 +149,9 @@ class AvoidanceSettings:
     viewpoints: bool = False
     """Where no way is seen free, go where the camera can see the next unknown space of the plan
     through unknown space too (_way; docs/occupancy.md, Viewpoints), and first out of an obstacle's
-    planning clearance. Off by default: it completes the 1.2 m zig-zag (0/5 -> 4/5) but the
-    remaining seed collided there after a minute's search beside a gap's edge, inside the camera's
-    blind range, where the estimate's drift carried the body onto it (and a 1.1 m door lost a seed)."""
+    planning clearance. Off by default: it completes the 1.2 m zig-zag (0/5 -> 5/5) but one seed
+    touches the second wall's end (-0.03 m) after searching near it, inside the camera's blind range,
+    where the estimate's drift moved its memory (and a 1.1 m door loses a seed: 4/5)."""
     view_extra_m: float = 0.3
     """A viewpoint (where the vehicle goes to see past what blocks it) lies at least the standoff plus
     this from the space it is to see: inside the camera's range, not at its edge."""
