@@ -52,8 +52,10 @@ def fly(world: World, command: CommandFn, duration_s: float, start_ned_m=(0.0, 0
         noise_m_per_m2: float = 0.002, invalid_fraction: float = 0.01, bof: BofSettings = BofSettings(),
         avoid: AvoidanceSettings = AvoidanceSettings(),
         frame_override: Callable[[int, np.ndarray], np.ndarray] | None = None, seed: int = 0,
-        on_frame: Callable[[float], None] | None = None) -> Flight:
-    """Fly `duration_s` of simulated time; `on_frame(t_s)` (if given) is called after every frame (progress)."""
+        on_frame: Callable[[float], None] | None = None,
+        on_map: Callable[[float, np.ndarray, ObstacleMap], None] | None = None) -> Flight:
+    """Fly `duration_s` of simulated time; `on_frame(t_s)` (if given) is called after every frame (progress),
+    `on_map(t_s, position_ned_m, obstacle_map)` too (what the map holds frame by frame, not only at the end)."""
     rng = np.random.default_rng(seed)
     renderer = DepthRenderer(camera, world, noise_m_per_m2, invalid_fraction, seed)
     obstacle_map = ObstacleMap(camera=camera, settings=bof)
@@ -90,6 +92,8 @@ def fly(world: World, command: CommandFn, duration_s: float, start_ned_m=(0.0, 0
         gaps.append(clearance(world, position, band))
         if on_frame is not None:
             on_frame(t)
+        if on_map is not None:
+            on_map(t, position, obstacle_map)
     return Flight(np.array(out_t), np.array(out_p), np.array(out_yaw), np.array(out_v), results, np.array(gaps),
                   obstacle_map)
 
