@@ -395,8 +395,9 @@ class AvoidanceConfig(Section):
                                "Off by default: it completes the 1.2 m zig-zag in 5 of 5 seeds, but one touches "
                                "a wall's end, -0.03 m (docs/occupancy.md, Viewpoints).", "-")
     stuck_after_s: float = setting(_AVOID.stuck_after_s, "A way followed this long without the vehicle getting "
-                                   "progress_m further counts as none: it holds and searches (the motion rules "
-                                   "would not fly it, and held still the estimate's drift is unseen).", "s",
+                                   "progress_m further counts as none for as long again: it holds and searches (the "
+                                   "motion rules would not fly it, and held still the estimate's drift is unseen), "
+                                   "then tries it again.", "s",
                                    gt=0.0, le=600.0)
     progress_m: float = setting(_AVOID.progress_m, "What counts as getting further along a way (odometry).", "m",
                                 gt=0.0, le=5.0)

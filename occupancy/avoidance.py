@@ -165,7 +165,8 @@ class AvoidanceSettings:
     zone of the plan) before it searches."""
     stuck_after_s: float = 5.0
     """A way followed this long without the vehicle getting `progress_m` further (by its odometry) is
-    no way: the vehicle holds and searches (and, with the viewpoints, first goes where it has room)."""
+    no way for as long again: the vehicle holds and searches (and, with the viewpoints, first goes where
+    it has room), then tries it again (never refused for good: the search may have made it flyable)."""
     progress_m: float = 0.2
     # The look (occupancy/look.py; its LookSettings hold the defaults and their meaning).
     look_rate_radps: float = _LOOK.rate_radps
@@ -382,8 +383,12 @@ class Avoidance:
         prev = self._h_from_world(*self._target_world) if self._target_world is not None else (math.nan, math.nan)
         self._note_progress()
         out = self._plan(count, goal_x, goal_y, prev, unknown_blocks=True)
-        if out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0) and self._stuck_s < s.stuck_after_s:
+        found = out[0] >= 0.5 and not (out[3] == 0.0 and out[4] == 0.0)
+        if found:
             self._stuck_s += self._dt_s
+            if self._stuck_s >= 2.0 * s.stuck_after_s:
+                self._stuck_s = 0.0  # held and searched as long as it was followed: tried again
+        if found and self._stuck_s < s.stuck_after_s:
             self._search = None
             self._forget_viewpoint()
             self._target_world = self._world_from_h(float(out[1]), float(out[2]))
@@ -444,10 +449,11 @@ class Avoidance:
     def _note_progress(self) -> None:
         """Each step the operator's direction is not open: has the vehicle got progress_m further (by its
         odometry) since the last time it had? Then both clocks start again. A way followed for
-        stuck_after_s without that is no way (_way): one the plan finds but the motion rules will not
-        fly (the body stopped a few centimetres short of an edge, the active term pushing it back) held
-        a vehicle in a gap's mouth for 30 s with the camera ahead, never searching, while the
-        estimate's drift carried it 0.6 m sideways onto the wall beside it, unseen."""
+        stuck_after_s without that is no way for as long again (_way): one the plan finds but the motion
+        rules will not fly (the body stopped a few centimetres short of an edge, the active term pushing
+        it back; met with an interim planner) held a vehicle in a gap's mouth for 30 s with the camera
+        ahead, never searching, while the estimate's drift carried it 0.6 m sideways onto the wall
+        beside it, unseen."""
         x, y = float(self.map.odometry[0]), float(self.map.odometry[1])
         if self._progress_from is None or math.hypot(x - self._progress_from[0],
                                                      y - self._progress_from[1]) >= self.settings.progress_m:

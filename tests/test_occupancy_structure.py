@@ -304,8 +304,9 @@ def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
 
 def test_a_way_the_vehicle_does_not_get_on_along_is_given_up_for_a_search() -> None:
     """The gap of the test above, but the vehicle does not move (what the motion rules or the active term
-    would not fly, the estimate says it did not fly): after stuck_after_s the way counts as none, so the
-    vehicle holds and the camera searches; moving (the map told of the motion), it keeps the way."""
+    would not fly, the estimate says it did not fly): after stuck_after_s the way counts as none for as
+    long again, so the vehicle holds and the camera searches, then the way is tried again (never refused
+    for good); moving (the map told of the motion), it keeps the way."""
     def flight(moving: bool) -> list[bool]:
         region = Region()
         obstacle_map = ObstacleMap(region)
@@ -316,7 +317,7 @@ def test_a_way_the_vehicle_does_not_get_on_along_is_given_up_for_a_search() -> N
         obstacle_map.known[~wall] = 1.0
         avoidance = Avoidance(obstacle_map)
         blocked = []
-        for _ in range(round(7.0 * 30)):
+        for _ in range(round(12.0 * 30)):
             result = avoidance.step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 1 / 30, 1.0)
             blocked.append(result.blocked)
             if moving:
@@ -326,7 +327,7 @@ def test_a_way_the_vehicle_does_not_get_on_along_is_given_up_for_a_search() -> N
     settings = AvoidanceSettings()
     still = flight(moving=False)
     onset = round(settings.stuck_after_s * 30)
-    assert not any(still[:onset - 1]) and all(still[onset + 1:])
+    assert not any(still[:onset - 1]) and all(still[onset + 1:2 * onset - 1]) and not any(still[2 * onset + 1:])
     assert not any(flight(moving=True))
 
 
