@@ -323,9 +323,7 @@ class Avoidance:
     def reset(self) -> None:
         self._previous_offset = 0.0
         self._previous_output[:] = 0.0
-        self._target_world = None
-        self._forget_viewpoint()
-        self._progress_from = None
+        self._forget_the_way()
         self.look.reset()
 
     # ---------------------------------------------------------------- the map around the vehicle
@@ -461,6 +459,13 @@ class Avoidance:
         else:
             self._still_s += self._dt_s
 
+    def _forget_the_way(self) -> None:
+        """No way is asked for (the command open, none given, a reset): no target, no viewpoint, and
+        progress is measured afresh from the next time one is."""
+        self._target_world = None
+        self._forget_viewpoint()
+        self._progress_from = None
+
     def _forget_viewpoint(self) -> None:
         """A way is known, or none is asked for: no viewpoint."""
         self._viewpoint_world = None
@@ -529,9 +534,7 @@ class Avoidance:
             way, open_way = self._way(count, heading)
         else:
             way, open_way = heading, True
-            self._target_world = None
-            self._forget_viewpoint()
-            self._progress_from = None
+            self._forget_the_way()
         # Candidates: direction d, scale, climb c (plus stops for each climb).
         offsets = _wrap(self._directions - heading)
         allowed_dir = np.abs(offsets) <= math.radians(s.max_deflection_deg) + 1e-9
@@ -639,9 +642,7 @@ class Avoidance:
         else:
             passive = np.zeros(3)
             self._previous_offset = 0.0
-            self._target_world = None
-            self._forget_viewpoint()
-            self._progress_from = None
+            self._forget_the_way()
         region = m.region
         ax, ay = k.repulsion(m.prob, m.pose, region.restricted_rho_m, region.boundary_width_m,
                              region.restricted_z_min_m, region.restricted_z_max_m, s.active_p_min, s.active_gain_mps,

@@ -288,8 +288,8 @@ def test_a_way_that_gains_less_than_its_detour_costs_is_no_way() -> None:
     assert plan(np.array(pocket))[0] == 1.0  # with room beyond, the detour gains enough: a way
 
 
-def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
-    """A wall 1.5 m ahead with a 1.4 m gap to the left and known free space: the way turns to the gap."""
+def wall_with_a_gap() -> ObstacleMap:
+    """A wall 1.5 m ahead with a 1.4 m gap to the left (+y), everything else known free."""
     region = Region()
     obstacle_map = ObstacleMap(region)
     c = region.centres_h()
@@ -297,7 +297,12 @@ def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
         & (np.abs(c[..., 2]) < 1.0)
     obstacle_map.prob[wall] = 0.95
     obstacle_map.known[~wall] = 1.0
-    result = Avoidance(obstacle_map).step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 0.033, 1.0)
+    return obstacle_map
+
+
+def test_the_way_goes_through_a_gap_in_a_wall_seen_free() -> None:
+    """A wall 1.5 m ahead with a 1.4 m gap to the left and known free space: the way turns to the gap."""
+    result = Avoidance(wall_with_a_gap()).step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 0.033, 1.0)
     assert not result.blocked and result.way_offset_rad > math.radians(10)  # toward +y: the gap
     assert result.passive_h_mps[1] > 0.0
 
@@ -308,13 +313,7 @@ def test_a_way_the_vehicle_does_not_get_on_along_is_given_up_for_a_search() -> N
     long again, so the vehicle holds and the camera searches, then the way is tried again (never refused
     for good); moving (the map told of the motion), it keeps the way."""
     def flight(moving: bool) -> list[bool]:
-        region = Region()
-        obstacle_map = ObstacleMap(region)
-        c = region.centres_h()
-        wall = (np.abs(c[..., 0] - 1.5) < 0.06) & ((c[..., 1] > -2.5) & (c[..., 1] < 0.3) | (c[..., 1] > 1.7)) \
-            & (np.abs(c[..., 2]) < 1.0)
-        obstacle_map.prob[wall] = 0.95
-        obstacle_map.known[~wall] = 1.0
+        obstacle_map = wall_with_a_gap()
         avoidance = Avoidance(obstacle_map)
         blocked = []
         for _ in range(round(12.0 * 30)):
