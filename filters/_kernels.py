@@ -586,3 +586,22 @@ def zero_velocity_update(est, P, sigma_v, d_ground, sigma_d):
         Rm[i, i] = sigma_v * sigma_v
     Rm[3, 3] = sigma_d * sigma_d
     return kf_update(est[E_X:E_X + 7], P, n, z, H, Rm, 4, 0.0)
+
+
+# ---- batch output columns (imu_batch)
+O_ROLL, O_PITCH, O_YAW_RATE, O_VX, O_VY, O_VZ, O_D = range(7)
+OUT_SIZE = 7
+
+
+@kernel
+def imu_batch(buf, t_s, accel, gyro, motors_off, out):
+    """imu_sample over rows of (t_s, accel, gyro), one kernel loop (log replay, tests); out row i is the
+    state after sample i (O_* columns). Receive time = sample time."""
+    for i in range(t_s.shape[0]):
+        imu_sample(buf, t_s[i], t_s[i], accel[i, 0], accel[i, 1], accel[i, 2], gyro[i, 0], gyro[i, 1], gyro[i, 2],
+                   motors_off)
+        out[i, O_ROLL] = buf[E_ROLL]
+        out[i, O_PITCH] = buf[E_PITCH]
+        out[i, O_YAW_RATE] = buf[E_YAW_RATE]
+        for j in range(4):
+            out[i, O_VX + j] = buf[E_X + j]

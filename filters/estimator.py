@@ -108,6 +108,18 @@ class VehicleState:
 
 
 @dataclass(frozen=True, slots=True)
+class ImuBatch:
+    """The state after each sample of an `Estimator.imu_batch` call (arrays of one row per sample)."""
+
+    roll_rad: np.ndarray
+    pitch_rad: np.ndarray
+    yaw_rate_radps: np.ndarray
+    velocity_h_mps: np.ndarray
+    """(n, 3), H, z down."""
+    ground_distance_m: np.ndarray
+
+
+@dataclass(frozen=True, slots=True)
 class EstimatorHealth:
     """What the daemon needs to decide whether the estimate can be flown on."""
 
@@ -236,6 +248,23 @@ class Estimator:
         """
         k.imu_sample(self._buf, t_s, t_rx_s, accel_q_mps2[0], accel_q_mps2[1], accel_q_mps2[2],
                      gyro_q_radps[0], gyro_q_radps[1], gyro_q_radps[2], motors_off)
+
+    def imu_batch(self, t_s: np.ndarray, accel_q_mps2: np.ndarray, gyro_q_radps: np.ndarray,
+                  motors_off: bool) -> ImuBatch:
+        """Many IMU samples in one kernel loop, exactly as many `imu` calls (receive time = sample time):
+        t_s (n,) FC time, accel and gyro (n, 3) in Q. Between two batches, call flow/sonar/lift_off as
+        they happen (a log replay splits its IMU stream at each such event)."""
+        t = np.ascontiguousarray(t_s, dtype=np.float64)
+        accel = np.ascontiguousarray(accel_q_mps2, dtype=np.float64)
+        gyro = np.ascontiguousarray(gyro_q_radps, dtype=np.float64)
+        n = t.shape[0]
+        if t.ndim != 1 or accel.shape != (n, 3) or gyro.shape != (n, 3):
+            raise ValueError(f"imu_batch needs t (n,), accel and gyro (n, 3); got {t.shape}, {accel.shape}, "
+                             f"{gyro.shape}")
+        out = np.empty((n, k.OUT_SIZE))
+        k.imu_batch(self._buf, t, accel, gyro, bool(motors_off), out)
+        return ImuBatch(out[:, k.O_ROLL], out[:, k.O_PITCH], out[:, k.O_YAW_RATE], out[:, k.O_VX:k.O_VZ + 1],
+                        out[:, k.O_D])
 
     def flow(self, t_rx_s: float, rate_x_per_s: float, rate_y_per_s: float, quality: int) -> bool:
         """Rotation-compensated flow converted to v_q / range (1/s); True if it was used."""

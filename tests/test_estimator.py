@@ -164,3 +164,22 @@ def test_a_long_imu_gap_lets_the_flow_re_anchor_the_velocity():
     health = estimator.health(i * 0.002)
     assert health.gap_resets == 1 and health.flow_rejected == 0
     assert abs(estimator.state().velocity_h_mps[0]) < 0.05
+
+
+def test_a_batch_of_imu_samples_is_exactly_as_many_single_calls():
+    rng = np.random.default_rng(3)
+    n = 1500
+    t = np.arange(n) * 0.004 + 0.5
+    t[700:] += 0.3  # a gap inside the batch
+    accel = np.tile([0.3, -0.2, -G], (n, 1)) + rng.normal(0, 0.2, (n, 3))
+    gyro = rng.normal(0, 0.05, (n, 3))
+    batched, single = Estimator(), Estimator()
+    for est in (batched, single):
+        est.lift_off()
+    out = batched.imu_batch(t, accel, gyro, motors_off=False)
+    for i in range(n):
+        single.imu(t[i], t[i], tuple(accel[i]), tuple(gyro[i]), motors_off=False)
+    assert batched.state() == single.state()
+    assert out.roll_rad[-1] == single.state().roll_rad and out.velocity_h_mps.shape == (n, 3)
+    with pytest.raises(ValueError, match="imu_batch needs"):
+        batched.imu_batch(t, accel[:10], gyro, motors_off=False)
