@@ -505,23 +505,56 @@ _E = EstimatorSettings()
 class CalibrationConfig(Section):
     """IMU calibration of model (3)-(4); `companiond calibrate accel` writes accel_scale and accel_offset_g."""
 
-    accel_scale: Scale3 = setting(_E.accel_scale, "Accelerometer scale b_as per axis (paper Table I).", "-")
-    accel_offset_g: OffsetG3 = setting(_E.accel_offset_g, "Accelerometer offset b_ao per axis (Table I).", "g")
+    accel_scale: Scale3 = setting(_E.accel_scale, "Accelerometer scale b_as per axis (1: no correction; the "
+                                  "paper's Table I is [0.9963, 1.0053, 1.0098], for its own board only).", "-")
+    accel_offset_g: OffsetG3 = setting(_E.accel_offset_g, "Accelerometer offset b_ao per axis (Table I: "
+                                       "[0.0028, 0.0096, 0.0517]).", "g")
+    fc_calibrated: bool = setting(_E.fc_calibrated, "The FC already sends calibrated accelerometer readings "
+                                  "(PX4, ArduPilot): without a correction here it is not reported uncalibrated.",
+                                  "-")
     gyro_offset_radps: Rate3 = setting(_E.gyro_offset_radps, "Gyro offset used until the first on-ground "
                                        "average completes.", "rad/s")
 
 
+_RENAMED_ATTITUDE_KEYS = {
+    "complementary_gain": "a per-sample gain; set time_constant_s in seconds instead (0.0015 at 500 Hz = 1.33 s)",
+    "complementary_gain_ground": "set time_constant_ground_s in seconds instead (0.02 at 500 Hz = 0.1 s)",
+    "acceleration_compensation_tau_s": "removed (it only ever echoed flow corrections); the accelerometer is "
+                                       "discounted while |f| departs from g: accel_trusted_within_g",
+    "acceleration_compensation_max_mps2": "removed with acceleration_compensation_tau_s",
+}
+
+
 class AttitudeConfig(Section):
-    complementary_gain: float = setting(_E.complementary_gain, "alpha of (11) per IMU sample, in flight.", "-",
-                                        gt=0.0, le=0.1)
-    complementary_gain_ground: float = setting(_E.complementary_gain_ground,
-                                               "alpha on the ground, where the vehicle is static.", "-", gt=0.0, le=0.5)
-    acceleration_compensation_tau_s: float = setting(
-        _E.acceleration_compensation_tau_s, "Low-pass of the estimated acceleration removed from the tilt "
-        "reference (10); 0 keeps the paper's a_q = 0 assumption.", "s", ge=0.0, le=5.0)
-    acceleration_compensation_max_mps2: float = setting(
-        _E.acceleration_compensation_max_mps2, "Bound on each axis of that acceleration estimate.", "m/s^2",
-        ge=0.1, le=20.0)
+    """The complementary filter (7)-(11), as time constants (any IMU rate)."""
+
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, data: Any) -> Any:
+        if isinstance(data, dict):
+            for key, hint in _RENAMED_ATTITUDE_KEYS.items():
+                if key in data:
+                    raise ValueError(f"{key} is no longer a setting: {hint}")
+        return data
+
+    time_constant_s: float = setting(_E.time_constant_s, "Time constant of the complementary filter (11) in "
+                                     "flight: the per-step gain is dt / (tau + dt), at any IMU rate.", "s",
+                                     gt=0.0, le=100.0)
+    time_constant_ground_s: float = setting(_E.time_constant_ground_s, "On the ground while still: the vehicle "
+                                            "is static, the accelerometer is trusted more.", "s", gt=0.0, le=100.0)
+    still_s: float = setting(_E.still_s, "On the ground, motors off, this long without the gyro window seeing "
+                             "motion counts as still.", "s", ge=0.0, le=60.0)
+    accel_trusted_within_g: float = setting(_E.accel_trusted_within_g, "The accelerometer's tilt gets full weight "
+                                            "while | |f| - g | is below this fraction of g...", "g", ge=0.0, le=1.0)
+    accel_ignored_beyond_g: float = setting(_E.accel_ignored_beyond_g, "...and none beyond this (linear between).",
+                                            "g", gt=0.0, le=2.0)
+
+    @model_validator(mode="after")
+    def _trust_band(self) -> AttitudeConfig:
+        if self.accel_ignored_beyond_g <= self.accel_trusted_within_g:
+            raise ValueError(f"accel_ignored_beyond_g ({self.accel_ignored_beyond_g:g}) must exceed "
+                             f"accel_trusted_within_g ({self.accel_trusted_within_g:g})")
+        return self
 
 
 class VelocityConfig(Section):
@@ -551,8 +584,8 @@ class VelocityConfig(Section):
                                           "rate.", "s", gt=0.0, le=5.0)
     sonar_gate_chi2: float = setting(_E.sonar_gate_chi2, "Chi-square gate on the sonar innovation; 0 disables.",
                                      "-", ge=0.0, le=1000.0)
-    max_dt_s: float = setting(_E.max_dt_s, "Longest IMU step integrated; longer gaps are counted.", "s",
-                              gt=0.0, le=0.5)
+    max_dt_s: float = setting(_E.max_dt_s, "Longest IMU step integrated whole (the gyro at the new sample's "
+                              "rate); a longer gap counts as this long.", "s", gt=0.0, le=5.0)
     gap_reset_s: float = setting(_E.gap_reset_s, "An IMU gap this long re-inflates the velocity and distance "
                                  "covariances (the prediction across it is meaningless).", "s", gt=0.0, le=10.0)
 

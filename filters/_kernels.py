@@ -34,8 +34,12 @@ E_WIN_ACC_MIN = 29
 E_WIN_ACC_MAX = 30
 E_F = 31  # 3: bias-corrected specific force (5a), Q
 E_W = 34  # 3: bias-corrected angular rate (5b), Q
-E_V_PREV = 37  # 3: KF velocity after the previous predict
-E_ACC_H = 40  # 3: low-passed derivative of the KF velocity, H (the vehicle's estimated acceleration)
+E_WIN_TIME = 37  # s accumulated in the current gyro-offset window
+E_STILL_S = 38  # s the gyro window has run without seeing motion (on the ground, motors off), else 0
+E_TRUST = 39  # weight (0-1) given to the accelerometer's tilt at the last sample
+E_GAP_LONGEST = 40  # s, the longest IMU step seen beyond P_GAP_DT
+E_CAL_SOURCE = 41  # gyro offset: 0 = initial setting only, 1 = learned here, 2 = restored from a saved state
+E_SPARE = 42
 E_T = 43  # FC time of the last IMU sample, s (NaN before the first)
 E_T_RX = 44  # local receive time of the last IMU sample, s
 E_IMU_COUNT = 45
@@ -49,19 +53,19 @@ EST_SIZE = 59
 # ---- params: constants
 P_ACC_SCALE = 0  # 3
 P_ACC_OFF = 3  # 3, m/s^2
-P_ALPHA = 6
+P_TAU = 6  # s, complementary-filter time constant in flight (and on the ground while not still)
 P_G = 7
 P_SIGMA_ACC_XY = 8  # m/s^2, horizontal acceleration input noise
 P_SIGMA_ACC_Z = 9  # m/s^2
 P_SIGMA_D_RATE = 10  # m/s, ground-distance process noise (floor steps)
 P_SIGMA_BIAS = 11  # m/s^2/sqrt(s), accelerometer-offset random walk
-P_WIN_N = 12  # samples in the gyro-offset average
+P_WIN_S = 12  # s, length of the gyro-offset average
 P_WIN_GYRO_SPREAD = 13  # rad/s, peak-to-peak limit per axis while averaging
 P_WIN_ACC_SPREAD = 14  # m/s^2, peak-to-peak limit of |a| while averaging
-P_ALPHA_GROUND = 15  # complementary gain while on the ground (static: trust the accelerometer more)
-P_ACC_COMP_TAU = 16  # s, low-pass of the acceleration estimate removed from (10); 0 disables
-P_ACC_COMP_MAX = 17  # m/s^2, bound on each axis of that estimate (a velocity reset is not an acceleration)
-P_MAX_DT = 18  # s, longest step integrated
+P_TAU_GROUND = 15  # s, time constant on the ground while still (static: trust the accelerometer more)
+P_TRUST_LO = 16  # | |f| - g | / g up to which the accelerometer's tilt gets its full weight ...
+P_TRUST_HI = 17  # ... falling linearly to none at this
+P_MAX_DT = 18  # s, longest step integrated (a longer gap is integrated as this)
 P_ZUPT_EVERY = 19  # IMU samples between zero-velocity pseudo-measurements on the ground
 P_ZUPT_SIGMA = 20  # m/s
 P_CLEARANCE = 21  # m, ground distance when landed
@@ -69,7 +73,10 @@ P_CLEARANCE_SIGMA = 22  # m
 P_GAP_RESET = 23  # s: an IMU gap this long re-inflates the velocity and distance covariances ...
 P_RESET_SIGMA_V = 24  # m/s ... to these
 P_RESET_SIGMA_D = 25  # m
-PARAMS_SIZE = 26
+P_GAP_DT = 26  # s: a step longer than this is an IMU gap (counted)
+P_STILL_S = 27  # s of stillness on the ground before P_TAU_GROUND applies
+P_CORR_LIMIT = 28  # rad, largest tilt difference (10) - prediction that (11) acts on
+PARAMS_SIZE = 29
 
 # One buffer holds everything, so a per-sample call unboxes a single array; the scratch region
 # spares the per-sample kernel its temporary allocations.
@@ -99,6 +106,7 @@ def correct_imu(est, params, ax, ay, az, gx, gy, gz):
 @kernel
 def reset_gyro_window(est):
     est[E_WIN_COUNT] = 0.0
+    est[E_WIN_TIME] = 0.0
     for i in range(3):
         est[E_WIN_SUM + i] = 0.0
         est[E_WIN_MIN + i] = np.inf
@@ -108,8 +116,9 @@ def reset_gyro_window(est):
 
 
 @kernel
-def gyro_window_step(est, params, ax, ay, az, gx, gy, gz):
-    """Average raw gyro over tau_s while still; restart on movement; never learn while moving."""
+def gyro_window_step(est, params, dt, ax, ay, az, gx, gy, gz):
+    """Average raw gyro over tau_s (of sample time, whatever the rate) while still; restart on movement;
+    never learn while moving."""
     g = (gx, gy, gz)
     for i in range(3):
         est[E_WIN_SUM + i] += g[i]
@@ -119,6 +128,7 @@ def gyro_window_step(est, params, ax, ay, az, gx, gy, gz):
     est[E_WIN_ACC_MIN] = min(est[E_WIN_ACC_MIN], norm)
     est[E_WIN_ACC_MAX] = max(est[E_WIN_ACC_MAX], norm)
     est[E_WIN_COUNT] += 1.0
+    est[E_WIN_TIME] += dt
     moved = est[E_WIN_ACC_MAX] - est[E_WIN_ACC_MIN] > params[P_WIN_ACC_SPREAD]
     for i in range(3):
         if est[E_WIN_MAX + i] - est[E_WIN_MIN + i] > params[P_WIN_GYRO_SPREAD]:
@@ -126,41 +136,48 @@ def gyro_window_step(est, params, ax, ay, az, gx, gy, gz):
     if moved:
         reset_gyro_window(est)
         return WINDOW_RESTARTED
-    if est[E_WIN_COUNT] >= params[P_WIN_N]:
+    if est[E_WIN_TIME] >= params[P_WIN_S] * (1.0 - 1e-9) and est[E_WIN_COUNT] >= 2.0:  # sum of dt rounds
         for i in range(3):
             est[E_GYRO_OFF + i] = est[E_WIN_SUM + i] / est[E_WIN_COUNT]
         est[E_GYRO_CAL] = 1.0
+        est[E_CAL_SOURCE] = 1.0
         reset_gyro_window(est)
         return WINDOW_COMPLETED
     return WINDOW_ACCUMULATING
 
 
 @kernel
+def accel_trust(est, params):
+    """Weight of the accelerometer's tilt: 1 while the specific force is within P_TRUST_LO g of g, none
+    beyond P_TRUST_HI g, linear between. Far from g the vehicle accelerates (or is shaken): the
+    accelerometer then does not point along gravity."""
+    fx, fy, fz = est[E_F + 0], est[E_F + 1], est[E_F + 2]
+    g = params[P_G]
+    departure = abs(math.sqrt(fx * fx + fy * fy + fz * fz) - g) / g
+    lo, hi = params[P_TRUST_LO], params[P_TRUST_HI]
+    if departure <= lo:
+        return 1.0
+    if departure >= hi:
+        return 0.0
+    return (hi - departure) / (hi - lo)
+
+
+@kernel
 def complementary_step(est, params, dt):
-    """(7)-(11): integrate D(eta) w_bar, blend with the accelerometer tilt (10) by alpha.
+    """(7)-(11): integrate D(eta) w_bar, blend with the accelerometer tilt (10).
 
-    On the ground (7-state form) the vehicle is static, so a larger gain converges the tilt within
-    a fraction of a second; otherwise the tilt error left by the uncalibrated gyro of the first
-    seconds would be learned as accelerometer offsets and carried into flight.
-
-    In flight, (10) assumes a_q = 0; when P_ACC_COMP_TAU > 0 the estimated acceleration (the
-    low-passed derivative of the KF velocity, E_ACC_H) is first removed from the specific force,
-    f_gravity = a_bar - R^T a_h, so that the tilt reference stays gravity while the vehicle
-    accelerates. Its long-run mean is zero (the velocity is bounded), so the absolute reference
-    is still the accelerometer's.
+    The blend is a time constant, not a per-sample gain: alpha = w dt / (tau + dt) for this step's dt,
+    so the filter is the same at any IMU rate and across gaps. tau is P_TAU_GROUND on the ground
+    while the vehicle has been still for P_STILL_S (the gyro offset is not learned yet in the first
+    seconds; a slow filter would leave a tilt error the 7-state form learns as accelerometer offsets
+    and carries into flight), else P_TAU. w = accel_trust: (10) assumes a_q = 0, so the reference is
+    discounted while the specific force departs from g.
     """
     fx, fy, fz = est[E_F + 0], est[E_F + 1], est[E_F + 2]
     on_ground = est[E_N] == 7.0
-    initialised = est[E_ATT_INIT] != 0.0
-    if not on_ground and params[P_ACC_COMP_TAU] > 0.0 and initialised:
-        a0, a1, a2 = est[E_ACC_H + 0], est[E_ACC_H + 1], est[E_ACC_H + 2]
-        r = E_R
-        fx -= est[r + 0] * a0 + est[r + 3] * a1 + est[r + 6] * a2
-        fy -= est[r + 1] * a0 + est[r + 4] * a1 + est[r + 7] * a2
-        fz -= est[r + 2] * a0 + est[r + 5] * a1 + est[r + 8] * a2
     roll_acc = math.atan2(-fy, -fz)
     pitch_acc = math.atan2(fx, math.sqrt(fy * fy + fz * fz))
-    if not initialised:
+    if est[E_ATT_INIT] == 0.0:
         est[E_ROLL] = roll_acc
         est[E_PITCH] = pitch_acc
         est[E_ATT_INIT] = 1.0
@@ -174,9 +191,17 @@ def complementary_step(est, params, dt):
     roll_rate = wx + sr * tp * wy + cr * tp * wz
     pitch_rate = cr * wy - sr * wz
     est[E_YAW_RATE] = (sr * wy + cr * wz) / cp
-    alpha = params[P_ALPHA_GROUND] if on_ground else params[P_ALPHA]
-    est[E_ROLL] = (1.0 - alpha) * (roll + roll_rate * dt) + alpha * roll_acc
-    est[E_PITCH] = (1.0 - alpha) * (pitch + pitch_rate * dt) + alpha * pitch_acc
+    still = on_ground and est[E_STILL_S] >= params[P_STILL_S]
+    tau = params[P_TAU_GROUND] if still else params[P_TAU]
+    trust = accel_trust(est, params)
+    est[E_TRUST] = trust
+    alpha = trust * dt / (tau + dt) if dt > 0.0 else 0.0
+    # (11) as a correction, limited to P_CORR_LIMIT: a short acceleration (a hand carrying the board,
+    # a gust) moves the accelerometer's tilt far, and is zero-mean; a slow error is still corrected.
+    limit = params[P_CORR_LIMIT]
+    roll_pred, pitch_pred = roll + roll_rate * dt, pitch + pitch_rate * dt
+    est[E_ROLL] = roll_pred + alpha * min(max(roll_acc - roll_pred, -limit), limit)
+    est[E_PITCH] = pitch_pred + alpha * min(max(pitch_acc - pitch_pred, -limit), limit)
     store_rotation(est)
 
 
@@ -203,22 +228,6 @@ def load_rotation(est, R):
     for i in range(3):
         for j in range(3):
             R[i, j] = est[E_R + 3 * i + j]
-
-
-@kernel
-def track_acceleration(est, params, dt):
-    """Low-pass the KF velocity's change since the previous sample (flow corrections included)."""
-    tau = params[P_ACC_COMP_TAU]
-    if est[E_N] == 7.0 or tau <= 0.0 or dt <= 0.0:
-        for i in range(3):
-            est[E_ACC_H + i] = 0.0
-            est[E_V_PREV + i] = est[E_X + i]
-        return
-    w = dt / (tau + dt)
-    bound = params[P_ACC_COMP_MAX]
-    for i in range(3):
-        derivative = min(max((est[E_X + i] - est[E_V_PREV + i]) / dt, -bound), bound)
-        est[E_ACC_H + i] += w * (derivative - est[E_ACC_H + i])
 
 
 @kernel
@@ -485,38 +494,49 @@ def reinflate(buf, state, sigma):
 def imu_sample(buf, t_s, t_rx_s, ax, ay, az, gx, gy, gz, motors_off):
     """One IMU sample: dt from the FC clock and validity, (5) bias correction, the gyro-offset
     window (on the ground, motors off), (7)-(11) attitude, (14) predict, and on the ground the
-    zero-velocity pseudo-measurement every P_ZUPT_EVERY samples."""
+    zero-velocity pseudo-measurement every P_ZUPT_EVERY samples.
+
+    A step longer than P_GAP_DT is a gap (counted): it is still integrated whole, at the new sample's
+    rates, up to P_MAX_DT (a rotation through a gap is kept, not cut to one nominal step); beyond
+    P_GAP_RESET the velocity and distance covariances are re-inflated. A step of zero or backwards
+    (a repeated or reset clock) integrates nothing and is counted.
+    """
     est = buf  # B_EST = 0: the est indices address the buffer directly, no view needed
     params = buf[B_PARAMS:B_SCRATCH]
     if not math.isfinite(ax + ay + az + gx + gy + gz):
         est[E_IMU_GAPS] += 1.0
         return
     last = est[E_T]
-    max_dt = params[P_MAX_DT]
     if math.isnan(last):
         dt = 0.0
     else:
         dt = t_s - last
-        if not (0.0 < dt <= max_dt):
+        if dt <= 0.0:
             est[E_IMU_GAPS] += 1.0
+            dt = 0.0
+        elif dt > params[P_GAP_DT]:
+            est[E_IMU_GAPS] += 1.0
+            est[E_GAP_LONGEST] = max(est[E_GAP_LONGEST], dt)
             if dt > params[P_GAP_RESET]:
                 # The prediction across a stalled link is meaningless: let flow and sonar re-anchor it.
                 for i in range(4):
                     reinflate(buf, i, params[P_RESET_SIGMA_V] if i < 3 else params[P_RESET_SIGMA_D])
                 est[E_GAP_RESETS] += 1.0
-            dt = min(max(dt, 0.0), max_dt)
+            dt = min(dt, params[P_MAX_DT])
     est[E_T] = t_s
     est[E_T_RX] = t_rx_s
     on_ground = est[E_N] == 7.0
     if on_ground and motors_off:
-        if gyro_window_step(est, params, ax, ay, az, gx, gy, gz) == WINDOW_RESTARTED:
+        if gyro_window_step(est, params, dt, ax, ay, az, gx, gy, gz) == WINDOW_RESTARTED:
             est[E_WIN_RESTARTS] += 1.0
+            est[E_STILL_S] = 0.0
+        else:
+            est[E_STILL_S] += dt
+    else:
+        est[E_STILL_S] = 0.0
     correct_imu(est, params, ax, ay, az, gx, gy, gz)
-    track_acceleration(est, params, dt)
     complementary_step(est, params, dt)
     predict_in_place(buf, params, dt)
-    for i in range(3):
-        est[E_V_PREV + i] = est[E_X + i]
     est[E_IMU_COUNT] += 1.0
     if on_ground:
         est[E_GROUND_TIME] += dt

@@ -28,22 +28,34 @@ STANDARD_GRAVITY_MPS2 = 9.80665
 class EstimatorSettings:
     """Every constant of the estimator (built from the `[estimator]` config section)."""
 
-    accel_scale: Vector3 = (0.9963, 1.0053, 1.0098)
-    """b_as of (3), dimensionless (paper Table I)."""
-    accel_offset_g: Vector3 = (0.0028, 0.0096, 0.0517)
-    """b_ao of (3), in g (paper Table I)."""
+    accel_scale: Vector3 = (1.0, 1.0, 1.0)
+    """b_as of (3), dimensionless. No correction by default: the paper's Table I belongs to its own
+    MPU6000 and biased every other IMU tried (`companiond calibrate accel` measures yours)."""
+    accel_offset_g: Vector3 = (0.0, 0.0, 0.0)
+    """b_ao of (3), in g."""
+    fc_calibrated: bool = False
+    """The FC sends calibrated accelerometer readings (PX4, ArduPilot): no correction is needed, and
+    none configured is not reported as uncalibrated."""
     gyro_offset_radps: Vector3 = (0.0, 0.0, 0.0)
     """Initial b_wo until the first on-ground average completes."""
     g_mps2: float = STANDARD_GRAVITY_MPS2
     imu_rate_hz: float = 500.0
-    complementary_gain: float = 0.0015
-    """alpha of (11), per sample, in flight (about 1.3 s time constant at 500 Hz)."""
-    complementary_gain_ground: float = 0.02
-    """alpha on the ground, where the vehicle is static (0.1 s)."""
-    acceleration_compensation_tau_s: float = 0.1
-    """Low-pass of the estimated acceleration removed from the tilt reference (10); 0 = the paper's
-    a_q = 0 assumption."""
-    acceleration_compensation_max_mps2: float = 3.0
+    """The FC's nominal IMU rate: a step longer than 2.5 periods counts as a gap."""
+    time_constant_s: float = 1.33
+    """Of the complementary filter (11) in flight: alpha = dt / (tau + dt) per step, whatever the rate
+    (the paper's per-sample gain of 0.0015 at 500 Hz)."""
+    time_constant_ground_s: float = 0.1
+    """On the ground while still (still_s): the vehicle is static, trust the accelerometer more."""
+    still_s: float = 0.5
+    """On the ground with the motors off, this long without the gyro window seeing motion counts as still."""
+    accel_trusted_within_g: float = 0.1
+    """The accelerometer's tilt gets its full weight while | |f| - g | is below this fraction of g ..."""
+    correction_limit_deg: float = 1.0
+    """(11) acts on the difference between the accelerometer's tilt and the prediction limited to this:
+    a short acceleration moves the accelerometer's tilt far (and averages out); a slow error is
+    corrected all the same (at up to this / time_constant_s per second)."""
+    accel_ignored_beyond_g: float = 0.2
+    """... and none beyond this (linear between): far from g the vehicle accelerates or is shaken."""
     sigma_accel_xy_mps2: float = 2.0
     sigma_accel_z_mps2: float = 1.0
     sigma_d_rate_mps: float = 0.02
@@ -70,7 +82,8 @@ class EstimatorSettings:
     """tau_s of section IV-A."""
     gyro_spread_radps: float = 0.05
     accel_spread_mps2: float = 1.5
-    max_dt_s: float = 0.02
+    max_dt_s: float = 1.0
+    """Longest IMU step integrated whole (gyro at the new sample's rate); longer gaps count as this."""
     gap_reset_s: float = 0.25
     """An IMU gap this long (the link stalled, the FC reset) leaves the prediction meaningless: the
     velocity and distance covariances are re-inflated so that flow and sonar re-anchor the state
@@ -168,19 +181,22 @@ class Estimator:
         self._params = p = self._buf[k.B_PARAMS:k.B_SCRATCH]
         p[k.P_ACC_SCALE: k.P_ACC_SCALE + 3] = s.accel_scale
         p[k.P_ACC_OFF: k.P_ACC_OFF + 3] = np.asarray(s.accel_offset_g) * s.g_mps2
-        p[k.P_ALPHA] = s.complementary_gain
-        p[k.P_ALPHA_GROUND] = s.complementary_gain_ground
-        p[k.P_ACC_COMP_TAU] = s.acceleration_compensation_tau_s
-        p[k.P_ACC_COMP_MAX] = s.acceleration_compensation_max_mps2
+        p[k.P_TAU] = s.time_constant_s
+        p[k.P_TAU_GROUND] = s.time_constant_ground_s
+        p[k.P_STILL_S] = s.still_s
+        p[k.P_CORR_LIMIT] = math.radians(s.correction_limit_deg)
+        p[k.P_TRUST_LO] = s.accel_trusted_within_g
+        p[k.P_TRUST_HI] = max(s.accel_ignored_beyond_g, s.accel_trusted_within_g + 1e-9)
         p[k.P_G] = s.g_mps2
         p[k.P_SIGMA_ACC_XY] = s.sigma_accel_xy_mps2
         p[k.P_SIGMA_ACC_Z] = s.sigma_accel_z_mps2
         p[k.P_SIGMA_D_RATE] = s.sigma_d_rate_mps
         p[k.P_SIGMA_BIAS] = s.sigma_accel_offset_mps2_rtsec
-        p[k.P_WIN_N] = round(s.gyro_average_s * s.imu_rate_hz)
+        p[k.P_WIN_S] = s.gyro_average_s
         p[k.P_WIN_GYRO_SPREAD] = s.gyro_spread_radps
         p[k.P_WIN_ACC_SPREAD] = s.accel_spread_mps2
         p[k.P_MAX_DT] = s.max_dt_s
+        p[k.P_GAP_DT] = 2.5 / s.imu_rate_hz
         p[k.P_ZUPT_EVERY] = s.zero_velocity_every
         p[k.P_ZUPT_SIGMA] = s.zero_velocity_sigma_mps
         p[k.P_CLEARANCE] = s.ground_clearance_m

@@ -15,7 +15,7 @@ import numpy as np
 from drivers.fc.protocol import ACCEL_MPS2_PER_LSB, GYRO_RADPS_PER_LSB
 from drivers.px4flow.flow import body_flow_rates
 from filters.estimator import Estimator, EstimatorSettings
-from sim.imu_model import ImuErrorModel, ImuErrors
+from sim.imu_model import TABLE_I_ACCEL_OFFSET_G, TABLE_I_ACCEL_SCALE, ImuErrorModel, ImuErrors
 from sim.motion import ImuTruth, Playback, Vector3
 from sim.px4flow_model import Px4FlowErrors, Px4FlowModel
 from sim.trajectory import Truth
@@ -48,7 +48,12 @@ class EstimationRun:
         return np.column_stack([self.roll_rad - self.truth.roll_rad, self.pitch_rad - self.truth.pitch_rad])
 
 
-def fly(truth: Truth, settings: EstimatorSettings = EstimatorSettings(), imu_errors: ImuErrors = DRIFTED_IMU,
+CALIBRATED = EstimatorSettings(accel_scale=TABLE_I_ACCEL_SCALE, accel_offset_g=TABLE_I_ACCEL_OFFSET_G)
+"""The estimator as configured for the simulated board: its calibration is Table I (what `companiond
+calibrate accel` finds for it), the drift since then is left for (19)."""
+
+
+def fly(truth: Truth, settings: EstimatorSettings = CALIBRATED, imu_errors: ImuErrors = DRIFTED_IMU,
         flow_errors: Px4FlowErrors = Px4FlowErrors(), flow_rate_hz: float = 50.0, sonar_rate_hz: float = 10.0,
         seed: int = 1) -> EstimationRun:
     rate_hz = 1.0 / (truth.t_s[1] - truth.t_s[0])

@@ -19,15 +19,20 @@ def correct_imu(params, accel, gyro, gyro_offset):
     return accel_bar, np.asarray(gyro) - gyro_offset
 
 
-def complementary(roll, pitch, accel_bar, gyro_bar, alpha, dt, accel_h=None):
+def accel_trust(accel_bar, g, lo, hi):
+    """Weight of the accelerometer's tilt: 1 within lo g of g, 0 beyond hi g, linear between."""
+    departure = abs(float(np.linalg.norm(accel_bar)) - g) / g
+    return float(np.clip((hi - departure) / (hi - lo), 0.0, 1.0))
+
+
+def complementary(roll, pitch, accel_bar, gyro_bar, alpha, dt, limit=math.inf):
     f = accel_bar.copy()
-    if accel_h is not None:
-        f = f - R_h_from_q(roll, pitch).T @ accel_h
     roll_acc = math.atan2(-f[1], -f[2])
     pitch_acc = math.atan2(f[0], math.hypot(f[1], f[2]))
     rates = euler_rate_matrix(roll, pitch) @ gyro_bar
-    new_roll = (1 - alpha) * (roll + rates[0] * dt) + alpha * roll_acc
-    new_pitch = (1 - alpha) * (pitch + rates[1] * dt) + alpha * pitch_acc
+    roll_pred, pitch_pred = roll + rates[0] * dt, pitch + rates[1] * dt
+    new_roll = roll_pred + alpha * np.clip(roll_acc - roll_pred, -limit, limit)
+    new_pitch = pitch_pred + alpha * np.clip(pitch_acc - pitch_pred, -limit, limit)
     return new_roll, new_pitch, rates[2]
 
 

@@ -145,7 +145,7 @@ def test_a_filter_that_drifted_away_reacquires_the_flow():
     estimator.lift_off()
     i = feed(estimator, i, 500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
     from filters import _kernels as k
-    estimator._est[k.E_X] = estimator._est[k.E_V_PREV] = 1.5  # noqa: SLF001 - an error the gate would lock in
+    estimator._est[k.E_X] = 1.5  # noqa: SLF001 - an error the gate would lock in
     i = feed(estimator, i, 1000, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
     health = estimator.health(i * 0.002)
     assert health.flow_reacquisitions >= 1
@@ -158,7 +158,7 @@ def test_a_long_imu_gap_lets_the_flow_re_anchor_the_velocity():
     estimator.lift_off()
     i = feed(estimator, i, 500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
     from filters import _kernels as k
-    estimator._est[k.E_X] = estimator._est[k.E_V_PREV] = 0.8  # noqa: SLF001 - what a stalled link leaves behind
+    estimator._est[k.E_X] = 0.8  # noqa: SLF001 - what a stalled link leaves behind
     i += 1000  # 2 s without a sample
     i = feed(estimator, i, 100, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=0.08 + 1e-9)
     health = estimator.health(i * 0.002)
@@ -183,3 +183,74 @@ def test_a_batch_of_imu_samples_is_exactly_as_many_single_calls():
     assert out.roll_rad[-1] == single.state().roll_rad and out.velocity_h_mps.shape == (n, 3)
     with pytest.raises(ValueError, match="imu_batch needs"):
         batched.imu_batch(t, accel[:10], gyro, motors_off=False)
+
+
+def tilted_still(roll_rad: float) -> tuple[float, float, float]:
+    """The specific force (Q) of a vehicle at rest at this roll."""
+    return (0.0, -G * math.sin(roll_rad), -G * math.cos(roll_rad))
+
+
+@pytest.mark.parametrize("rate_hz", [30.0, 50.0, 190.0, 500.0])
+def test_the_attitude_time_constant_is_in_seconds_at_any_imu_rate(rate_hz):
+    # In flight, the estimate starts 0.5 degrees off the accelerometer's tilt (within the correction
+    # limit): after one time constant e^-1 of it is left, whatever the rate.
+    settings = dataclasses.replace(IDEAL, imu_rate_hz=rate_hz)
+    estimator = Estimator(settings)
+    truth = math.radians(3.0)
+    estimator.imu(0.0, 0.0, tilted_still(truth - math.radians(0.5)), (0.0, 0.0, 0.0), motors_off=False)
+    estimator.lift_off()
+    n = round(settings.time_constant_s * rate_hz)
+    for i in range(1, n + 1):
+        estimator.imu(i / rate_hz, i / rate_hz, tilted_still(truth), (0.0, 0.0, 0.0), motors_off=False)
+    left = (truth - estimator.state().roll_rad) / math.radians(0.5)
+    assert left == pytest.approx(math.exp(-1.0), abs=0.03)
+    assert estimator.health(n / rate_hz).imu_gaps == 0
+
+
+@pytest.mark.parametrize("gap_s", [0.02, 0.1, 0.5, 1.0])
+def test_a_rotation_through_an_imu_gap_is_kept(gap_s):
+    # Rolling at 0.5 rad/s, the link drops samples for gap_s: the step across the gap integrates the
+    # rotation whole (before, it was cut to 20 ms: 0.5 rad/s x 1 s lost 28 degrees, recovered only
+    # by the accelerometer over seconds).
+    estimator = Estimator(IDEAL)
+    estimator.lift_off()
+    rate, dt = 0.5, 0.002
+    t = 0.0
+    for _ in range(250):
+        estimator.imu(t, t, tilted_still(rate * t), (rate, 0.0, 0.0), motors_off=False)
+        t += dt
+    t += gap_s - dt
+    estimator.imu(t, t, tilted_still(rate * t), (rate, 0.0, 0.0), motors_off=False)
+    assert math.degrees(estimator.state().roll_rad - rate * t) == pytest.approx(0.0, abs=0.05)
+    health = estimator.health(t)
+    assert health.imu_gaps == 1 and health.gap_resets == (1 if gap_s > 0.25 else 0)
+
+
+def test_a_gap_longer_than_max_dt_is_integrated_as_max_dt_and_a_repeated_time_stamp_not_at_all():
+    estimator = Estimator(IDEAL)
+    estimator.lift_off()
+    estimator.imu(0.0, 0.0, tilted_still(0.0), (0.2, 0.0, 0.0), motors_off=False)
+    estimator.imu(3.0, 3.0, tilted_still(0.0), (0.2, 0.0, 0.0), motors_off=False)  # 3 s, max_dt 1 s
+    # 0.2 rad of roll over the first max_dt_s, less the accelerometer's (level) pull of that one step
+    assert 0.18 < estimator.state().roll_rad <= 0.2 * IDEAL.max_dt_s
+    before = estimator.state().roll_rad
+    estimator.imu(3.0, 3.0, tilted_still(0.0), (0.2, 0.0, 0.0), motors_off=False)  # repeated
+    assert estimator.state().roll_rad == before and estimator.health(3.0).imu_gaps == 2
+
+
+def test_a_short_acceleration_moves_the_attitude_little():
+    # A hand carrying the board accelerates it 1.5 m/s^2 sideways for 1 s: the accelerometer's tilt is
+    # 8.7 degrees off gravity for that second. The correction acts on at most correction_limit_deg of
+    # that difference, so the estimate moves by less than limit x 1 s / tau.
+    estimator = Estimator(IDEAL)
+    estimator.lift_off()
+    still = tilted_still(0.0)
+    shaken = (0.0, -1.5, -G)
+    t = 0.0
+    for i in range(1000):
+        estimator.imu(t, t, still if not 250 <= i < 750 else shaken, (0.0, 0.0, 0.0), motors_off=False)
+        t += 0.002
+        if i == 749:
+            worst = abs(math.degrees(estimator.state().roll_rad))
+    assert worst < IDEAL.correction_limit_deg * 1.0 / IDEAL.time_constant_s + 0.01
+    assert worst > 0.3  # and it is not ignored outright: a lasting tilt is corrected

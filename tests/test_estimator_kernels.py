@@ -40,10 +40,10 @@ def random_state(rng, n: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @pytest.mark.parametrize("seed", range(5))
-def test_correction_and_complementary_filter_match_the_reference(seed):
+@pytest.mark.parametrize("dt", [0.002, 0.02, 0.3])
+def test_correction_and_complementary_filter_match_the_reference(seed, dt):
     rng = np.random.default_rng(seed)
     params = make_params()
-    params[k.P_ACC_COMP_TAU] = 0.0
     est, _ = random_state(rng, 4)
     accel = tuple(rng.normal([0, 0, -9.8], 1.0))
     gyro = tuple(rng.normal(0, 0.5, 3))
@@ -52,22 +52,23 @@ def test_correction_and_complementary_filter_match_the_reference(seed):
     np.testing.assert_allclose(est[k.E_F:k.E_F + 3], a_bar, rtol=1e-12)
     np.testing.assert_allclose(est[k.E_W:k.E_W + 3], w_bar, rtol=1e-12, atol=1e-15)
     roll, pitch = est[k.E_ROLL], est[k.E_PITCH]
-    k.complementary_step(est, params, 0.002)
-    expected = ref.complementary(roll, pitch, a_bar, w_bar, params[k.P_ALPHA], 0.002)
+    k.complementary_step(est, params, dt)
+    trust = ref.accel_trust(a_bar, params[k.P_G], params[k.P_TRUST_LO], params[k.P_TRUST_HI])
+    expected = ref.complementary(roll, pitch, a_bar, w_bar, trust * dt / (params[k.P_TAU] + dt), dt,
+                                params[k.P_CORR_LIMIT])
     np.testing.assert_allclose([est[k.E_ROLL], est[k.E_PITCH], est[k.E_YAW_RATE]], expected, rtol=1e-10, atol=1e-13)
 
 
-def test_acceleration_compensation_matches_the_reference():
-    rng = np.random.default_rng(11)
+def test_the_accelerometer_is_trusted_less_as_the_specific_force_departs_from_g():
     params = make_params()
-    est, _ = random_state(rng, 4)
-    est[k.E_ACC_H:k.E_ACC_H + 3] = (0.6, -0.4, 0.1)
-    k.correct_imu(est, params, 0.5, -0.3, -9.7, 0.01, 0.02, 0.03)
-    roll, pitch = est[k.E_ROLL], est[k.E_PITCH]
-    a_bar, w_bar = est[k.E_F:k.E_F + 3].copy(), est[k.E_W:k.E_W + 3].copy()
-    k.complementary_step(est, params, 0.002)
-    expected = ref.complementary(roll, pitch, a_bar, w_bar, params[k.P_ALPHA], 0.002, np.array([0.6, -0.4, 0.1]))
-    np.testing.assert_allclose([est[k.E_ROLL], est[k.E_PITCH], est[k.E_YAW_RATE]], expected, rtol=1e-10, atol=1e-13)
+    g = params[k.P_G]
+    weights = [ref.accel_trust(np.array([0.0, 0.0, -g * f]), g, params[k.P_TRUST_LO], params[k.P_TRUST_HI])
+               for f in (1.0, 1.05, 1.15, 0.85, 1.3, 0.5)]
+    assert weights == pytest.approx([1.0, 1.0, 0.5, 0.5, 0.0, 0.0])
+    est, _ = random_state(np.random.default_rng(1), 4)
+    for f, w in zip((1.0, 1.15, 1.3), weights[:1] + weights[2:3] + weights[4:5], strict=True):
+        k.correct_imu(est, params, 0.0, 0.0, -g * f, 0.0, 0.0, 0.0)
+        assert k.accel_trust(est, params) == pytest.approx(w)
 
 
 @pytest.mark.parametrize("n", [4, 7])
@@ -176,7 +177,7 @@ def test_velocity_filter_agrees_with_filterpy_to_1e_9():
 
 
 def test_gyro_window_learns_when_still_and_restarts_when_moved():
-    params = make_params(gyro_average_s=0.2, imu_rate_hz=500.0)  # 100 samples
+    params = make_params(gyro_average_s=0.2)  # 100 samples of 2 ms
     est = np.zeros(k.EST_SIZE)
     k.reset_gyro_window(est)
     rng = np.random.default_rng(0)
@@ -186,10 +187,10 @@ def test_gyro_window_learns_when_still_and_restarts_when_moved():
         g = offset + rng.normal(0, 0.001, 3)
         if i == 50:
             g = g + np.array([0.5, 0.0, 0.0])  # picked up and turned
-        codes.append(k.gyro_window_step(est, params, 0.0, 0.0, -9.8, *g))
+        codes.append(k.gyro_window_step(est, params, 0.002, 0.0, 0.0, -9.8, *g))
     assert codes[50] == k.WINDOW_RESTARTED
     assert codes.count(k.WINDOW_COMPLETED) == 0 and est[k.E_GYRO_CAL] == 0.0  # 99 still samples since
-    codes.append(k.gyro_window_step(est, params, 0.0, 0.0, -9.8, *offset))
+    codes.append(k.gyro_window_step(est, params, 0.002, 0.0, 0.0, -9.8, *offset))
     assert codes[-1] == k.WINDOW_COMPLETED and est[k.E_GYRO_CAL] == 1.0
     np.testing.assert_allclose(est[k.E_GYRO_OFF:k.E_GYRO_OFF + 3], offset, atol=3e-4)
 
