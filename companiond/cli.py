@@ -4,6 +4,7 @@
     companiond check-config [PATH]
     companiond bench [--json] [--only GROUP]
     companiond calibrate accel (--config PATH [--out CSV] | --fit CSV) [--write CONFIG]
+    companiond replay-ulog LOG.ulg [--config PATH] [--json] [--plot PNG | --no-plot]
 """
 
 from __future__ import annotations
@@ -103,6 +104,17 @@ def _cmd_calibrate(args: argparse.Namespace) -> int:
     return calibrate_main(args)
 
 
+def _cmd_replay_ulog(args: argparse.Namespace) -> int:
+    config = Config() if args.config is None else load_or_report(args.config)
+    if config is None:
+        return EX_CONFIG
+    from companiond.ulog_command import default_plot_path
+    from companiond.ulog_command import main as replay_main
+
+    plot = None if args.no_plot else (args.plot or default_plot_path(args.log))
+    return replay_main(args.log, config, as_json=args.json, plot_path=plot)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="companiond", description="On-board daemon of a teleoperated quadrotor.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -141,6 +153,22 @@ def main(argv: Sequence[str] | None = None) -> int:
     accel.add_argument("--timeout-s", type=float, default=300.0,
                        help="give up collecting after this many seconds (default 300)")
     accel.set_defaults(func=_cmd_calibrate)
+
+    replay_ulog = sub.add_parser(
+        "replay-ulog", help="run the estimator over a PX4 flight log and compare it with the log's attitude",
+        description="Replay a PX4 ULog's sensor_combined through the estimator at the log's rate and report "
+                    "roll/pitch error against the log's vehicle_attitude, per phase, beside accelerometer-tilt "
+                    "and gyro-integration baselines. Needs pyulog: pip install 'companiond[ulog]'. "
+                    "See docs/replay-ulog.md.")
+    replay_ulog.add_argument("log", help="PX4 .ulg file")
+    replay_ulog.add_argument("--config", help="TOML configuration whose [estimator] is used (default: the "
+                             "code's defaults)")
+    replay_ulog.add_argument("--json", action="store_true", help="print one JSON object on stdout")
+    plot = replay_ulog.add_mutually_exclusive_group()
+    plot.add_argument("--plot", metavar="PNG", help="where to draw roll and pitch over time (default: "
+                      "<log stem>-attitude.png in the current directory)")
+    plot.add_argument("--no-plot", action="store_true", help="draw no plot")
+    replay_ulog.set_defaults(func=_cmd_replay_ulog)
 
     args = parser.parse_args(argv)
     if args.command == "run":
