@@ -138,6 +138,19 @@ class DaemonConfig(Section):
         "under /proc, /sys or /dev; created if missing, so it or its nearest existing parent must be a "
         "writable directory (check-config and the daemon's start-up check).", "path")
 
+    state_dir: str = setting(
+        "", "Directory for state kept across restarts (the IMU offsets learned on the ground, "
+        "imu-offsets.json): empty uses $STATE_DIRECTORY (systemd's StateDirectory=, /var/lib/companiond); with "
+        "neither, nothing is kept. Not writable: a warning, and the daemon flies on.", "path")
+
+    @field_validator("state_dir")
+    @classmethod
+    def _state_dir_static(cls, value: str) -> str:
+        problem = runtime_dir_static_problem(value) if value else None
+        if problem is not None:
+            raise ValueError(problem)
+        return value
+
     @field_validator("runtime_dir")
     @classmethod
     def _runtime_dir_static(cls, value: str) -> str:

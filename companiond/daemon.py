@@ -23,6 +23,7 @@ from collections.abc import Callable, Coroutine
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
+from companiond import imu_state
 from companiond.clock import Clock, SystemClock, within
 from companiond.config import EX_CONFIG, Config
 from companiond.control import CommandLoop, VelocityReference
@@ -113,7 +114,8 @@ class Daemon:
         self.emulator: EmulatedDevices | None = None
         self.px4flow: Px4FlowLink | None = None
         self.commands: CommandLoop | None = None
-        self.estimation = EstimationService(config.estimator.to_settings(config.fc.imu_rate_hz))
+        self.estimation = EstimationService(config.estimator.to_settings(config.fc.imu_rate_hz),
+                                            imu_state.state_file(config.daemon.state_dir))
         self.reference = VelocityReference()
         """The reference velocity the command loop flies (zero: hold, until operator input exists)."""
         self._stop = asyncio.Event()
@@ -153,6 +155,18 @@ class Daemon:
             line = self.health_line()
             log.info("%s", line)
             self.notifier.status(line)
+            await self._save_offsets()
+
+    async def _save_offsets(self) -> None:
+        """Keep the IMU offsets learned on the ground for a restart (off the loop: fsync can take long)."""
+        offsets, path = self.estimation.offsets_to_save(self.clock.monotonic_s()), self.estimation.offsets_file
+        if offsets is None or path is None:
+            return
+        try:
+            await asyncio.to_thread(imu_state.save, path, offsets)
+            log.info("IMU offsets saved to %s", path)
+        except (OSError, ValueError) as exc:
+            log.warning("cannot save the IMU offsets to %s: %s (flying on without)", path, exc)
 
     async def _run_px4flow(self, port: str) -> None:
         """One life of the PX4Flow link: open, feed the estimator, watch; raises on loss (restartable)."""

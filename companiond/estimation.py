@@ -11,19 +11,57 @@ from __future__ import annotations
 
 import logging
 import math
+import time
+from pathlib import Path
 
+from companiond import imu_state
 from drivers.fc.messages import ImuSample, Status
 from drivers.px4flow.codec import FlowSample
 from filters.estimator import Estimator, EstimatorHealth, EstimatorSettings, VehicleState
 
 log = logging.getLogger(__name__)
 
+SAVE_EVERY_S = 30.0
+"""Offsets learned on the ground are saved at most this often (and at arming)."""
+
 
 class EstimationService:
-    def __init__(self, settings: EstimatorSettings):
+    def __init__(self, settings: EstimatorSettings, offsets_file: Path | None = None):
         self.estimator = Estimator(settings)
         self._armed: bool | None = None
         self.flow_samples = 0
+        self.offsets_file = offsets_file
+        self._saved: tuple[tuple[float, ...], tuple[float, ...]] | None = None
+        self._saved_at_s = -math.inf
+        if not self.estimator.health(0.0).accel_calibrated:
+            log.warning("accelerometer uncalibrated: no [estimator.calibration] correction is configured; run "
+                        "`companiond calibrate accel`, or set fc_calibrated = true if the FC calibrates it")
+        self._restore()
+
+    def _restore(self) -> None:
+        if self.offsets_file is None:
+            log.info("IMU offsets are not saved across restarts (no daemon.state_dir, no $STATE_DIRECTORY)")
+            return
+        saved, why = imu_state.load(self.offsets_file)
+        if saved is None:
+            log.info("IMU offsets: %s; learning them on the ground", why)
+            return
+        self.estimator.restore_offsets(saved.gyro_offset_q_radps, saved.accel_offset_q_mps2)
+        age_h = (time.time() - saved.saved_at_unix_s) / 3600.0
+        log.info("IMU offsets restored from %s (saved %.1f h ago): gyro %s rad/s, accel %s m/s^2; replaced "
+                 "once learned on the ground", self.offsets_file, age_h, _fmt(saved.gyro_offset_q_radps),
+                 _fmt(saved.accel_offset_q_mps2))
+
+    def offsets_to_save(self, now_s: float) -> imu_state.SavedOffsets | None:
+        """The learned offsets when they are new since the last save and the last save is SAVE_EVERY_S
+        old (or the FC has just armed); None otherwise. The caller writes them (off the event loop)."""
+        learned = self.estimator.learned_offsets()
+        if self.offsets_file is None or learned is None or learned == self._saved:
+            return None
+        if now_s - self._saved_at_s < SAVE_EVERY_S and not self._armed:
+            return None
+        self._saved, self._saved_at_s = learned, now_s
+        return imu_state.SavedOffsets(learned[0], learned[1], time.time())
 
     def on_status(self, status: Status) -> None:
         if status.armed == self._armed:
@@ -59,7 +97,9 @@ class EstimationService:
 
     def summary(self, now_s: float) -> str:
         state, health = self.state(), self.health(now_s)
-        flags = [name for name, bad in (("gyro-uncal", not health.gyro_calibrated), ("flow-stale", health.flow_stale),
+        flags = [name for name, bad in (("gyro-uncal", not health.gyro_calibrated),
+                                        ("gyro-restored", health.offsets_source == "restored"),
+                                        ("accel-uncal", not health.accel_calibrated), ("flow-stale", health.flow_stale),
                                         ("imu-stale", health.imu_stale), ("diverged", health.diverged)) if bad]
         return (f"est={health.mode} v=({state.velocity_h_mps[0]:+.2f},{state.velocity_h_mps[1]:+.2f},"
                 f"{state.velocity_h_mps[2]:+.2f})m/s d={state.ground_distance_m:.2f}m "

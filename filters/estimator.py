@@ -138,6 +138,11 @@ class EstimatorHealth:
 
     mode: str
     """"ground" (7 states) or "flight" (4 states)."""
+    accel_calibrated: bool
+    """A calibration is configured (not the identity), or the FC calibrates (fc_calibrated)."""
+    offsets_source: str
+    """Where the gyro offset in use comes from: "learned" (on the ground, this run), "restored" (a
+    saved state, restore_offsets) or "none" (the configured initial value only)."""
     gyro_calibrated: bool
     accel_offsets_learned: bool
     imu_age_s: float
@@ -236,6 +241,29 @@ class Estimator:
     @property
     def on_ground(self) -> bool:
         return self._est[k.E_N] == 7
+
+    def restore_offsets(self, gyro_offset_q_radps: Vector3, accel_offset_q_mps2: Vector3) -> None:
+        """Start from offsets saved by an earlier run (companiond/imu_state.py): a daemon restarted in
+        flight gets no ground phase. Learning on the ground replaces them as usual."""
+        est = self._est
+        est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3] = gyro_offset_q_radps
+        est[k.E_GYRO_CAL] = 1.0
+        est[k.E_CAL_SOURCE] = 2.0
+        if self.on_ground:
+            est[k.E_X + 4: k.E_X + 7] = accel_offset_q_mps2
+        else:
+            est[k.E_ACC_OFF: k.E_ACC_OFF + 3] = accel_offset_q_mps2
+
+    def learned_offsets(self) -> tuple[Vector3, Vector3] | None:
+        """(gyro offset, accelerometer offsets), both in Q, when both were learned on the ground in this
+        run (what is worth saving for a restart); else None."""
+        est = self._est
+        if est[k.E_CAL_SOURCE] != 1.0 or not (est[k.E_GROUND_TIME] >= self.settings.gyro_average_s
+                                               or not self.on_ground):
+            return None
+        accel = est[k.E_X + 4: k.E_X + 7] if self.on_ground else est[k.E_ACC_OFF: k.E_ACC_OFF + 3]
+        gyro = est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3]
+        return (float(gyro[0]), float(gyro[1]), float(gyro[2])), (float(accel[0]), float(accel[1]), float(accel[2]))
 
     def lift_off(self) -> None:
         """Switch to the 4-state form (15), keeping the learned offsets as a fixed correction."""
@@ -368,8 +396,11 @@ class Estimator:
         elif max(self._nis.values()) > s.divergence_nis:
             diverged, reason = True, "innovations inconsistent with the model"
         offsets_learned = bool(est[k.E_GROUND_TIME] >= s.gyro_average_s or not self.on_ground)
+        corrected = tuple(s.accel_scale) != (1.0, 1.0, 1.0) or tuple(s.accel_offset_g) != (0.0, 0.0, 0.0)
         return EstimatorHealth(
             mode="ground" if self.on_ground else "flight",
+            accel_calibrated=corrected or s.fc_calibrated,
+            offsets_source=("none", "learned", "restored")[int(est[k.E_CAL_SOURCE])],
             gyro_calibrated=bool(est[k.E_GYRO_CAL]),
             accel_offsets_learned=offsets_learned,
             imu_age_s=ages["imu"], flow_age_s=ages["flow"], range_age_s=ages["range"],
