@@ -538,17 +538,22 @@ _RENAMED_ATTITUDE_KEYS = {
 }
 
 
+def _refuse_renamed(data: Any, renamed: dict[str, str]) -> Any:
+    """A key an earlier version had: say what replaced it rather than only "unknown key"."""
+    if isinstance(data, dict):
+        for key, hint in renamed.items():
+            if key in data:
+                raise ValueError(f"{key} is no longer a setting: {hint}")
+    return data
+
+
 class AttitudeConfig(Section):
     """The complementary filter (7)-(11), as time constants (any IMU rate)."""
 
     @model_validator(mode="before")
     @classmethod
     def _renamed(cls, data: Any) -> Any:
-        if isinstance(data, dict):
-            for key, hint in _RENAMED_ATTITUDE_KEYS.items():
-                if key in data:
-                    raise ValueError(f"{key} is no longer a setting: {hint}")
-        return data
+        return _refuse_renamed(data, _RENAMED_ATTITUDE_KEYS)
 
     time_constant_s: float = setting(_E.time_constant_s, "Time constant of the complementary filter (11) in "
                                      "flight: the per-step gain is dt / (tau + dt), at any IMU rate.", "s",
@@ -561,6 +566,10 @@ class AttitudeConfig(Section):
                                             "while | |f| - g | is below this fraction of g...", "g", ge=0.0, le=1.0)
     accel_ignored_beyond_g: float = setting(_E.accel_ignored_beyond_g, "...and none beyond this (linear between).",
                                             "g", gt=0.0, le=2.0)
+    correction_limit_deg: float = setting(_E.correction_limit_deg, "(11) acts on the difference between the "
+                                          "accelerometer's tilt and the prediction limited to this: a short "
+                                          "acceleration is mostly ignored, a slow error corrected at up to this / "
+                                          "time_constant_s per second.", "deg", gt=0.0, le=90.0)
 
     @model_validator(mode="after")
     def _trust_band(self) -> AttitudeConfig:
@@ -573,6 +582,12 @@ class AttitudeConfig(Section):
 class VelocityConfig(Section):
     """Noise and gates of the velocity Kalman filter (13)-(19)."""
 
+    @model_validator(mode="before")
+    @classmethod
+    def _renamed(cls, data: Any) -> Any:
+        return _refuse_renamed(data, {"sonar_rate_max_gap_s": "removed: no rate is derived from successive sonar "
+                                      "readings any more (it counted their noise twice)"})
+
     sigma_accel_xy_mps2: float = setting(_E.sigma_accel_xy_mps2, "Process noise of the horizontal acceleration "
                                          "input (vibration, attitude error).", "m/s^2", gt=0.0, le=20.0)
     sigma_accel_z_mps2: float = setting(_E.sigma_accel_z_mps2, "Process noise of the vertical acceleration input.",
@@ -582,19 +597,28 @@ class VelocityConfig(Section):
     sigma_accel_offset_mps2_rtsec: float = setting(
         _E.sigma_accel_offset_mps2_rtsec, "Random walk of the accelerometer offsets in the on-ground form.",
         "m/s^2/sqrt(s)", gt=0.0, le=1.0)
-    flow_sigma_mps: float = setting(_E.flow_sigma_mps, "Noise of one flow velocity measurement (16).", "m/s",
-                                    gt=0.0, le=2.0)
+    flow_sigma_mps: float = setting(_E.flow_sigma_mps, "Noise of one flow velocity (16) independent of the "
+                                    "range (attitude error, vibration).", "m/s", gt=0.0, le=2.0)
+    flow_sigma_radps: float = setting(_E.flow_sigma_radps, "Angular noise of the flow rate: adds this times "
+                                      "the range; the total is scaled by sqrt(255 / quality).", "rad/s",
+                                      ge=0.0, le=5.0)
     flow_min_quality: int = setting(_E.flow_min_quality, "Flow with a lower PX4Flow quality is not used.", "-",
                                     ge=0, le=255)
     flow_gate_chi2: float = setting(_E.flow_gate_chi2, "Chi-square gate on the flow innovation (2 dof); "
                                     "0 disables.", "-", ge=0.0, le=1000.0)
     flow_reacquire_after: int = setting(_E.flow_reacquire_after, "Consecutive gated-out flow measurements "
                                         "after which the velocity covariance is re-inflated.", "-", ge=1, le=10000)
+    reacquire_sigma_v_mps: float = setting(_E.reacquire_sigma_v_mps, "Standard deviation the velocity is "
+                                           "re-inflated to (flow or sonar re-acquisition, a long IMU gap).", "m/s",
+                                           gt=0.0, le=10.0)
     sonar_min_m: float = setting(_E.sonar_min_m, "Sonar readings below this are not used.", "m", ge=0.0, le=5.0)
     sonar_max_m: float = setting(_E.sonar_max_m, "Sonar readings above this are not used.", "m", ge=0.1, le=10.0)
     sonar_sigma_m: float = setting(_E.sonar_sigma_m, "Noise of one sonar distance (18).", "m", gt=0.0, le=1.0)
-    sonar_rate_max_gap_s: float = setting(_E.sonar_rate_max_gap_s, "Readings further apart give no distance "
-                                          "rate.", "s", gt=0.0, le=5.0)
+    sonar_max_age_s: float = setting(_E.sonar_max_age_s, "A reading older than this (by the PX4Flow's clock) "
+                                     "is not used; younger ones are applied at their own time.", "s",
+                                     gt=0.0, le=5.0)
+    sonar_reacquire_after: int = setting(_E.sonar_reacquire_after, "Consecutive gated-out sonar readings after "
+                                         "which v_z and the distance are re-inflated.", "-", ge=1, le=10000)
     sonar_gate_chi2: float = setting(_E.sonar_gate_chi2, "Chi-square gate on the sonar innovation; 0 disables.",
                                      "-", ge=0.0, le=1000.0)
     max_dt_s: float = setting(_E.max_dt_s, "Longest IMU step integrated whole (the gyro at the new sample's "
@@ -636,7 +660,10 @@ class EstimatorHealthConfig(Section):
     divergence_sigma_v_mps: float = setting(_E.divergence_sigma_v_mps, "Velocity standard deviation above "
                                             "which the filter counts as diverged.", "m/s", gt=0.0, le=100.0)
     divergence_nis: float = setting(_E.divergence_nis, "Average normalised innovation above which the filter "
-                                    "counts as diverged.", "-", gt=0.0, le=1e6)
+                                    "counts as diverged (consistent: about 1 for the sonar, 2 for the flow); "
+                                    "below twice the gates, or it could never fire.", "-", gt=0.0, le=1e6)
+    below_floor_m: float = setting(_E.below_floor_m, "A ground distance this far below ground_clearance_m "
+                                   "counts as diverged.", "m", gt=0.0, le=5.0)
     nis_average_samples: float = setting(_E.nis_average_samples, "Length of that average.", "samples",
                                          ge=1.0, le=1e5)
 
@@ -647,6 +674,17 @@ class EstimatorConfig(Section):
     velocity: VelocityConfig = Field(default_factory=VelocityConfig, description="Velocity Kalman filter.")
     ground: GroundConfig = Field(default_factory=GroundConfig, description="On-ground phase.")
     health: EstimatorHealthConfig = Field(default_factory=EstimatorHealthConfig, description="Health bounds.")
+
+    @model_validator(mode="after")
+    def _divergence_can_fire(self) -> EstimatorConfig:
+        # Each NIS enters the average clipped at twice its gate: at or above that, never diverged.
+        for name in ("flow_gate_chi2", "sonar_gate_chi2"):
+            gate = getattr(self.velocity, name)
+            if gate > 0.0 and self.health.divergence_nis >= 2.0 * gate:
+                raise ValueError(f"health.divergence_nis ({self.health.divergence_nis:g}) must be below twice "
+                                 f"velocity.{name} ({2.0 * gate:g}): the average of clipped NIS values never "
+                                 "reaches it, so divergence could never be detected")
+        return self
 
     def to_settings(self, imu_rate_hz: float) -> EstimatorSettings:
         values: dict[str, Any] = {"imu_rate_hz": float(imu_rate_hz)}

@@ -85,7 +85,10 @@ class EstimationService:
         if sample.rate_q_per_s is not None:
             self.estimator.flow(sample.t_rx_s, sample.rate_q_per_s[0], sample.rate_q_per_s[1], sample.quality)
         if sample.range_is_new and sample.range_t_sensor_us is not None and sample.range_m is not None:
-            self.estimator.sonar(sample.range_t_sensor_us * 1e-6, sample.t_rx_s, sample.range_m)
+            # The reading's age by the PX4Flow's own clock (its sonar time against the message's): the
+            # FC's clock, the estimator's, is another one.
+            age_s = (sample.t_sensor_us - sample.range_t_sensor_us) * 1e-6
+            self.estimator.sonar(sample.range_t_sensor_us * 1e-6, sample.t_rx_s, sample.range_m, age_s)
         elif sample.range_m is None:
             self.estimator.sonar(sample.t_sensor_us * 1e-6, sample.t_rx_s, 0.0)  # counted as invalid
 

@@ -574,22 +574,23 @@ def flow_update(est, P, rate_x, rate_y, sigma_v, gate):
 
 
 @kernel
-def range_update(est, P, range_m, d_rate, use_rate, sigma_d, sigma_rate, gate):
-    """(18): sonar distance (tilt-corrected to the vertical) and its rate between readings."""
+def range_update(est, P, range_m, age_s, sigma_d, gate):
+    """(18): a sonar distance (tilt-corrected to the vertical) taken age_s before the state's time.
+
+    The reading is of d(t - age) = d(t) + v_z age (d_dot = -v_z), so H = [0, 0, age, 1]: an old
+    reading is not applied as current (at 0.5 m/s of climb, 87 ms are 4 cm). No rate is derived from
+    successive readings: it is made of the same readings as the distances, so the filter would count
+    their noise twice (v_z with sonar was worse than the IMU alone).
+    """
     n = int(est[E_N])
-    d_meas = range_m * est[E_R + 8]  # cos(roll) cos(pitch)
-    m = 2 if use_rate else 1
-    z = np.empty(m)
-    H = np.zeros((m, n))
-    Rm = np.zeros((m, m))
-    z[0] = d_meas
+    z = np.empty(1)
+    H = np.zeros((1, n))
+    Rm = np.zeros((1, 1))
+    z[0] = range_m * est[E_R + 8]  # cos(roll) cos(pitch)
+    H[0, 2] = age_s
     H[0, 3] = 1.0
     Rm[0, 0] = sigma_d * sigma_d
-    if use_rate:
-        z[1] = d_rate
-        H[1, 2] = -1.0  # d_dot = -v_z
-        Rm[1, 1] = sigma_rate * sigma_rate
-    return kf_update(est[E_X:E_X + 7], P, n, z, H, Rm, m, gate)
+    return kf_update(est[E_X:E_X + 7], P, n, z, H, Rm, 1, gate)
 
 
 @kernel

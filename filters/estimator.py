@@ -22,6 +22,8 @@ from filters import _kernels as k
 
 Vector3 = tuple[float, float, float]
 STANDARD_GRAVITY_MPS2 = 9.80665
+UNGATED_NIS_CLIP = 1e3
+"""Bound of one NIS in the running average when its sensor has no gate."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -57,22 +59,34 @@ class EstimatorSettings:
     accel_ignored_beyond_g: float = 0.2
     """... and none beyond this (linear between): far from g the vehicle accelerates or is shaken."""
     sigma_accel_xy_mps2: float = 2.0
-    sigma_accel_z_mps2: float = 1.0
+    sigma_accel_z_mps2: float = 0.5
     sigma_d_rate_mps: float = 0.02
     sigma_accel_offset_mps2_rtsec: float = 0.001
-    flow_sigma_mps: float = 0.05
+    flow_sigma_mps: float = 0.02
+    """Noise of one flow velocity independent of the range (attitude error, vibration) ..."""
+    flow_sigma_radps: float = 0.05
+    """... plus the flow rate's own angular noise times the range: sigma_v = sqrt(flow_sigma_mps^2 +
+    (flow_sigma_radps range)^2) sqrt(255 / quality). A fixed 0.05 m/s gated good flow out near 2.5 m."""
     flow_min_quality: int = 1
     flow_gate_chi2: float = 11.83
     """2 degrees of freedom, 99.73 % (3 sigma)."""
     flow_reacquire_after: int = 25
+    reacquire_sigma_v_mps: float = 0.5
+    """Standard deviation the velocity is re-inflated to (flow or sonar re-acquisition, an IMU gap)."""
     """Consecutive gated-out flow measurements after which the velocity covariance is re-inflated,
     so that a filter that drifted away is pulled back instead of rejecting every measurement."""
     sonar_min_m: float = 0.25
     sonar_max_m: float = 2.5
     sonar_sigma_m: float = 0.01
-    sonar_rate_max_gap_s: float = 0.25
-    """Two readings further apart than this give no rate measurement."""
+    sonar_max_age_s: float = 0.5
+    """A reading older than this at the state's time is not used (counted invalid)."""
     sonar_gate_chi2: float = 11.83
+    sonar_reacquire_after: int = 10
+    """Consecutive gated-out sonar readings after which v_z and the distance are re-inflated (a
+    touchdown the IMU did not register left v_z at +0.7 m/s and the distance running below the floor,
+    every reading refused)."""
+    below_floor_m: float = 0.1
+    """A ground distance this far below ground_clearance_m is physically impossible: diverged."""
     zero_velocity_sigma_mps: float = 0.01
     zero_velocity_every: int = 10
     """IMU samples between zero-velocity pseudo-measurements on the ground."""
@@ -95,8 +109,11 @@ class EstimatorSettings:
     flow_stale_s: float = 0.5
     range_stale_s: float = 1.0
     divergence_sigma_v_mps: float = 1.0
-    divergence_nis: float = 25.0
-    """Exponential average of the NIS above this means the model no longer fits the data."""
+    divergence_nis: float = 8.0
+    """Exponential average of the NIS above this means the model no longer fits the data (consistent:
+    about 1 for the sonar, 2 for the flow). Each NIS enters the average clipped at twice its gate, so
+    one outlier cannot flag divergence, but a run of rejections (all at least the gate) does; this
+    must therefore stay below twice the gates (the configuration refuses otherwise)."""
     nis_average_samples: float = 50.0
 
 
@@ -166,6 +183,8 @@ class EstimatorHealth:
     gyro_window_restarts: int
     flow_reacquisitions: int
     """Times the velocity covariance was re-inflated after a run of gated-out flow."""
+    range_reacquisitions: int
+    """Times v_z and the distance were re-inflated after a run of gated-out sonar readings."""
     gap_resets: int
     """Times an IMU gap longer than gap_reset_s re-inflated the velocity and distance covariances."""
     diverged: bool
@@ -207,7 +226,7 @@ class Estimator:
         p[k.P_CLEARANCE] = s.ground_clearance_m
         p[k.P_CLEARANCE_SIGMA] = s.initial_sigma_d_m
         p[k.P_GAP_RESET] = s.gap_reset_s
-        p[k.P_RESET_SIGMA_V] = 10.0 * s.flow_sigma_mps
+        p[k.P_RESET_SIGMA_V] = s.reacquire_sigma_v_mps
         p[k.P_RESET_SIGMA_D] = 10.0 * s.sonar_sigma_m
         self._est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3] = s.gyro_offset_radps
         self._est[k.E_T] = math.nan
@@ -218,10 +237,11 @@ class Estimator:
         for i, sigma in enumerate((s.initial_sigma_v_mps,) * 3 + (s.initial_sigma_d_m,)):
             self._P[i, i] = sigma ** 2
         self._enter_ground_form(offsets=np.zeros(3))
-        self._last_range: tuple[float, float] | None = None  # (t_s, vertical distance)
         self._rx = {"flow": -math.inf, "range": -math.inf}
         self._counts = dict.fromkeys(("flow_accepted", "flow_rejected", "flow_invalid", "range_accepted",
-                                      "range_rejected", "range_invalid", "flow_reacquisitions"), 0)
+                                      "range_rejected", "range_invalid", "flow_reacquisitions",
+                                      "range_reacquisitions"), 0)
+        self._range_rejected_in_row = 0
         self._flow_rejected_in_row = 0
         self._nis = {"flow": 0.0, "range": 0.0}
 
@@ -317,7 +337,7 @@ class Estimator:
             return False
         if self.on_ground:
             return False  # on the ground the zero-velocity pseudo-measurement replaces the flow
-        nis = k.flow_update(self._est, self._P, rate_x_per_s, rate_y_per_s, self.settings.flow_sigma_mps,
+        nis = k.flow_update(self._est, self._P, rate_x_per_s, rate_y_per_s, self.flow_sigma_mps(quality),
                             self.settings.flow_gate_chi2)
         accepted = self._record("flow", t_rx_s, nis)
         self._flow_rejected_in_row = 0 if accepted else self._flow_rejected_in_row + 1
@@ -325,42 +345,60 @@ class Estimator:
             self._reacquire_velocity()
         return accepted
 
+    def flow_sigma_mps(self, quality: int) -> float:
+        """The noise of a flow velocity now: grows with the estimated range and as the quality falls."""
+        s = self.settings
+        range_m = max(float(self._est[k.E_X + 3]), 0.0) / max(float(self._est[k.E_R + 8]), 0.1)
+        return math.hypot(s.flow_sigma_mps, s.flow_sigma_radps * range_m) * math.sqrt(255.0 / max(quality, 1))
+
     def _reacquire_velocity(self) -> None:
         for state in (0, 1):
-            k.reinflate(self._buf, state, 10.0 * self.settings.flow_sigma_mps)
+            k.reinflate(self._buf, state, self.settings.reacquire_sigma_v_mps)
         self._flow_rejected_in_row = 0
         self._counts["flow_reacquisitions"] += 1
 
-    def sonar(self, t_s: float, t_rx_s: float, range_m: float) -> bool:
-        """A sonar reading along the sensor axis (0.0 = invalid, as PX4Flow sends it)."""
-        s = self.settings
+    def sonar(self, t_s: float, t_rx_s: float, range_m: float, age_s: float | None = None) -> bool:
+        """A sonar reading along the sensor axis (0.0 = invalid, as PX4Flow sends it), taken at `t_s`.
+
+        `age_s`: how old the reading is at the state's time (the last IMU sample); the daemon knows it
+        from the PX4Flow's own clock (its sonar and message times). None: `t_s` is on the IMU's (FC)
+        clock, as in a log replay or a simulation, and the age is the last IMU time minus `t_s`.
+        The reading is applied at its own time (range_update), not as current.
+        """
+        s, est = self.settings, self._est
         if not (math.isfinite(range_m) and s.sonar_min_m <= range_m <= s.sonar_max_m):
             self._counts["range_invalid"] += 1
-            self._last_range = None
             return False
-        d_vertical = range_m * math.cos(self._est[k.E_ROLL]) * math.cos(self._est[k.E_PITCH])
-        previous = self._last_range
-        self._last_range = (t_s, d_vertical)
         if self.on_ground:
             return False
-        if previous is not None and 0.0 < t_s - previous[0] <= s.sonar_rate_max_gap_s:
-            use_rate, gap = True, t_s - previous[0]
-            rate = (d_vertical - previous[1]) / gap
-        else:
-            use_rate, gap, rate = False, 1.0, 0.0
-        sigma_rate = math.sqrt(2.0) * s.sonar_sigma_m / gap
-        nis = k.range_update(self._est, self._P, range_m, rate, use_rate, s.sonar_sigma_m, sigma_rate,
-                             s.sonar_gate_chi2)
-        return self._record("range", t_rx_s, nis)
+        if age_s is None:
+            age_s = float(est[k.E_T]) - t_s if math.isfinite(est[k.E_T]) else 0.0
+        if not (math.isfinite(age_s) and -0.01 <= age_s <= s.sonar_max_age_s):
+            self._counts["range_invalid"] += 1
+            return False
+        nis = k.range_update(est, self._P, range_m, max(age_s, 0.0), s.sonar_sigma_m, s.sonar_gate_chi2)
+        accepted = self._record("range", t_rx_s, nis)
+        self._range_rejected_in_row = 0 if accepted else self._range_rejected_in_row + 1
+        if self._range_rejected_in_row >= s.sonar_reacquire_after:
+            # Persistent disagreement: believe the sonar (the distance starts again from this reading, at
+            # its own time) and let v_z be found again.
+            k.reinflate(self._buf, 2, s.reacquire_sigma_v_mps)
+            k.reinflate(self._buf, 3, s.sonar_sigma_m)
+            est[k.E_X + 3] = range_m * est[k.E_R + 8] - max(age_s, 0.0) * est[k.E_X + 2]
+            self._range_rejected_in_row = 0
+            self._counts["range_reacquisitions"] += 1
+        return accepted
 
     def _record(self, kind: str, t_rx_s: float, nis: float) -> bool:
         accepted = nis >= 0.0
         self._counts[f"{kind}_{'accepted' if accepted else 'rejected'}"] += 1
         if accepted:
             self._rx[kind] = t_rx_s
-        # Clipped so that one outlier (rejected anyway) cannot flag divergence by itself.
+        # Clipped so that one outlier (rejected anyway) cannot flag divergence by itself; without a gate
+        # at a large bound instead (clipping at 2 x 0 made every NIS 0).
         gate = self.settings.flow_gate_chi2 if kind == "flow" else self.settings.sonar_gate_chi2
-        value = min(abs(nis), 2.0 * gate) if math.isfinite(nis) else 2.0 * gate
+        clip = 2.0 * gate if gate > 0.0 else UNGATED_NIS_CLIP
+        value = min(abs(nis), clip) if math.isfinite(nis) else clip
         self._nis[kind] += (value - self._nis[kind]) / self.settings.nis_average_samples
         return accepted
 
@@ -395,6 +433,8 @@ class Estimator:
             diverged, reason = True, "velocity covariance above bound"
         elif max(self._nis.values()) > s.divergence_nis:
             diverged, reason = True, "innovations inconsistent with the model"
+        elif not self.on_ground and est[k.E_X + 3] < s.ground_clearance_m - s.below_floor_m:
+            diverged, reason = True, f"ground distance {est[k.E_X + 3]:.2f} m below the floor"
         offsets_learned = bool(est[k.E_GROUND_TIME] >= s.gyro_average_s or not self.on_ground)
         corrected = tuple(s.accel_scale) != (1.0, 1.0, 1.0) or tuple(s.accel_offset_g) != (0.0, 0.0, 0.0)
         return EstimatorHealth(

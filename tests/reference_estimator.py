@@ -80,14 +80,10 @@ def flow_model(roll, pitch, d_hat, n, rate_x, rate_y, sigma):
     return z, H, np.eye(2) * sigma ** 2
 
 
-def range_model(roll, pitch, n, range_m, rate, use_rate, sigma_d, sigma_rate):
+def range_model(roll, pitch, n, range_m, age_s, sigma_d):
     d = range_m * math.cos(roll) * math.cos(pitch)
-    if use_rate:
-        H = np.zeros((2, n))
-        H[0, 3] = 1.0
-        H[1, 2] = -1.0
-        return np.array([d, rate]), H, np.diag([sigma_d ** 2, sigma_rate ** 2])
     H = np.zeros((1, n))
+    H[0, 2] = age_s  # d(t - age) = d(t) + v_z age
     H[0, 3] = 1.0
     return np.array([d]), H, np.array([[sigma_d ** 2]])
 

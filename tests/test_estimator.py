@@ -254,3 +254,113 @@ def test_a_short_acceleration_moves_the_attitude_little():
             worst = abs(math.degrees(estimator.state().roll_rad))
     assert worst < IDEAL.correction_limit_deg * 1.0 / IDEAL.time_constant_s + 0.01
     assert worst > 0.3  # and it is not ignored outright: a lasting tilt is corrected
+
+
+def flying(settings: EstimatorSettings = IDEAL, height_m: float = 1.0) -> tuple[Estimator, float]:
+    """An estimator in its flight form, level and still at height_m (sonar-anchored); returns it and the time."""
+    estimator = Estimator(settings)
+    i = feed(estimator, 0, 1500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=True)
+    estimator.lift_off()
+    i = feed(estimator, i, 1000, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, flow_every=10, sonar_m=height_m)
+    return estimator, i * 0.002
+
+
+def test_a_run_of_refused_flow_is_a_divergence_the_health_sees():
+    estimator, t = flying()
+    assert not estimator.health(t).diverged
+    for j in range(100):  # 2 m/s of flow the filter is sure is not there, and the re-inflation undone each time
+        estimator._P[0, 0] = estimator._P[1, 1] = 1e-6  # noqa: SLF001
+        estimator.flow(t + j * 0.02, 2.0, 0.0, 255)
+    health = estimator.health(t + 2.0)
+    assert health.diverged and "innovations" in health.divergence_reason and health.flow_rejected >= 100
+
+
+def test_without_a_gate_the_innovations_still_count():
+    # Clipping at twice a disabled gate (0) made every NIS 0: divergence could never be seen.
+    estimator, t = flying(dataclasses.replace(IDEAL, flow_gate_chi2=0.0))
+    for j in range(50):
+        estimator._P[0, 0] = estimator._P[1, 1] = 1e-6  # noqa: SLF001
+        estimator.flow(t + j * 0.02, 1.0, 0.0, 255)
+    assert estimator.health(t + 1.0).flow_nis > IDEAL.divergence_nis and estimator.health(t + 1.0).diverged
+
+
+def test_a_touchdown_the_imu_did_not_register_is_seen_below_the_floor():
+    # On the floor, the filter believing it descends at 0.7 m/s: the sonar reads the landed 8 cm (below
+    # its window: invalid), the distance runs down through the floor.
+    estimator, t = flying()
+    estimator._est[4 + 2] = 0.7  # noqa: SLF001 - v_z (H z-down), the error the IMU never corrected
+    i = round(t / 0.002)
+    i = feed(estimator, i, 1500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, sonar_m=0.08)
+    health = estimator.health(i * 0.002)
+    assert estimator.state().ground_distance_m < 0.0
+    assert health.diverged and "below the floor" in health.divergence_reason
+
+
+def test_persistent_sonar_disagreement_re_anchors_the_distance():
+    estimator, t = flying()
+    estimator._est[4 + 3] = 2.5  # noqa: SLF001 - the distance 1.5 m off, covariance sure of it
+    estimator._P[3, 3] = 1e-6  # noqa: SLF001
+    i = feed(estimator, round(t / 0.002), 1500, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False, sonar_m=1.0)
+    health = estimator.health(i * 0.002)
+    assert health.range_reacquisitions >= 1
+    assert estimator.state().ground_distance_m == pytest.approx(1.0, abs=0.02)
+
+
+@pytest.mark.parametrize("age_s", [0.0195, 0.087])
+def test_an_old_sonar_reading_is_applied_at_its_own_time(age_s):
+    # Climbing and descending at up to 0.38 m/s over a clean IMU; the sonar (4 mm noise, 10 Hz)
+    # reports a distance taken age_s before it arrives. Applied as current, the distance error was
+    # 0.048 m (19.5 ms) and 0.093 m (87 ms) standard deviation.
+    rng = np.random.default_rng(5)
+    estimator, t0 = flying(height_m=1.0)
+    amplitude, omega = 0.3, 2 * math.pi * 0.2
+
+    def height(t):
+        return 1.0 + amplitude * math.sin(omega * (t - t0))
+    errors, vz_errors = [], []
+    i0 = round(t0 / 0.002)
+    for i in range(i0, i0 + 10000):
+        t = i * 0.002
+        a_up = -amplitude * omega ** 2 * math.sin(omega * (t - t0))
+        estimator.imu(t, t, (0.0, 0.0, -G - a_up), (0.0, 0.0, 0.0), motors_off=False)
+        if i % 10 == 0:
+            estimator.flow(t, 0.0, 0.0, 255)
+        if i % 50 == 0:
+            estimator.sonar(t - age_s, t, height(t - age_s) + rng.normal(0.0, 0.004))
+        if i > i0 + 2500:
+            state = estimator.state()
+            errors.append(state.ground_distance_m - height(t))
+            vz_errors.append(state.velocity_h_mps[2] + amplitude * omega * math.cos(omega * (t - t0)))
+    assert np.std(errors) < 0.01 and abs(np.mean(errors)) < 0.01
+    assert np.std(vz_errors) < 0.02
+
+
+def test_the_sonar_does_not_spoil_the_vertical_velocity_of_a_clean_imu():
+    # Hovering on a clean IMU: without sonar v_z is nearly perfect; the sonar's 4 mm of noise must not
+    # make it much worse (with a rate differenced from the same readings, and the distance noise
+    # counted twice, it was 0.0055 m/s here and 0.045 on a simulated PX4 flight).
+    rng = np.random.default_rng(6)
+    estimator, t0 = flying(height_m=1.0)
+    i0 = round(t0 / 0.002)
+    vz = []
+    for i in range(i0, i0 + 10000):
+        t = i * 0.002
+        estimator.imu(t, t, (0.0, 0.0, -G), (0.0, 0.0, 0.0), motors_off=False)
+        if i % 10 == 0:
+            estimator.flow(t, 0.0, 0.0, 255)
+        if i % 50 == 0:
+            estimator.sonar(t, t, 1.0 + rng.normal(0.0, 0.004))
+        if i > i0 + 2500:
+            vz.append(estimator.state().velocity_h_mps[2])
+    assert np.std(vz) < 0.004
+
+
+def test_flow_noise_grows_with_the_range_and_falls_with_the_quality():
+    near, _ = flying(height_m=0.5)
+    far, t = flying(height_m=2.5)
+    assert far.flow_sigma_mps(255) > 2.0 * near.flow_sigma_mps(255)
+    assert far.flow_sigma_mps(64) == pytest.approx(2.0 * far.flow_sigma_mps(255), rel=0.01)
+    # Good flow at 2.5 m (0.05 rad/s of noise, 0.125 m/s): a fixed 0.05 m/s gated a share of it out.
+    rng = np.random.default_rng(7)
+    accepted = sum(far.flow(t + j * 0.02, *rng.normal(0.0, 0.05, 2), 255) for j in range(500))
+    assert accepted >= 495

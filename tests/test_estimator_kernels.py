@@ -126,9 +126,9 @@ def test_measurement_updates_match_the_reference(n, seed):
         nis = k.flow_update(est, P, rx, ry, 0.05, 0.0)
         z, H, R = ref.flow_model(roll, pitch, d_hat, n, rx, ry, 0.05)
     elif kind == 1:
-        range_m, rate = rng.uniform(0.3, 2.5), rng.normal(0, 0.3)
-        nis = k.range_update(est, P, range_m, rate, True, 0.01, 0.14, 0.0)
-        z, H, R = ref.range_model(roll, pitch, n, range_m, rate, True, 0.01, 0.14)
+        range_m, age = rng.uniform(0.3, 2.5), rng.uniform(0.0, 0.1)
+        nis = k.range_update(est, P, range_m, age, 0.01, 0.0)
+        z, H, R = ref.range_model(roll, pitch, n, range_m, age, 0.01)
     else:
         nis = k.zero_velocity_update(est, P, 0.01, 0.08, 0.05)
         z, H, R = ref.zero_velocity_model(n, 0.01, 0.08, 0.05)
