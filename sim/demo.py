@@ -34,6 +34,7 @@ from companiond.config import EX_CONFIG, Config
 from companiond.daemon import Daemon, RunReport
 from companiond.logs import setup_logging
 from sim import trajectory
+from sim.imu_model import TABLE_I_ACCEL_OFFSET_G, TABLE_I_ACCEL_SCALE
 
 PROGRESS_PERIOD_S = 2.0
 
@@ -45,6 +46,22 @@ def progress(text: str) -> None:
 def _with_motion(config: Config, motion: str) -> Config:
     emulator = config.emulator.model_copy(update={"motion": motion})
     return config.model_copy(update={"emulator": emulator})
+
+
+def _with_the_emulated_boards_calibration(config: Config) -> Config:
+    """The emulated FC's accelerometer carries the paper's Table I error (docs/fc-protocol.md); a file
+    without a calibration (the shipped one) gets Table I, what `companiond calibrate accel` finds for
+    that board, so the demo shows a calibrated vehicle. Said on the terminal; the file is unchanged."""
+    calibration = config.estimator.calibration
+    if calibration.fc_calibrated or tuple(calibration.accel_scale) != (1.0, 1.0, 1.0) or \
+            tuple(calibration.accel_offset_g) != (0.0, 0.0, 0.0):
+        return config
+    progress("the configuration has no accelerometer calibration: using the emulated board's (paper Table I), "
+             "as `companiond calibrate accel` would write it")
+    calibration = calibration.model_copy(update={"accel_scale": TABLE_I_ACCEL_SCALE,
+                                                 "accel_offset_g": TABLE_I_ACCEL_OFFSET_G})
+    estimator = config.estimator.model_copy(update={"calibration": calibration})
+    return config.model_copy(update={"estimator": estimator})
 
 
 class Observer:
@@ -179,7 +196,7 @@ def main(argv: list[str] | None = None) -> int:
     if config.fc.backend != "emulated":
         print("companiond demo: the demo needs fc.backend = \"emulated\"", file=sys.stderr)
         return EX_CONFIG
-    config = _with_motion(config, args.motion)
+    config = _with_the_emulated_boards_calibration(_with_motion(config, args.motion))
     setup_logging("warning")
     progress(f"phase 1/3, daemon start-up: {args.config}, motion {args.motion}, {args.duration_s:g} s of flight")
     with asyncio.Runner(loop_factory=_new_event_loop) as runner:

@@ -1,4 +1,5 @@
-"""IMU offsets kept across restarts (issue 9, item 4): the file, and a daemon restarted in flight."""
+"""The estimation service (companiond/estimation.py): IMU offsets kept across restarts (issue 9, item 4), the
+calibration warning, the sonar's age from the PX4Flow's clock."""
 
 from __future__ import annotations
 
@@ -99,3 +100,15 @@ def test_an_uncalibrated_accelerometer_is_said_at_start_and_in_the_health_line(c
         with caplog.at_level(logging.WARNING):
             service = EstimationService(settings)
         assert "accel-uncal" not in service.summary(0.0) and "uncalibrated" not in caplog.text
+
+
+def test_the_sonar_reading_gets_its_age_from_the_px4flows_own_clock(monkeypatch):
+    from drivers.px4flow.codec import FlowSample
+    service = EstimationService(SETTINGS)
+    calls = []
+    monkeypatch.setattr(service.estimator, "sonar", lambda *args: calls.append(args) or True)
+    # The message ends its window at 1.000 s of the PX4Flow's clock; its sonar reading is from 0.913 s.
+    sample = FlowSample(1_000_000, 55.0, "optical_flow_rad", (0.0, 0.0), 200, 0.02, 1.2, 913_000, True)
+    service.on_flow(sample)
+    (t_s, t_rx_s, range_m, age_s), = calls
+    assert (t_rx_s, range_m) == (55.0, 1.2) and age_s == pytest.approx(0.087)
