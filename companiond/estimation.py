@@ -61,6 +61,7 @@ class EstimationService:
         if now_s - self._saved_at_s < SAVE_EVERY_S and not self._armed:
             return None
         self._saved, self._saved_at_s = learned, now_s
+        # Wall-clock time, not the injected monotonic clock: only it says how old the file is after a reboot.
         return imu_state.SavedOffsets(learned[0], learned[1], time.time())
 
     def on_status(self, status: Status) -> None:

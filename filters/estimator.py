@@ -52,12 +52,12 @@ class EstimatorSettings:
     """On the ground with the motors off, this long without the gyro window seeing motion counts as still."""
     accel_trusted_within_g: float = 0.1
     """The accelerometer's tilt gets its full weight while | |f| - g | is below this fraction of g ..."""
+    accel_ignored_beyond_g: float = 0.2
+    """... and none beyond this (linear between): far from g the vehicle accelerates or is shaken."""
     correction_limit_deg: float = 1.0
     """(11) acts on the difference between the accelerometer's tilt and the prediction limited to this:
     a short acceleration moves the accelerometer's tilt far (and averages out); a slow error is
     corrected all the same (at up to this / time_constant_s per second)."""
-    accel_ignored_beyond_g: float = 0.2
-    """... and none beyond this (linear between): far from g the vehicle accelerates or is shaken."""
     sigma_accel_xy_mps2: float = 2.0
     sigma_accel_z_mps2: float = 0.5
     sigma_d_rate_mps: float = 0.02
@@ -71,10 +71,10 @@ class EstimatorSettings:
     flow_gate_chi2: float = 11.83
     """2 degrees of freedom, 99.73 % (3 sigma)."""
     flow_reacquire_after: int = 25
-    reacquire_sigma_v_mps: float = 0.5
-    """Standard deviation the velocity is re-inflated to (flow or sonar re-acquisition, an IMU gap)."""
     """Consecutive gated-out flow measurements after which the velocity covariance is re-inflated,
     so that a filter that drifted away is pulled back instead of rejecting every measurement."""
+    reacquire_sigma_v_mps: float = 0.5
+    """Standard deviation the velocity is re-inflated to (flow or sonar re-acquisition, an IMU gap)."""
     sonar_min_m: float = 0.25
     sonar_max_m: float = 2.5
     sonar_sigma_m: float = 0.01
@@ -307,8 +307,9 @@ class Estimator:
             motors_off: bool) -> None:
         """One IMU sample at FC time `t_s`; gyro offsets are learned only on the ground, motors off.
 
-        Steps outside (0, max_dt] (gaps, repeats) are clamped and counted, non-finite samples
-        dropped and counted (EstimatorHealth.imu_gaps); everything runs in one kernel call.
+        A step longer than 2.5 nominal periods (a gap) is integrated whole up to max_dt_s and counted, a
+        repeated or backward time stamp integrates nothing and is counted, non-finite samples are dropped
+        and counted (EstimatorHealth.imu_gaps); everything runs in one kernel call (_kernels.imu_sample).
         """
         k.imu_sample(self._buf, t_s, t_rx_s, accel_q_mps2[0], accel_q_mps2[1], accel_q_mps2[2],
                      gyro_q_radps[0], gyro_q_radps[1], gyro_q_radps[2], motors_off)
