@@ -566,6 +566,10 @@ class AttitudeConfig(Section):
                                             "while | |f| - g | is below this fraction of g...", "g", ge=0.0, le=1.0)
     accel_ignored_beyond_g: float = setting(_E.accel_ignored_beyond_g, "...and none beyond this (linear between).",
                                             "g", gt=0.0, le=2.0)
+    gyro_bias_time_constant_s: float = setting(_E.gyro_bias_time_constant_s, "In flight the roll and pitch gyro "
+                                               "offsets are also learned slowly from the tilt corrections (a "
+                                               "restart in flight has no ground phase); 0 disables.", "s",
+                                               ge=0.0, le=3600.0)
     correction_limit_deg: float = setting(_E.correction_limit_deg, "(11) acts on the difference between the "
                                           "accelerometer's tilt and the prediction limited to this: a short "
                                           "acceleration is mostly ignored, a slow error corrected at up to this / "

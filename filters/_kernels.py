@@ -39,7 +39,7 @@ E_STILL_S = 38  # s the gyro window has run without seeing motion (on the ground
 E_TRUST = 39  # weight (0-1) given to the accelerometer's tilt at the last sample
 E_GAP_LONGEST = 40  # s, the longest IMU step seen beyond P_GAP_DT
 E_CAL_SOURCE = 41  # gyro offset: 0 = initial setting only, 1 = learned here, 2 = restored from a saved state
-E_SPARE = 42
+E_SPARE = 42  # unused
 E_T = 43  # FC time of the last IMU sample, s (NaN before the first)
 E_T_RX = 44  # local receive time of the last IMU sample, s
 E_IMU_COUNT = 45
@@ -48,7 +48,8 @@ E_WIN_RESTARTS = 47
 E_GROUND_TIME = 48  # s spent in the on-ground form since entering it
 E_R = 49  # 9: R_h_from_q of the current roll and pitch, row-major (kept by store_rotation)
 E_GAP_RESETS = 58
-EST_SIZE = 59
+E_BIAS_FLIGHT = 59  # 2: gyro offset (x, y, Q) learned from the tilt corrections, added to E_GYRO_OFF's
+EST_SIZE = 61
 
 # ---- params: constants
 P_ACC_SCALE = 0  # 3
@@ -76,7 +77,9 @@ P_RESET_SIGMA_D = 25  # m
 P_GAP_DT = 26  # s: a step longer than this is an IMU gap (counted)
 P_STILL_S = 27  # s of stillness on the ground before P_TAU_GROUND applies
 P_CORR_LIMIT = 28  # rad, largest tilt difference (10) - prediction that (11) acts on
-PARAMS_SIZE = 29
+P_BIAS_GAIN = 29  # 1/s^2: integral gain of the gyro offset learned from the tilt corrections (0: off)
+P_BIAS_MAX = 30  # rad/s, bound of that offset per axis
+PARAMS_SIZE = 31
 
 # One buffer holds everything, so a per-sample call unboxes a single array; the scratch region
 # spares the per-sample kernel its temporary allocations.
@@ -98,8 +101,8 @@ def correct_imu(est, params, ax, ay, az, gx, gy, gz):
     est[E_F + 0] = (ax - params[P_ACC_OFF + 0]) / params[P_ACC_SCALE + 0]
     est[E_F + 1] = (ay - params[P_ACC_OFF + 1]) / params[P_ACC_SCALE + 1]
     est[E_F + 2] = (az - params[P_ACC_OFF + 2]) / params[P_ACC_SCALE + 2]
-    est[E_W + 0] = gx - est[E_GYRO_OFF + 0]
-    est[E_W + 1] = gy - est[E_GYRO_OFF + 1]
+    est[E_W + 0] = gx - est[E_GYRO_OFF + 0] - est[E_BIAS_FLIGHT + 0]
+    est[E_W + 1] = gy - est[E_GYRO_OFF + 1] - est[E_BIAS_FLIGHT + 1]
     est[E_W + 2] = gz - est[E_GYRO_OFF + 2]
 
 
@@ -139,6 +142,8 @@ def gyro_window_step(est, params, dt, ax, ay, az, gx, gy, gz):
     if est[E_WIN_TIME] >= params[P_WIN_S] * (1.0 - 1e-9) and est[E_WIN_COUNT] >= 2.0:  # sum of dt rounds
         for i in range(3):
             est[E_GYRO_OFF + i] = est[E_WIN_SUM + i] / est[E_WIN_COUNT]
+        est[E_BIAS_FLIGHT + 0] = 0.0  # the window measured the whole offset
+        est[E_BIAS_FLIGHT + 1] = 0.0
         est[E_GYRO_CAL] = 1.0
         est[E_CAL_SOURCE] = 1.0
         reset_gyro_window(est)
@@ -195,13 +200,23 @@ def complementary_step(est, params, dt):
     tau = params[P_TAU_GROUND] if still else params[P_TAU]
     trust = accel_trust(est, params)
     est[E_TRUST] = trust
-    alpha = trust * dt / (tau + dt) if dt > 0.0 else 0.0
+    gain = dt / (tau + dt) if dt > 0.0 else 0.0
     # (11) as a correction, limited to P_CORR_LIMIT: a short acceleration (a hand carrying the board,
     # a gust) moves the accelerometer's tilt far, and is zero-mean; a slow error is still corrected.
     limit = params[P_CORR_LIMIT]
     roll_pred, pitch_pred = roll + roll_rate * dt, pitch + pitch_rate * dt
-    est[E_ROLL] = roll_pred + alpha * min(max(roll_acc - roll_pred, -limit), limit)
-    est[E_PITCH] = pitch_pred + alpha * min(max(pitch_acc - pitch_pred, -limit), limit)
+    e_roll = trust * min(max(roll_acc - roll_pred, -limit), limit)
+    e_pitch = trust * min(max(pitch_acc - pitch_pred, -limit), limit)
+    est[E_ROLL] = roll_pred + gain * e_roll
+    est[E_PITCH] = pitch_pred + gain * e_pitch
+    # A slow integral of the same corrections is a gyro offset (x, y; about level, roll and pitch
+    # errors are rotations about them): where the ground window never ran (started armed, restarted in
+    # flight) or the offset has moved since, the tilt would otherwise lag it by offset x tau. In flight
+    # only: on the ground the window learns it exactly, and a board moved by hand is mostly acceleration.
+    if params[P_BIAS_GAIN] > 0.0 and dt > 0.0 and not on_ground:
+        bound = params[P_BIAS_MAX]
+        est[E_BIAS_FLIGHT + 0] = min(max(est[E_BIAS_FLIGHT + 0] - params[P_BIAS_GAIN] * e_roll * dt, -bound), bound)
+        est[E_BIAS_FLIGHT + 1] = min(max(est[E_BIAS_FLIGHT + 1] - params[P_BIAS_GAIN] * e_pitch * dt, -bound), bound)
     store_rotation(est)
 
 

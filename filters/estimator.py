@@ -54,6 +54,11 @@ class EstimatorSettings:
     """The accelerometer's tilt gets its full weight while | |f| - g | is below this fraction of g ..."""
     accel_ignored_beyond_g: float = 0.2
     """... and none beyond this (linear between): far from g the vehicle accelerates or is shaken."""
+    gyro_bias_time_constant_s: float = 40.0
+    """The roll and pitch gyro offsets are also learned, slowly, from the tilt corrections (an integral
+    term; its slow mode has this time constant): a daemon restarted in flight, or a log that starts
+    armed, has no ground phase, and an offset left uncorrected tilts the estimate by offset x tau.
+    Bounded by gyro_spread_radps; 0 disables."""
     correction_limit_deg: float = 1.0
     """(11) acts on the difference between the accelerometer's tilt and the prediction limited to this:
     a short acceleration moves the accelerometer's tilt far (and averages out); a slow error is
@@ -209,6 +214,9 @@ class Estimator:
         p[k.P_TAU_GROUND] = s.time_constant_ground_s
         p[k.P_STILL_S] = s.still_s
         p[k.P_CORR_LIMIT] = math.radians(s.correction_limit_deg)
+        p[k.P_BIAS_GAIN] = 1.0 / (s.gyro_bias_time_constant_s * s.time_constant_s) \
+            if s.gyro_bias_time_constant_s > 0.0 else 0.0
+        p[k.P_BIAS_MAX] = s.gyro_spread_radps
         p[k.P_TRUST_LO] = s.accel_trusted_within_g
         p[k.P_TRUST_HI] = max(s.accel_ignored_beyond_g, s.accel_trusted_within_g + 1e-9)
         p[k.P_G] = s.g_mps2
@@ -267,6 +275,7 @@ class Estimator:
         flight gets no ground phase. Learning on the ground replaces them as usual."""
         est = self._est
         est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3] = gyro_offset_q_radps
+        est[k.E_BIAS_FLIGHT: k.E_BIAS_FLIGHT + 2] = 0.0
         est[k.E_GYRO_CAL] = 1.0
         est[k.E_CAL_SOURCE] = 2.0
         if self.on_ground:
@@ -419,7 +428,8 @@ class Estimator:
             yaw_rate_radps=float(est[k.E_YAW_RATE]),
             on_ground=self.on_ground,
             accel_offset_q_mps2=(float(offsets[0]), float(offsets[1]), float(offsets[2])),
-            gyro_offset_q_radps=tuple(float(v) for v in est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3]),  # type: ignore[arg-type]
+            gyro_offset_q_radps=(float(est[k.E_GYRO_OFF] + est[k.E_BIAS_FLIGHT]),
+                                 float(est[k.E_GYRO_OFF + 1] + est[k.E_BIAS_FLIGHT + 1]), float(est[k.E_GYRO_OFF + 2])),
         )
 
     def health(self, now_s: float) -> EstimatorHealth:

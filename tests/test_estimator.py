@@ -252,7 +252,8 @@ def test_a_short_acceleration_moves_the_attitude_little():
         t += 0.002
         if i == 749:
             worst = abs(math.degrees(estimator.state().roll_rad))
-    assert worst < IDEAL.correction_limit_deg * 1.0 / IDEAL.time_constant_s + 0.01
+    # (+0.03: the slow gyro-offset integral takes a little of that second for an offset)
+    assert worst < IDEAL.correction_limit_deg * 1.0 / IDEAL.time_constant_s + 0.03
     assert worst > 0.3  # and it is not ignored outright: a lasting tilt is corrected
 
 
@@ -364,3 +365,19 @@ def test_flow_noise_grows_with_the_range_and_falls_with_the_quality():
     rng = np.random.default_rng(7)
     accepted = sum(far.flow(t + j * 0.02, *rng.normal(0.0, 0.05, 2), 255) for j in range(500))
     assert accepted >= 495
+
+
+def test_a_gyro_offset_never_learned_on_the_ground_is_learned_slowly_in_flight():
+    # Started armed (a restart in flight): no ground window ever runs. Level and still, with 0.01 rad/s
+    # of x-gyro offset: without the integral term the roll settles offset x tau = 0.76 degrees off.
+    def final_roll_deg(settings: EstimatorSettings) -> tuple[float, float]:
+        estimator = Estimator(settings)
+        estimator.lift_off()
+        for i in range(100000):  # 200 s at 500 Hz: five times the offset's time constant
+            estimator.imu(i * 0.002, i * 0.002, (0.0, 0.0, -G), (0.01, 0.0, 0.0), motors_off=False)
+        state = estimator.state()
+        return math.degrees(state.roll_rad), state.gyro_offset_q_radps[0]
+    without, _ = final_roll_deg(dataclasses.replace(IDEAL, gyro_bias_time_constant_s=0.0))
+    assert without == pytest.approx(math.degrees(0.01 * IDEAL.time_constant_s), rel=0.05)
+    roll_deg, offset = final_roll_deg(IDEAL)
+    assert abs(roll_deg) < 0.05 and offset == pytest.approx(0.01, rel=0.05)
