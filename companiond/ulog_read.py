@@ -174,9 +174,10 @@ class _Log:
             attitude_t_s=attitude_t, attitude_q=_columns(attitude, "q", 4),
             attitude_stamped_at_sample=stamped_at_sample, armed=armed,
             landed=None if land is None else TimedFlags(self.seconds(land), land["landed"].astype(bool)),
-            flow=_flow(self.topic("vehicle_optical_flow"), self.topic("optical_flow"), self.seconds),
+            flow=_flow(self.topic("vehicle_optical_flow"), self.topic("optical_flow"), self.seconds, imu_t,
+                       _columns(imu, "gyro_rad", 3)[order]),
             range_t_s=None if distance is None else self.seconds(distance),
-            range_m=None if distance is None else distance["current_distance"].astype(np.float64),
+            range_m=None if distance is None else _distances(distance),
             velocity_t_s=velocity_t, velocity_ned_mps=velocity, truncated_at_s=self.truncated_at_s,
             warnings=tuple(self.warnings), notes=tuple(self.notes))
 
@@ -211,13 +212,38 @@ def _columns(fields: dict[str, np.ndarray], name: str, n: int) -> np.ndarray:
     return np.column_stack([fields[f"{name}[{i}]"].astype(np.float64) for i in range(n)])
 
 
+def _distances(distance: dict[str, np.ndarray]) -> np.ndarray:
+    """current_distance, with readings PX4 marks invalid (signal_quality 0) as 0.0: the estimator counts them."""
+    out = distance["current_distance"].astype(np.float64)
+    if "signal_quality" in distance:
+        out[distance["signal_quality"] == 0] = 0.0
+    return out
+
+
+def _imu_delta_angle(imu_t_s: np.ndarray, gyro_q_radps: np.ndarray, end_s: np.ndarray,
+                     span_s: np.ndarray) -> np.ndarray:
+    """(j, 2) the IMU's own rotation about x and y over each window [end - span, end]."""
+    turned = np.vstack([np.zeros((1, 2)), np.cumsum(gyro_q_radps[1:, :2] * np.diff(imu_t_s)[:, None], axis=0)])
+    return np.column_stack([np.interp(end_s, imu_t_s, turned[:, axis]) - np.interp(end_s - span_s, imu_t_s,
+                                                                                   turned[:, axis])
+                            for axis in range(2)])
+
+
 def _flow(newer: dict[str, np.ndarray] | None, older: dict[str, np.ndarray] | None,
-          seconds: Callable[[dict[str, np.ndarray]], np.ndarray]) -> FlowSamples | None:
-    """vehicle_optical_flow (PX4 >= 1.13) if logged, else optical_flow; same sign conventions."""
+          seconds: Callable[[dict[str, np.ndarray]], np.ndarray], imu_t_s: np.ndarray,
+          gyro_q_radps: np.ndarray) -> FlowSamples | None:
+    """vehicle_optical_flow (PX4 >= 1.13) if logged, else optical_flow; same sign conventions.
+    vehicle_optical_flow's delta_angle is NaN for a sensor without a gyro: the IMU's rotation over the
+    window takes its place (as PX4 itself does)."""
     if newer is not None:
-        rates = flow_rates_q(newer["pixel_flow[0]"], newer["pixel_flow[1]"], newer["delta_angle[0]"],
-                             newer["delta_angle[1]"], newer["integration_timespan_us"])
-        return FlowSamples(seconds(newer), rates, newer["quality"].astype(np.int64))
+        t_s, span_s = seconds(newer), newer["integration_timespan_us"].astype(np.float64) * 1e-6
+        delta = np.column_stack([newer["delta_angle[0]"], newer["delta_angle[1]"]]).astype(np.float64)
+        missing = ~np.isfinite(delta).all(axis=1)
+        if missing.any():
+            delta[missing] = _imu_delta_angle(imu_t_s, gyro_q_radps, t_s[missing], span_s[missing])
+        rates = flow_rates_q(newer["pixel_flow[0]"], newer["pixel_flow[1]"], delta[:, 0], delta[:, 1],
+                             newer["integration_timespan_us"])
+        return FlowSamples(t_s, rates, newer["quality"].astype(np.int64))
     if older is not None:
         rates = flow_rates_q(older["pixel_flow_x_integral"], older["pixel_flow_y_integral"],
                              older["gyro_x_rate_integral"], older["gyro_y_rate_integral"],

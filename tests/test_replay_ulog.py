@@ -250,9 +250,12 @@ def test_an_unwritable_plot_still_prints_the_figures(parsed: dict[str, ReplayInp
 
 def test_flow_velocity_is_compared_in_the_yaw_aligned_frame(tmp_path: Path) -> None:
     """A level flight heading east: NED velocity (0, v, -climb) is (v, 0, -climb) in H."""
-    for flow_topic in ("optical_flow", "vehicle_optical_flow"):
-        path = tmp_path / f"{flow_topic}.ulg"
-        write_ulog(path, synthetic_flight(flow_topic=flow_topic))
+    # The last case: a flow sensor without a gyro (delta_angle NaN): the IMU's rotation over each window
+    # stands in, as PX4 does; before, every such flow message was invalid.
+    for flow_topic, flow_gyro in (("optical_flow", True), ("vehicle_optical_flow", True),
+                                  ("vehicle_optical_flow", False)):
+        path = tmp_path / f"{flow_topic}-{flow_gyro}.ulg"
+        write_ulog(path, synthetic_flight(flow_topic=flow_topic, flow_gyro=flow_gyro))
         result = run_command(str(path), "--json", "--plot", str(tmp_path / "flight.png"))
         assert result.code == 0, result.stderr
         report = json.loads(result.stdout)
@@ -368,7 +371,7 @@ def _smooth(t: np.ndarray, start: float, length: float) -> tuple[np.ndarray, np.
 
 
 def synthetic_flight(duration_s: float = 12.0, armed_from_s: float = 3.0, flow_topic: str = "optical_flow",
-                     yaw_rad: float = math.pi / 2) -> dict[str, Topic]:
+                     yaw_rad: float = math.pi / 2, flow_gyro: bool = True) -> dict[str, Topic]:
     """Level, heading `yaw_rad`: still on the ground, armed, a climb 0.08 -> 1 m over 4-6 s, then forward
     at up to 0.5 m/s from 6-8 s on; every topic consistent with that motion."""
     def motion(t: np.ndarray) -> tuple[np.ndarray, ...]:
@@ -397,7 +400,8 @@ def synthetic_flight(duration_s: float = 12.0, armed_from_s: float = 3.0, flow_t
                                    mid_window),
              "vehicle_optical_flow": topic("float[2] pixel_flow, float[3] delta_angle, uint32_t "
                                            "integration_timespan_us, uint8_t quality", 0.02,
-                                           lambda t, m: ((0.0, flow_y(m)), (0.0, 0.0, 0.0), 20_000, 200), mid_window)}
+                                           lambda t, m: ((0.0, flow_y(m)), (0.0, 0.0, 0.0) if flow_gyro else
+                                                         (math.nan,) * 3, 20_000, 200), mid_window)}
     q = tuple(float(v) for v in quaternion_zyx(0.0, 0.0, yaw_rad))
     c, s = math.cos(yaw_rad), math.sin(yaw_rad)
     return {
