@@ -242,11 +242,12 @@ def bof_update(prob, known, hits, block_min, block_valid, R_ch, t_h, geo, meas, 
                     if valid < (min_valid if zc >= range_min else all_valid):
                         # Too few returns for the filter. As knowledge only, in front of every return
                         # the block has, rays without a return count as free up to no_return_m: open
-                        # space beyond the sensor's reach would otherwise stay unknown for ever. Inside
-                        # the minimum range an object returns nothing either, so there only a block
-                        # above a block with returns (the view goes past the floor into open space)
-                        # counts; a near object blanks the whole column of blocks below it too.
-                        if zc <= no_return and (zc >= range_min or bv < lowest_return[bu]):
+                        # space beyond the sensor's reach would otherwise stay unknown for ever. But an
+                        # object closer than the minimum range returns nothing either, and blanks the
+                        # whole column of blocks below it too; so only a block above a block with
+                        # returns counts (the view goes past a visible floor into open space), at any
+                        # depth: a wall 0.4 m ahead made everything 0.5-2 m behind it "known free".
+                        if zc <= no_return and bv < lowest_return[bu]:
                             known[i, j, k] = 1.0
                             if valid == 0 and zc >= range_min and bv < lowest_return[bu] and p_nr < 1.0:
                                 # The whole block returns nothing where the view goes on past a visible

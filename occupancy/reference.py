@@ -76,7 +76,7 @@ def bof_update(prob, hits, block_min, block_valid, R_ch, t_h, region, fx, fy, cx
     rows = np.arange(n_bv)[:, None]
     lowest = np.where(block_valid > 0, rows, -1).max(axis=0)  # per column of blocks; -1: no return at all
     past_the_floor = bv < lowest[bu]
-    open_space = in_front_of & ~free & (beyond | past_the_floor) & (pc[..., 2] <= no_return_m)
+    open_space = in_front_of & ~free & past_the_floor & (pc[..., 2] <= no_return_m)
     new_known = None if known is None else np.where(detected, 0.0, np.where(free | open_space, 1.0, known))
     blank = open_space & beyond & past_the_floor & (block_valid[bv, bu] == 0) & (p_no_return < 1.0)
     p_blank = p_no_return * p / (p_no_return * p + (1 - p_fa) * (1 - p))

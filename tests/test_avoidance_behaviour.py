@@ -238,6 +238,25 @@ def test_a_view_that_returns_nothing_at_all_clears_nothing():
     assert ahead.sum() >= 10
 
 
+def test_a_view_that_returns_nothing_at_all_makes_nothing_known_free():
+    # A surface closer than the minimum range (0.5 m) returns nothing, exactly like open space beyond
+    # the reach: without a return lower in the same column (the floor, seen past), a blank block says
+    # nothing of what is behind it. Before, every bin from 0.5 to 2 m in view became known free.
+    from occupancy.map import ObstacleMap
+    obstacle_map = ObstacleMap()
+    blank = np.zeros((obstacle_map.camera.height, obstacle_map.camera.width), dtype=np.uint16)
+    centres = obstacle_map.region.centres_h()
+    beyond_the_body = np.hypot(centres[..., 0], centres[..., 1]) > 0.5  # the body's own space is marked free
+    for _ in range(10):
+        obstacle_map.update(blank, 0.0, 0.0, 1.0)
+    assert obstacle_map.known[beyond_the_body].max() == 0.0
+    # The same blank view above a floor that returns (the bottom rows, 3 m off): open space, known.
+    floor_seen = blank.copy()
+    floor_seen[-24:, :] = 3000
+    obstacle_map.update(floor_seen, 0.0, 0.0, 1.0)
+    assert obstacle_map.known[beyond_the_body].max() == 1.0
+
+
 @pytest.mark.parametrize("look_rate_radps", [0.0, AvoidanceSettings().look_rate_radps])
 @pytest.mark.parametrize("angle_deg", [-150.0, -120.0])
 def test_backing_away_diagonally_does_not_sweep_the_body_into_a_box_never_seen(angle_deg, look_rate_radps):
