@@ -192,6 +192,8 @@ class EstimatorHealth:
     """Times v_z and the distance were re-inflated after a run of gated-out sonar readings."""
     gap_resets: int
     """Times an IMU gap longer than gap_reset_s re-inflated the velocity and distance covariances."""
+    longest_imu_gap_s: float
+    """The longest step counted as a gap (0: none)."""
     diverged: bool
     divergence_reason: str
 
@@ -461,7 +463,7 @@ class Estimator:
             flow_nis=self._nis["flow"], range_nis=self._nis["range"],
             diverged=diverged, divergence_reason=reason,
             imu_gaps=int(est[k.E_IMU_GAPS]), gyro_window_restarts=int(est[k.E_WIN_RESTARTS]),
-            gap_resets=int(est[k.E_GAP_RESETS]),
+            gap_resets=int(est[k.E_GAP_RESETS]), longest_imu_gap_s=float(est[k.E_GAP_LONGEST]),
             **self._counts,
         )
 

@@ -224,6 +224,7 @@ def test_a_rotation_through_an_imu_gap_is_kept(gap_s):
     assert math.degrees(estimator.state().roll_rad - rate * t) == pytest.approx(0.0, abs=0.05)
     health = estimator.health(t)
     assert health.imu_gaps == 1 and health.gap_resets == (1 if gap_s > 0.25 else 0)
+    assert health.longest_imu_gap_s == pytest.approx(gap_s)
 
 
 def test_a_gap_longer_than_max_dt_is_integrated_as_max_dt_and_a_repeated_time_stamp_not_at_all():
