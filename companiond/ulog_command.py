@@ -19,7 +19,7 @@ from typing import Any
 
 from companiond.config import Config
 from companiond.replay_ulog import AttitudeErrors, ErrorStats, ReplayReport, compare, imu_rate_hz, replay
-from companiond.ulog_read import LogError, read_ulog
+from companiond.ulog_read import EX_DATAERR, LogError, read_ulog
 
 EX_CANTCREAT = 73
 PROG = "companiond replay-ulog"
@@ -40,7 +40,11 @@ def main(log_path: str, config: Config, as_json: bool = False, plot_path: str | 
     for warning in log.warnings:
         print(f"{PROG}: warning: {log.name}: {warning}", file=sys.stderr)
     run = replay(log, config.estimator.to_settings(imu_rate_hz(log.imu_t_s)))
-    report = compare(log, run)
+    try:
+        report = compare(log, run)
+    except ValueError as exc:  # the reader checks what can be checked up front; this is the remainder
+        print(f"{PROG}: {log.name}: {exc}", file=sys.stderr)
+        return EX_DATAERR
     plot_error = None
     if plot_path is not None:
         from companiond.ulog_plot import draw, write_png
