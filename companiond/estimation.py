@@ -108,7 +108,8 @@ class EstimationService:
         return (f"est={health.mode} v=({state.velocity_h_mps[0]:+.2f},{state.velocity_h_mps[1]:+.2f},"
                 f"{state.velocity_h_mps[2]:+.2f})m/s d={state.ground_distance_m:.2f}m "
                 f"att=({math.degrees(state.roll_rad):+.1f},{math.degrees(state.pitch_rad):+.1f})deg "
-                f"flow={health.flow_accepted}/{health.flow_rejected}r {' '.join(flags) or 'ok'}")
+                f"flow={health.flow_accepted}/{health.flow_rejected}r {' '.join(flags) or 'ok'}"
+                + (f" ({health.divergence_reason})" if health.diverged else ""))
 
 
 def _fmt(vector: tuple[float, ...]) -> str:

@@ -112,3 +112,13 @@ def test_the_sonar_reading_gets_its_age_from_the_px4flows_own_clock(monkeypatch)
     service.on_flow(sample)
     (t_s, t_rx_s, range_m, age_s), = calls
     assert (t_rx_s, range_m) == (55.0, 1.2) and age_s == pytest.approx(0.087)
+
+
+def test_the_health_line_says_why_the_estimate_diverged():
+    service = EstimationService(SETTINGS)
+    service.on_status(status(False))
+    feed(service, 0, 1500)
+    service.on_status(status(True))
+    service.estimator._est[4 + 3] = -1.0  # noqa: SLF001 - the ground distance run through the floor
+    line = service.summary(3.0)
+    assert "diverged" in line and "below the floor" in line
