@@ -33,7 +33,7 @@ class EstimationService:
         self.offsets_file = offsets_file
         self._saved: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._saved_at_s = -math.inf
-        if not self.estimator.health(0.0).accel_calibrated:
+        if not settings.accel_calibrated:
             log.warning("accelerometer uncalibrated: no [estimator.calibration] correction is configured; run "
                         "`companiond calibrate accel`, or set fc_calibrated = true if the FC calibrates it")
         self._restore()

@@ -16,6 +16,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from filters.estimator import Estimator, EstimatorHealth, EstimatorSettings
+from filters.frames import euler_rate_matrix
 
 
 @dataclass(frozen=True, slots=True)
@@ -156,10 +157,9 @@ def integrate_gyro(t_s: np.ndarray, gyro_q_radps: np.ndarray, start: int, roll0_
     r, p = roll0_rad, pitch0_rad
     roll[start], pitch[start] = r, p
     dt = np.diff(t_s, prepend=t_s[0])
-    for i in range(start + 1, len(t_s)):  # sequential by nature; ~1 us a sample
-        wx, wy, wz = gyro_q_radps[i]
-        sr, cr, tp = math.sin(r), math.cos(r), math.tan(p)
-        r, p = r + dt[i] * (wx + sr * tp * wy + cr * tp * wz), p + dt[i] * (cr * wy - sr * wz)
+    for i in range(start + 1, len(t_s)):  # sequential by nature
+        rates = euler_rate_matrix(r, p) @ gyro_q_radps[i]
+        r, p = r + dt[i] * rates[0], p + dt[i] * rates[1]
         roll[i], pitch[i] = r, p
     return roll, pitch
 

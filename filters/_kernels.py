@@ -36,10 +36,10 @@ E_F = 31  # 3: bias-corrected specific force (5a), Q
 E_W = 34  # 3: bias-corrected angular rate (5b), Q
 E_WIN_TIME = 37  # s accumulated in the current gyro-offset window
 E_STILL_S = 38  # s the gyro window has run without seeing motion (on the ground, motors off), else 0
-E_TRUST = 39  # weight (0-1) given to the accelerometer's tilt at the last sample
+E_SPARE_39 = 39  # unused
 E_GAP_LONGEST = 40  # s, the longest IMU step seen beyond P_GAP_DT
 E_CAL_SOURCE = 41  # gyro offset: 0 = initial setting only, 1 = learned here, 2 = restored from a saved state
-E_SPARE = 42  # unused
+E_SPARE_42 = 42  # unused
 E_T = 43  # FC time of the last IMU sample, s (NaN before the first)
 E_T_RX = 44  # local receive time of the last IMU sample, s
 E_IMU_COUNT = 45
@@ -199,7 +199,6 @@ def complementary_step(est, params, dt):
     still = on_ground and est[E_STILL_S] >= params[P_STILL_S]
     tau = params[P_TAU_GROUND] if still else params[P_TAU]
     trust = accel_trust(est, params)
-    est[E_TRUST] = trust
     gain = dt / (tau + dt) if dt > 0.0 else 0.0
     # (11) as a correction, limited to P_CORR_LIMIT: a short acceleration (a hand carrying the board,
     # a gust) moves the accelerometer's tilt far, and is zero-mean; a slow error is still corrected.

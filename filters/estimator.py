@@ -38,6 +38,12 @@ class EstimatorSettings:
     fc_calibrated: bool = False
     """The FC sends calibrated accelerometer readings (PX4, ArduPilot): no correction is needed, and
     none configured is not reported as uncalibrated."""
+
+    @property
+    def accel_calibrated(self) -> bool:
+        """A correction is configured (not the identity), or the FC calibrates (fc_calibrated)."""
+        identity = tuple(self.accel_scale) == (1.0, 1.0, 1.0) and tuple(self.accel_offset_g) == (0.0, 0.0, 0.0)
+        return self.fc_calibrated or not identity
     gyro_offset_radps: Vector3 = (0.0, 0.0, 0.0)
     """Initial b_wo until the first on-ground average completes."""
     g_mps2: float = STANDARD_GRAVITY_MPS2
@@ -289,12 +295,15 @@ class Estimator:
         """(gyro offset, accelerometer offsets), both in Q, when both were learned on the ground in this
         run (what is worth saving for a restart); else None."""
         est = self._est
-        if est[k.E_CAL_SOURCE] != 1.0 or not (est[k.E_GROUND_TIME] >= self.settings.gyro_average_s
-                                               or not self.on_ground):
+        if est[k.E_CAL_SOURCE] != 1.0 or not self._accel_offsets_learned():
             return None
         accel = est[k.E_X + 4: k.E_X + 7] if self.on_ground else est[k.E_ACC_OFF: k.E_ACC_OFF + 3]
         gyro = est[k.E_GYRO_OFF: k.E_GYRO_OFF + 3]
         return (float(gyro[0]), float(gyro[1]), float(gyro[2])), (float(accel[0]), float(accel[1]), float(accel[2]))
+
+    def _accel_offsets_learned(self) -> bool:
+        """A whole gyro window's time on the ground (the 7-state form's offsets have settled), or flying on them."""
+        return bool(self._est[k.E_GROUND_TIME] >= self.settings.gyro_average_s or not self.on_ground)
 
     def lift_off(self) -> None:
         """Switch to the 4-state form (15), keeping the learned offsets as a fixed correction."""
@@ -448,11 +457,10 @@ class Estimator:
             diverged, reason = True, "innovations inconsistent with the model"
         elif not self.on_ground and est[k.E_X + 3] < s.ground_clearance_m - s.below_floor_m:
             diverged, reason = True, f"ground distance {est[k.E_X + 3]:.2f} m below the floor"
-        offsets_learned = bool(est[k.E_GROUND_TIME] >= s.gyro_average_s or not self.on_ground)
-        corrected = tuple(s.accel_scale) != (1.0, 1.0, 1.0) or tuple(s.accel_offset_g) != (0.0, 0.0, 0.0)
+        offsets_learned = self._accel_offsets_learned()
         return EstimatorHealth(
             mode="ground" if self.on_ground else "flight",
-            accel_calibrated=corrected or s.fc_calibrated,
+            accel_calibrated=s.accel_calibrated,
             offsets_source=("none", "learned", "restored")[int(est[k.E_CAL_SOURCE])],
             gyro_calibrated=bool(est[k.E_GYRO_CAL]),
             accel_offsets_learned=offsets_learned,

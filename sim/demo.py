@@ -52,10 +52,9 @@ def _with_the_emulated_boards_calibration(config: Config) -> Config:
     """The emulated FC's accelerometer carries the paper's Table I error (docs/fc-protocol.md); a file
     without a calibration (the shipped one) gets Table I, what `companiond calibrate accel` finds for
     that board, so the demo shows a calibrated vehicle. Said on the terminal; the file is unchanged."""
-    calibration = config.estimator.calibration
-    if calibration.fc_calibrated or tuple(calibration.accel_scale) != (1.0, 1.0, 1.0) or \
-            tuple(calibration.accel_offset_g) != (0.0, 0.0, 0.0):
+    if config.estimator.to_settings(config.fc.imu_rate_hz).accel_calibrated:
         return config
+    calibration = config.estimator.calibration
     progress("the configuration has no accelerometer calibration: using the emulated board's (paper Table I), "
              "as `companiond calibrate accel` would write it")
     calibration = calibration.model_copy(update={"accel_scale": TABLE_I_ACCEL_SCALE,
