@@ -17,6 +17,7 @@ or a completion missed in a scene that expects one; 78 a scene file or the confi
 from __future__ import annotations
 
 import argparse
+import math
 import multiprocessing
 import os
 import statistics
@@ -29,6 +30,7 @@ from pathlib import Path
 from companiond.config import EX_CONFIG, Config
 from companiond.config_files import ConfigError, load_config
 from sim.flight import HARSH, IDEAL, FlightResult, Realism, fly_scene
+from sim.memory_probe import format_sample, trace_memory
 from sim.scene import Scene, SceneError, load_scene
 
 DEFAULT_FOLDER = Path(__file__).resolve().parent.parent / "scenarios"
@@ -192,7 +194,21 @@ def main(argv: list[str] | None = None) -> int:
                           "harsh: the default plus a velocity bias of constant sign (0.02-0.05 m/s)")
     run.add_argument("--config", type=Path, help="a daemon configuration file: fly its [camera], [occupancy] and "
                                                  "[avoidance] (default: the code defaults)")
+    memory = commands.add_parser("memory", help="fly one scene and print where the map remembers a point of it "
+                                                 "(sim/memory_probe.py)")
+    memory.add_argument("path", type=Path, help="the scene file")
+    memory.add_argument("--seed", type=int, help="default: the scene's own")
+    memory.add_argument("--point", type=float, nargs=2, required=True, metavar=("X", "Y"),
+                        help="scene frame (x forward, y left), metres: an edge's corner, say")
+    memory.add_argument("--from", dest="from_s", type=float, default=0.0, help="first sample, s")
+    memory.add_argument("--to", dest="to_s", type=float, default=math.inf, help="last sample, s")
+    memory.add_argument("--every", type=float, default=0.25, help="seconds between samples")
+    for sub in (memory,):
+        sub.add_argument("--realism", choices=("default", "ideal", "harsh"), default="default")
+        sub.add_argument("--config", type=Path, help="a daemon configuration file, as for run")
     args = parser.parse_args(argv)
+    if args.command == "memory":
+        return _memory(args, parser)
     if args.seeds < 1 or args.jobs < 1:
         parser.error("--seeds and --jobs must be at least 1")
     try:
@@ -223,6 +239,26 @@ def main(argv: list[str] | None = None) -> int:
     if args.out is not None:
         args.out.write_text(report + "\n", encoding="utf-8")
     return 1 if any(s.failed for s in summaries) else 0
+
+
+def _memory(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if args.every <= 0.0 or not args.to_s >= args.from_s:
+        parser.error("--every must be positive and --to not before --from")
+    try:
+        scene = load_scenes([args.path])[0]
+        config = load_config(args.config) if args.config is not None else None
+    except (SceneError, ConfigError) as exc:
+        print("\n".join(exc.problems), file=sys.stderr)
+        return EX_CONFIG
+    point = (args.point[0], args.point[1])
+    realism = {"ideal": IDEAL, "harsh": HARSH}.get(args.realism, Realism())
+    seed = scene.seed if args.seed is None else args.seed
+    _, result = trace_memory(scene, seed, point, args.from_s, args.to_s, args.every, realism, config,
+                             on_sample=lambda sample: print(format_sample(sample, point), flush=True))
+    x, y, z = result.min_clearance_at_m
+    print(f"{scene.name} seed {seed}: {'completed' if result.completed else 'not completed'}, min clearance "
+          f"{result.min_clearance_m:+.2f} m at t = {result.min_clearance_at_s:.1f} s, ({x:.2f}, {y:.2f}, {z:.2f}) m")
+    return 0
 
 
 if __name__ == "__main__":
