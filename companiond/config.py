@@ -405,8 +405,8 @@ class AvoidanceConfig(Section):
                                   "than its unseen rest).", "-", ge=1.0, le=100.0)
     viewpoints: bool = setting(_AVOID.viewpoints, "Where no way is seen free, go where the camera can see past "
                                "what blocks it (a gap behind a wall's end), and first out of an obstacle's margin. "
-                               "Off by default: it completes the 1.2 m zig-zag in 5 of 5 seeds, but one touches "
-                               "a wall's end, -0.03 m (docs/occupancy.md, Viewpoints).", "-")
+                               "Off, the 1.2 m zig-zag's second gap is never found (docs/occupancy.md, "
+                               "Viewpoints).", "-")
     stuck_after_s: float = setting(_AVOID.stuck_after_s, "A way followed this long without the vehicle getting "
                                    "progress_m further counts as none for as long again: it holds and searches (the "
                                    "motion rules would not fly it, and held still the estimate's drift is unseen), "

@@ -21,8 +21,9 @@ plus stopping. Each candidate is judged on the map's columns around the vehicle:
   plan) toward a goal `goal_distance_m` along the command finds the passage and the direction to
   it; the candidates' deviation cost w_psi is measured from that direction, so the vehicle slides
   toward the passage and through. The target is kept while it stays nearly as good: no ping-pong.
-  With `viewpoints` on, where no way is seen free the way leads where the camera can see past what
-  blocks it (occupancy/_avoid_kernels.py: viewpoint).
+  With `viewpoints` on (the default), where no way is seen free the way leads where the camera can see
+  past what blocks it (occupancy/_avoid_kernels.py: viewpoint). A vehicle inside a passage when the
+  way is lost goes on through it, centred, rather than stop beside edges it cannot see (_on_through).
 - The costs of changing the operator's input follow (21): w_psi |d psi| + w_z |d u_z|, plus
   w_cmd |d psi from the command| (the least deviation among equal ways), w_rho (1 - scale) (slowing
   is not free) and w_switch when the side changes.
@@ -146,12 +147,12 @@ class AvoidanceSettings:
     """A target inside an obstacle's soft zone is a way only where it comes this much closer to the
     goal (along a corridor, through a door): a short step toward a wall is not a way."""
     lookahead_m: float = 0.6
-    viewpoints: bool = False
+    viewpoints: bool = True
     """Where no way is seen free, go where the camera can see the next unknown space of the plan
     through unknown space too (_way; docs/occupancy.md, Viewpoints), and first out of an obstacle's
-    planning clearance. Off by default: it completes the 1.2 m zig-zag (0/5 -> 5/5) but one seed
-    touches the second wall's end (-0.03 m) after searching near it, inside the camera's blind range,
-    where the estimate's drift moved its memory (and a 1.1 m door loses a seed: 4/5)."""
+    planning clearance. On by default since session 10: with the rule that goes on through a passage
+    rather than stop in it (_on_through) the 1.2 m zig-zag is completed without contact (10 of 10
+    seeds); off, it is never completed (a gap behind a wall's end is not found)."""
     view_extra_m: float = 0.3
     """A viewpoint (where the vehicle goes to see past what blocks it) lies at least the standoff plus
     this from the space it is to see: inside the camera's range, not at its edge."""
@@ -312,6 +313,8 @@ class Avoidance:
         self._stuck_s = 0.0
         """How much of that a way was followed."""
         self._dt_s = 0.0
+        self._moving_world: float | None = None
+        """The direction the vehicle last moved in (odometry frame, rad), while it did; None once at rest."""
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
         self.look = Look(LookSettings(
@@ -321,6 +324,7 @@ class Avoidance:
             lead_overshoot_deg=s.look_lead_overshoot_deg))
 
     def reset(self) -> None:
+        self._moving_world = None
         self._previous_offset = 0.0
         self._previous_output[:] = 0.0
         self._forget_the_way()
@@ -535,6 +539,10 @@ class Avoidance:
         else:
             way, open_way = heading, True
             self._forget_the_way()
+        if not open_way:
+            through = self._on_through(count, speed, float(vz[0]))
+            if through is not None:
+                return through
         # Candidates: direction d, scale, climb c (plus stops for each climb).
         offsets = _wrap(self._directions - heading)
         allowed_dir = np.abs(offsets) <= math.radians(s.max_deflection_deg) + 1e-9
@@ -609,6 +617,46 @@ class Avoidance:
         info.update(offset=0.0, scale=0.0, climb=climb, free=0.0, known=0.0)
         return np.array([0.0, 0.0, float(stop_vz[best_stop])]), info
 
+    def _on_through(self, count: int, speed: float, vz: float) -> tuple[np.ndarray, dict[str, float]] | None:
+        """Inside a passage (occupied columns beside the body on both sides of the way it was moving), no
+        way known: on through along that way, steered toward the middle between the two sides, at
+        squeeze_mps at most, as far as the space seen free allows, what it passes beside held off at
+        the hard margin and what stands in its path at the planning clearance. Stopped there to search (the planner's
+        raster resolves no way with centimetres to spare, or the sides' memory came a little near),
+        the vehicle waited beside edges the camera cannot see, inside its blind range, while the
+        estimate's drift carried their memory off the real ones, then went on and touched one (the
+        1.2 m zig-zag, sessions 8-10: sim.scenarios memory). None where the rule does not apply."""
+        s = self.settings
+        if self._moving_world is None:
+            return None
+        psi = wrap(self._moving_world - float(self.map.odometry[2]))
+        c, sn = math.cos(psi), math.sin(psi)
+        cols = self._columns[:count]
+        occupied = (cols[:, ak.C_OCC].astype(np.int64) & 1) != 0
+        x, y, half = cols[occupied, ak.C_X], cols[occupied, ak.C_Y], cols[occupied, ak.C_HALF]
+        a, lateral = x * c + y * sn, -x * sn + y * c
+        beside = (np.abs(a) <= s.body_radius_m + half) & (np.abs(lateral) - half < self._r_plan)
+        plus, minus = beside & (lateral > 0.0), beside & (lateral < 0.0)
+        if not (plus.any() and minus.any()):
+            return None
+        room_plus = float(np.min(lateral[plus] - half[plus]))
+        room_minus = float(np.min(-lateral[minus] - half[minus]))
+        direction = wrap(psi + math.atan2(0.5 * (room_plus - room_minus), s.lookahead_m))
+        c, sn = math.cos(direction), math.sin(direction)
+        a, lateral = x * c + y * sn, -x * sn + y * c
+        # What the body passes beside at the hard radius; what stands in its path at the planning radius.
+        reach = np.where(np.abs(lateral) - half >= s.body_radius_m, self._r_hard, self._r_plan) + half
+        touching = (np.abs(lateral) < reach) & (a > 0.0)
+        contact = np.where(touching, a - np.sqrt(np.maximum(reach ** 2 - lateral ** 2, 0.0)), np.inf)
+        d = int(np.argmin(np.abs(_wrap(self._directions - direction))))
+        run = min(float(np.min(np.maximum(contact, 0.0), initial=self._max_run)), float(self._l_known[d, 0]))
+        if run < s.progress_m:
+            return None
+        v = min(speed, s.squeeze_mps, float(stopping_speed(np.array(run), s.latency_s, s.brake_mps2)))
+        info = {"way": 0.0, "blocked": 0.0, "unknown_ahead": 0.0, "way_h": direction, "offset": 0.0,
+                "scale": v / max(speed, 1e-9), "climb": 0.0, "free": run, "known": float(self._l_known[d, 0])}
+        return np.array([v * c, v * sn, vz]), info
+
     def _vertical_clear(self, count: int) -> np.ndarray:
         """Per slice: nothing occupied within the hard radius that a climb in place would rise (or sink)
         into beyond the body: a climb away from an obstacle under (or over) the body is allowed."""
@@ -663,6 +711,10 @@ class Avoidance:
         if step_norm > limit > 0.0:
             out = self._previous_output + step * (limit / step_norm)
         self._previous_output = out
+        if math.hypot(passive[0], passive[1]) >= s.start_speed_mps:
+            self._moving_world = float(m.odometry[2]) + math.atan2(passive[1], passive[0])
+        elif math.hypot(out[0], out[1]) < s.start_speed_mps:
+            self._moving_world = None
         moving = math.hypot(wanted[0], wanted[1]) > s.min_command_mps
         stopped = passive[0] == passive[1] == 0.0 and info["climb"] == 0.0  # climbing over is a way
         command_h = math.atan2(wanted[1], wanted[0])

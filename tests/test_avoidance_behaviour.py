@@ -287,7 +287,7 @@ def test_a_gap_hidden_behind_a_walls_end_is_gone_to_see_and_passed():
     # where it can see past the end, through space seen free, and then through.
     side_walls = (Box((-2.0, -1.75, -3.0), (6.0, -1.6, 0.0)), Box((-2.0, 1.6, -3.0), (6.0, 1.75, 0.0)))
     wall = Box((1.9, -0.4, -3.0), (2.05, 1.6, 0.0))  # from the right side wall to 0.4 m left of centre
-    settings = AvoidanceSettings(climb_offsets_mps=(0.0,), viewpoints=True)  # off by default: docs/occupancy.md
+    settings = AvoidanceSettings(climb_offsets_mps=(0.0,), viewpoints=True)  # the default, said: it is what is tested
     flight = fly(World((*side_walls, wall, CEILING)), constant((0.5, 0.0, 0.0)), 35.0, start_ned_m=(0.0, 1.0, -1.0),
                  avoid=settings)
     assert flight.clearance_m.min() >= HARD_RHO_M

@@ -524,10 +524,10 @@ def test_the_one_factory_carries_the_avoidance_settings_the_map_shares_with_it()
     assert avoidance.settings.hard_margin_m == 0.05 and avoidance.settings.known_min == 0.4
 
 
-def test_viewpoints_are_off_unless_the_config_turns_them_on():
+def test_viewpoints_are_on_unless_the_config_turns_them_off():
     from companiond.perception import build_avoidance
 
-    assert not build_avoidance(Config()).settings.viewpoints
-    assert build_avoidance(Config.model_validate({"avoidance": {"viewpoints": True}})).settings.viewpoints
+    assert build_avoidance(Config()).settings.viewpoints
+    assert not build_avoidance(Config.model_validate({"avoidance": {"viewpoints": False}})).settings.viewpoints
     with pytest.raises(ValueError, match="viewpoints"):
         Config.model_validate({"avoidance": {"viewpoints": "sometimes"}})

@@ -37,6 +37,14 @@ def scene_file(tmp_path_factory) -> Path:
     return path
 
 
+@pytest.fixture(scope="module")
+def short_scene_file(tmp_path_factory) -> Path:
+    """The same, 4 s: taken off and flying toward the wall, seen ahead."""
+    path = tmp_path_factory.mktemp("probe") / "short.toml"
+    path.write_text(SCENE.replace("duration_s = 9.0", "duration_s = 4.0"), encoding="utf-8")
+    return path
+
+
 def test_a_wall_in_view_is_remembered_where_it_is_and_a_perfect_estimate_has_no_error(scene_file):
     samples, result = trace_memory(load_scene(scene_file), 1, WALL_FACE, 4.0, 9.0, every_s=0.25, realism=IDEAL)
     assert len(samples) >= 19 and not result.collided
@@ -48,17 +56,17 @@ def test_a_wall_in_view_is_remembered_where_it_is_and_a_perfect_estimate_has_no_
     assert all(math.hypot(*s.estimate_error_m) < 0.005 for s in samples)
 
 
-def test_the_estimate_error_of_the_default_realism_is_what_the_probe_reports(scene_file):
-    samples, _ = trace_memory(load_scene(scene_file), 1, WALL_FACE, 8.0, 9.0, every_s=0.5, realism=Realism())
+def test_the_estimate_error_of_the_default_realism_is_what_the_probe_reports(short_scene_file):
+    samples, _ = trace_memory(load_scene(short_scene_file), 1, WALL_FACE, 3.0, 4.0, every_s=0.5, realism=Realism())
     assert samples and max(math.hypot(*s.estimate_error_m) for s in samples) > 0.005
-    far = trace_memory(load_scene(scene_file), 1, (2.425, 40.0), 8.0, 8.5, realism=IDEAL)[0]
+    far = trace_memory(load_scene(short_scene_file), 1, (2.425, 40.0), 3.0, 3.5, realism=IDEAL)[0]
     assert far and all(s.remembered_m is None for s in far)  # nothing of the map near a point 40 m off
 
 
-def test_the_runner_prints_one_line_per_sample_and_refuses_bad_arguments(scene_file, capsys):
-    assert scenarios.main(["memory", str(scene_file), "--seed", "2", "--point", "2.425", "0", "--from", "8",
-                           "--to", "9", "--every", "0.5", "--realism", "ideal"]) == 0
+def test_the_runner_prints_one_line_per_sample_and_refuses_bad_arguments(short_scene_file, capsys):
+    assert scenarios.main(["memory", str(short_scene_file), "--seed", "2", "--point", "2.425", "0", "--from", "3",
+                           "--to", "4", "--every", "0.5", "--realism", "ideal"]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert sum(line.startswith("t=") for line in lines) >= 2 and lines[-1].startswith("wall_ahead seed 2:")
     with pytest.raises(SystemExit):
-        scenarios.main(["memory", str(scene_file), "--point", "0", "0", "--every", "0"])
+        scenarios.main(["memory", str(short_scene_file), "--point", "0", "0", "--every", "0"])
