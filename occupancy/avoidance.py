@@ -540,7 +540,7 @@ class Avoidance:
             way, open_way = heading, True
             self._forget_the_way()
         if not open_way:
-            through = self._on_through(count, speed, float(vz[0]))
+            through = self._on_through(count, speed, heading, float(vz[0]) if self._vertical_clear(count)[0] else 0.0)
             if through is not None:
                 return through
         # Candidates: direction d, scale, climb c (plus stops for each climb).
@@ -617,19 +617,24 @@ class Avoidance:
         info.update(offset=0.0, scale=0.0, climb=climb, free=0.0, known=0.0)
         return np.array([0.0, 0.0, float(stop_vz[best_stop])]), info
 
-    def _on_through(self, count: int, speed: float, vz: float) -> tuple[np.ndarray, dict[str, float]] | None:
+    def _on_through(self, count: int, speed: float, heading: float,
+                    vz: float) -> tuple[np.ndarray, dict[str, float]] | None:
         """Inside a passage (occupied columns beside the body on both sides of the way it was moving), no
         way known: on through along that way, steered toward the middle between the two sides, at
         squeeze_mps at most, as far as the space seen free allows, what it passes beside held off at
-        the hard margin and what stands in its path at the planning clearance. Stopped there to search (the planner's
-        raster resolves no way with centimetres to spare, or the sides' memory came a little near),
-        the vehicle waited beside edges the camera cannot see, inside its blind range, while the
-        estimate's drift carried their memory off the real ones, then went on and touched one (the
-        1.2 m zig-zag, sessions 8-10: sim.scenarios memory). None where the rule does not apply."""
+        the hard margin and what stands in its path at the planning clearance. Stopped there to
+        search (the planner's raster resolves no way with centimetres to spare, or the sides' memory
+        came a little near), the vehicle waited beside edges the camera cannot see, inside its blind
+        range, while the estimate's drift carried their memory off the real ones, then went on and
+        touched one (the 1.2 m zig-zag, sessions 8-10: sim.scenarios memory). Not against the
+        operator: only while the operator's direction (`heading`, H) is within 90 degrees of that way
+        (one who turns back backs out by the usual rules). None where the rule does not apply."""
         s = self.settings
         if self._moving_world is None:
             return None
         psi = wrap(self._moving_world - float(self.map.odometry[2]))
+        if abs(wrap(psi - heading)) > 0.5 * math.pi:
+            return None
         c, sn = math.cos(psi), math.sin(psi)
         cols = self._columns[:count]
         occupied = (cols[:, ak.C_OCC].astype(np.int64) & 1) != 0

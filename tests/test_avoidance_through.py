@@ -34,35 +34,36 @@ def gap(left_m: float, right_m: float, extra: list[tuple[float, float]] | None =
 
 def test_inside_a_passage_it_goes_on_along_its_way_at_the_squeeze_speed():
     a, count = inside(gap(0.5, 0.5))
-    result = a._on_through(count, 0.5, 0.0)
+    result = a._on_through(count, 0.5, 0.0, -0.1)
     assert result is not None
     velocity, info = result
     assert velocity[0] == pytest.approx(a.settings.squeeze_mps) and abs(velocity[1]) < 1e-9
+    assert velocity[2] == -0.1  # the vertical speed it is given
     assert info["blocked"] == 0.0
 
 
 def test_off_centre_it_steers_toward_the_middle():
     a, count = inside(gap(0.47, 0.53))  # nearer the left edge: steer right (+y in H)
-    velocity, _ = a._on_through(count, 0.5, 0.0)
+    velocity, _ = a._on_through(count, 0.5, 0.0, 0.0)
     assert velocity[1] > 0.01 and velocity[0] > 0.0
     a, count = inside(gap(0.53, 0.47))
-    velocity, _ = a._on_through(count, 0.5, 0.0)
+    velocity, _ = a._on_through(count, 0.5, 0.0, 0.0)
     assert velocity[1] < -0.01
 
 
 def test_a_wall_in_its_path_is_kept_at_the_planning_clearance():
     wall = [(1.0, float(y)) for y in np.linspace(-0.5, 0.5, 11)]
     a, count = inside(gap(0.5, 0.5, wall))
-    velocity, info = a._on_through(count, 0.5, 0.0)
+    velocity, info = a._on_through(count, 0.5, 0.0, 0.0)
     assert info["free"] == pytest.approx(1.0 - (a._r_plan + 0.05), abs=0.02)  # stops at its planning margin
     assert velocity[0] <= a.settings.squeeze_mps
     near = [(0.6, float(y)) for y in np.linspace(-0.5, 0.5, 11)]
     a, count = inside(gap(0.5, 0.5, near))
-    assert a._on_through(count, 0.5, 0.0) is None  # no room to get on: the usual rules hold it
+    assert a._on_through(count, 0.5, 0.0, 0.0) is None  # no room to get on: the usual rules hold it
 
 
-@pytest.mark.parametrize("case", ["one side", "at rest", "unknown ahead", "sides behind"])
-def test_it_applies_only_inside_a_passage_while_moving_into_space_seen_free(case):
+@pytest.mark.parametrize("case", ["one side", "at rest", "unknown ahead", "sides behind", "operator turned back"])
+def test_it_applies_only_inside_a_passage_while_moving_into_space_seen_free_the_operators_way(case):
     columns, moving, known = gap(0.5, 0.5), 0.0, 3.0
     if case == "one side":
         columns = columns[:5]
@@ -73,7 +74,8 @@ def test_it_applies_only_inside_a_passage_while_moving_into_space_seen_free(case
     else:
         columns = [(x - 1.0, y) for x, y in columns]  # passed already
     a, count = inside(columns, moving, known)
-    assert a._on_through(count, 0.5, 0.0) is None
+    heading = math.radians(135.0) if case == "operator turned back" else 0.0
+    assert a._on_through(count, 0.5, heading, 0.0) is None
 
 
 def test_the_direction_is_kept_in_the_world_while_the_vehicle_turns():
@@ -84,5 +86,5 @@ def test_the_direction_is_kept_in_the_world_while_the_vehicle_turns():
     for o in range(count):
         x, y = a._columns[o, ak.C_X], a._columns[o, ak.C_Y]
         a._columns[o, ak.C_X], a._columns[o, ak.C_Y] = c * x + s * y, -s * x + c * y
-    velocity, _ = a._on_through(count, 0.5, 0.0)
+    velocity, _ = a._on_through(count, 0.5, math.radians(-30.0), 0.0)  # the operator's way turned with it
     assert math.degrees(math.atan2(velocity[1], velocity[0])) == pytest.approx(-30.0, abs=1.0)
