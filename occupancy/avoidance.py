@@ -621,8 +621,8 @@ class Avoidance:
                     vz: float) -> tuple[np.ndarray, dict[str, float]] | None:
         """Inside a passage (occupied columns beside the body on both sides of the way it was moving), no
         way known: on through along that way, steered toward the middle between the two sides, at
-        squeeze_mps at most, as far as the space seen free allows, what it passes beside held off at
-        the hard margin and what stands in its path at the planning clearance. Stopped there to
+        squeeze_mps at most, as far as the space seen free allows and every occupied column held off
+        at the hard margin (as for a vehicle already inside a planning margin). Stopped there to
         search (the planner's raster resolves no way with centimetres to spare, or the sides' memory
         came a little near), the vehicle waited beside edges the camera cannot see, inside its blind
         range, while the estimate's drift carried their memory off the real ones, then went on and
@@ -649,8 +649,9 @@ class Avoidance:
         direction = wrap(psi + math.atan2(0.5 * (room_plus - room_minus), s.lookahead_m))
         c, sn = math.cos(direction), math.sin(direction)
         a, lateral = x * c + y * sn, -x * sn + y * c
-        # What the body passes beside at the hard radius; what stands in its path at the planning radius.
-        reach = np.where(np.abs(lateral) - half >= s.body_radius_m, self._r_hard, self._r_plan) + half
+        # Everything held off at the hard radius, as for a vehicle already inside a margin (held off at
+        # the planning radius, what stands ahead of a gap's far corner stopped a vehicle in it again).
+        reach = self._r_hard + half
         touching = (np.abs(lateral) < reach) & (a > 0.0)
         contact = np.where(touching, a - np.sqrt(np.maximum(reach ** 2 - lateral ** 2, 0.0)), np.inf)
         d = int(np.argmin(np.abs(_wrap(self._directions - direction))))

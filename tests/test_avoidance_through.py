@@ -51,12 +51,12 @@ def test_off_centre_it_steers_toward_the_middle():
     assert velocity[1] < -0.01
 
 
-def test_a_wall_in_its_path_is_kept_at_the_planning_clearance():
+def test_a_wall_in_its_path_is_kept_at_the_hard_margin():
     wall = [(1.0, float(y)) for y in np.linspace(-0.5, 0.5, 11)]
     a, count = inside(gap(0.5, 0.5, wall))
     velocity, info = a._on_through(count, 0.5, 0.0, 0.0)
-    assert info["free"] == pytest.approx(1.0 - (a._r_plan + 0.05), abs=0.02)  # stops at its planning margin
-    assert velocity[0] <= a.settings.squeeze_mps
+    assert info["free"] == pytest.approx(1.0 - (a._r_hard + 0.05), abs=0.02)  # stops at its hard radius
+    assert 0.0 < velocity[0] <= a.settings.squeeze_mps
     near = [(0.6, float(y)) for y in np.linspace(-0.5, 0.5, 11)]
     a, count = inside(gap(0.5, 0.5, near))
     assert a._on_through(count, 0.5, 0.0, 0.0) is None  # no room to get on: the usual rules hold it
