@@ -659,7 +659,8 @@ class Avoidance:
         if run < s.progress_m:
             return None
         v = min(speed, s.squeeze_mps, float(stopping_speed(np.array(run), s.latency_s, s.brake_mps2)))
-        info = {"way": 0.0, "blocked": 0.0, "unknown_ahead": 0.0, "way_h": direction, "offset": 0.0,
+        offset = wrap(direction - heading)  # reported as the chosen direction and the way, both
+        info = {"way": offset, "blocked": 0.0, "unknown_ahead": 0.0, "way_h": direction, "offset": offset,
                 "scale": v / max(speed, 1e-9), "climb": 0.0, "free": run, "known": float(self._l_known[d, 0])}
         return np.array([v * c, v * sn, vz]), info
 

@@ -86,5 +86,6 @@ def test_the_direction_is_kept_in_the_world_while_the_vehicle_turns():
     for o in range(count):
         x, y = a._columns[o, ak.C_X], a._columns[o, ak.C_Y]
         a._columns[o, ak.C_X], a._columns[o, ak.C_Y] = c * x + s * y, -s * x + c * y
-    velocity, _ = a._on_through(count, 0.5, math.radians(-30.0), 0.0)  # the operator's way turned with it
+    velocity, info = a._on_through(count, 0.5, math.radians(-10.0), 0.0)  # the operator's way 20 degrees off it
     assert math.degrees(math.atan2(velocity[1], velocity[0])) == pytest.approx(-30.0, abs=1.0)
+    assert math.degrees(info["offset"]) == pytest.approx(-20.0, abs=1.0) == math.degrees(info["way"])
