@@ -475,12 +475,21 @@ class Avoidance:
         self._viewpoint_world = None
         self._exploring = False
 
-    def _nearest_gap_m(self, count: int) -> float:
-        """The least distance from the vehicle to an occupied column (slice 0) less its half-diagonal."""
+    def _occupied_here(self, count: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """x, y (H) and half-diagonal of this step's columns occupied at the current height (slice 0)."""
         cols = self._columns[:count]
         occupied = (cols[:, ak.C_OCC].astype(np.int64) & 1) != 0
-        gaps = np.hypot(cols[occupied, ak.C_X], cols[occupied, ak.C_Y]) - cols[occupied, ak.C_HALF]
+        return cols[occupied, ak.C_X], cols[occupied, ak.C_Y], cols[occupied, ak.C_HALF]
+
+    def _nearest_gap_m(self, count: int) -> float:
+        """The least distance from the vehicle to an occupied column (slice 0) less its half-diagonal."""
+        x, y, half = self._occupied_here(count)
+        gaps = np.hypot(x, y) - half
         return float(gaps.min()) if gaps.size else math.inf
+
+    def _direction_index(self, angle_h: float) -> int:
+        """The candidate direction nearest `angle_h` (H, rad)."""
+        return int(np.argmin(np.abs(_wrap(self._directions - angle_h))))
 
     def _plan(self, count: int, goal_x: float, goal_y: float, previous: tuple[float, float],
               unknown_blocks: bool) -> np.ndarray:
@@ -532,15 +541,19 @@ class Avoidance:
                  self._l_free, self._l_end, self._l_known, self._l_squeeze)
         # The operator's direction is followed while obstacles let it be flown at the commanded speed;
         # otherwise the way the plan found (through space seen free) becomes the reference.
-        command_dir = int(np.argmin(np.abs(_wrap(self._directions - heading))))
+        command_dir = self._direction_index(heading)
         command_open = self._l_free[command_dir, 0] >= s.open_run_m
         if speed > 0.0 and not command_open:
             way, open_way = self._way(count, heading)
         else:
             way, open_way = heading, True
             self._forget_the_way()
+        # A vertical speed takes the body's top (or bottom) into what is over (or under) it now, whatever
+        # the horizontal motion: moving away from a beam just passed over does not make a descent
+        # into it safe (the camera never saw the beam's far side; that one did touch).
+        vertical_clear = self._vertical_clear(count)
         if not open_way:
-            through = self._on_through(count, speed, heading, float(vz[0]) if self._vertical_clear(count)[0] else 0.0)
+            through = self._on_through(count, speed, heading, float(vz[0]) if vertical_clear[0] else 0.0)
             if through is not None:
                 return through
         # Candidates: direction d, scale, climb c (plus stops for each climb).
@@ -553,10 +566,6 @@ class Avoidance:
         # margin): at squeeze_mps, slowing down to it before entering.
         cap = np.minimum(cap, np.maximum(stopping_speed(self._l_squeeze, s.latency_s, s.brake_mps2), s.squeeze_mps))
         speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)
-        # A vertical speed takes the body's top (or bottom) into what is over (or under) it now, whatever
-        # the horizontal motion: moving away from a beam just passed over does not make a descent
-        # into it safe (the camera never saw the beam's far side; that one did touch).
-        vertical_clear = self._vertical_clear(count)
         feasible = (speeds > 1e-3) & allowed_dir[:, None, None] & vertical_clear[None, None, :]
         if math.hypot(self._previous_output[0], self._previous_output[1]) < s.start_speed_mps:
             feasible &= (run >= s.start_run_m)[:, None, :]
@@ -598,7 +607,7 @@ class Avoidance:
         best_stop = int(np.argmin(stop_cost))
         # The direction of motion (the way, or the command where it is open) is limited by space not
         # seen free rather than by an obstacle: where the camera should look (occupancy/look.py).
-        way_dir = int(np.argmin(np.abs(_wrap(self._directions - way))))
+        way_dir = self._direction_index(way)
         known_way = self._l_known[way_dir, 0]
         unknown_ahead = known_way < self._l_free[way_dir, 0] and float(
             stopping_speed(np.array(known_way), s.latency_s, s.brake_mps2)) < 0.9 * speed
@@ -636,9 +645,7 @@ class Avoidance:
         if abs(wrap(psi - heading)) > 0.5 * math.pi:
             return None
         c, sn = math.cos(psi), math.sin(psi)
-        cols = self._columns[:count]
-        occupied = (cols[:, ak.C_OCC].astype(np.int64) & 1) != 0
-        x, y, half = cols[occupied, ak.C_X], cols[occupied, ak.C_Y], cols[occupied, ak.C_HALF]
+        x, y, half = self._occupied_here(count)
         a, lateral = x * c + y * sn, -x * sn + y * c
         beside = (np.abs(a) <= s.body_radius_m + half) & (np.abs(lateral) - half < self._r_plan)
         plus, minus = beside & (lateral > 0.0), beside & (lateral < 0.0)
@@ -654,7 +661,7 @@ class Avoidance:
         reach = self._r_hard + half
         touching = (np.abs(lateral) < reach) & (a > 0.0)
         contact = np.where(touching, a - np.sqrt(np.maximum(reach ** 2 - lateral ** 2, 0.0)), np.inf)
-        d = int(np.argmin(np.abs(_wrap(self._directions - direction))))
+        d = self._direction_index(direction)
         run = min(float(np.min(np.maximum(contact, 0.0), initial=self._max_run)), float(self._l_known[d, 0]))
         if run < s.progress_m:
             return None

@@ -33,6 +33,8 @@ from sim.flight import HARSH, IDEAL, FlightResult, Realism, fly_scene
 from sim.memory_probe import format_sample, trace_memory
 from sim.scene import Scene, SceneError, load_scene
 
+REALISMS = {"default": Realism(), "ideal": IDEAL, "harsh": HARSH}
+"""The harness's realisms by their --realism name (sim/flight.py)."""
 DEFAULT_FOLDER = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SEEDS = 5
 
@@ -189,11 +191,6 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per scene (default 5)")
     run.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     run.add_argument("--out", type=Path, help="also write the report (Markdown) here")
-    run.add_argument("--realism", choices=("default", "ideal", "harsh"), default="default",
-                     help="ideal: perfect estimates and camera, instant response (to tell method from robustness); "
-                          "harsh: the default plus a velocity bias of constant sign (0.02-0.05 m/s)")
-    run.add_argument("--config", type=Path, help="a daemon configuration file: fly its [camera], [occupancy] and "
-                                                 "[avoidance] (default: the code defaults)")
     memory = commands.add_parser("memory", help="fly one scene and print where the map remembers a point of it "
                                                  "(sim/memory_probe.py)")
     memory.add_argument("path", type=Path, help="the scene file")
@@ -203,9 +200,12 @@ def main(argv: list[str] | None = None) -> int:
     memory.add_argument("--from", dest="from_s", type=float, default=0.0, help="first sample, s")
     memory.add_argument("--to", dest="to_s", type=float, default=math.inf, help="last sample, s")
     memory.add_argument("--every", type=float, default=0.25, help="seconds between samples")
-    for sub in (memory,):
-        sub.add_argument("--realism", choices=("default", "ideal", "harsh"), default="default")
-        sub.add_argument("--config", type=Path, help="a daemon configuration file, as for run")
+    for sub in (run, memory):
+        sub.add_argument("--realism", choices=tuple(REALISMS), default="default",
+                         help="ideal: perfect estimates and camera, instant response (to tell method from "
+                              "robustness); harsh: the default plus a velocity bias of constant sign (0.02-0.05 m/s)")
+        sub.add_argument("--config", type=Path, help="a daemon configuration file: fly its [camera], [occupancy] "
+                                                     "and [avoidance] (default: the code defaults)")
     args = parser.parse_args(argv)
     if args.command == "memory":
         return _memory(args, parser)
@@ -219,12 +219,10 @@ def main(argv: list[str] | None = None) -> int:
     try:
         config = load_config(args.config) if args.config is not None else None
     except ConfigError as exc:
-        print("\n".join(line if line.startswith(str(args.config)) else f"{args.config}: {line}"
-                        for line in exc.problems), file=sys.stderr)
+        _print_config_problems(args.config, exc)
         return EX_CONFIG
     started = time.perf_counter()
-    realism = {"ideal": IDEAL, "harsh": HARSH}.get(args.realism, Realism())
-    results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=realism, config=config)
+    results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=REALISMS[args.realism], config=config)
     wall = time.perf_counter() - started
     summaries = summarise(scenes, results)
     flown = sum(r.flown_s for r in results)
@@ -241,19 +239,28 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if any(s.failed for s in summaries) else 0
 
 
+def _print_config_problems(path: Path, exc: ConfigError) -> None:
+    """One line per problem, each naming the file (as `companiond check-config` does)."""
+    print("\n".join(line if line.startswith(str(path)) else f"{path}: {line}" for line in exc.problems),
+          file=sys.stderr)
+
+
 def _memory(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.every <= 0.0 or not args.to_s >= args.from_s:
         parser.error("--every must be positive and --to not before --from")
     try:
         scene = load_scenes([args.path])[0]
-        config = load_config(args.config) if args.config is not None else None
-    except (SceneError, ConfigError) as exc:
+    except SceneError as exc:
         print("\n".join(exc.problems), file=sys.stderr)
         return EX_CONFIG
+    try:
+        config = load_config(args.config) if args.config is not None else None
+    except ConfigError as exc:
+        _print_config_problems(args.config, exc)
+        return EX_CONFIG
     point = (args.point[0], args.point[1])
-    realism = {"ideal": IDEAL, "harsh": HARSH}.get(args.realism, Realism())
     seed = scene.seed if args.seed is None else args.seed
-    _, result = trace_memory(scene, seed, point, args.from_s, args.to_s, args.every, realism, config,
+    _, result = trace_memory(scene, seed, point, args.from_s, args.to_s, args.every, REALISMS[args.realism], config,
                              on_sample=lambda sample: print(format_sample(sample, point), flush=True))
     x, y, z = result.min_clearance_at_m
     print(f"{scene.name} seed {seed}: {'completed' if result.completed else 'not completed'}, min clearance "
