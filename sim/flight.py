@@ -103,6 +103,11 @@ HARSH = Realism(velocity_bias_mps=(0.02, 0.05))
 """The default plus a velocity bias that keeps its sign for the whole flight (0.02-0.05 m/s per axis):
 twenty times the paper's mean error, a stress test of how long memory beside the vehicle stays true."""
 
+DRIFT_FREE = Realism(velocity_error_sigma_mps=0.0)
+"""The default without the velocity estimate's correlated error (its white noise stays): whatever the map
+remembers stays where the surface is. A failure under the default that is gone here is the estimate's drift
+moving memory, not a rule of the avoidance (docs/occupancy.md, What remains)."""
+
 
 def drop_edges(depth_mm: np.ndarray, jump_m: float) -> np.ndarray:
     """The frame with every pixel that differs from a valid 4-neighbour by more than jump_m set to 0 (no return)."""

@@ -29,11 +29,11 @@ from pathlib import Path
 
 from companiond.config import EX_CONFIG, Config
 from companiond.config_files import ConfigError, load_config
-from sim.flight import HARSH, IDEAL, FlightResult, Realism, fly_scene
+from sim.flight import DRIFT_FREE, HARSH, IDEAL, FlightResult, Realism, fly_scene
 from sim.memory_probe import format_sample, trace_memory
 from sim.scene import Scene, SceneError, load_scene
 
-REALISMS = {"default": Realism(), "ideal": IDEAL, "harsh": HARSH}
+REALISMS = {"default": Realism(), "ideal": IDEAL, "harsh": HARSH, "drift-free": DRIFT_FREE}
 """The harness's realisms by their --realism name (sim/flight.py)."""
 DEFAULT_FOLDER = Path(__file__).resolve().parent.parent / "scenarios"
 DEFAULT_SEEDS = 5
@@ -203,7 +203,9 @@ def main(argv: list[str] | None = None) -> int:
     for sub in (run, memory):
         sub.add_argument("--realism", choices=tuple(REALISMS), default="default",
                          help="ideal: perfect estimates and camera, instant response (to tell method from "
-                              "robustness); harsh: the default plus a velocity bias of constant sign (0.02-0.05 m/s)")
+                              "robustness); harsh: the default plus a velocity bias of constant sign (0.02-0.05 m/s); "
+                              "drift-free: the default without the velocity estimate's correlated error (to tell a "
+                              "rule's failure from memory moved by drift)")
         sub.add_argument("--config", type=Path, help="a daemon configuration file: fly its [camera], [occupancy] "
                                                      "and [avoidance] (default: the code defaults)")
     args = parser.parse_args(argv)

@@ -9,6 +9,7 @@ The CI-sized run (one scene of each class, one seed, about 22 s of wall time wit
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import os
 import time
@@ -23,7 +24,7 @@ from occupancy.avoidance import Avoidance
 from occupancy.geometry import DepthCamera
 from sim import scenarios
 from sim.depth_camera import DepthRenderer
-from sim.flight import IDEAL, Realism, Vehicle, drop_edges, fly_scene
+from sim.flight import DRIFT_FREE, IDEAL, Realism, Vehicle, VelocityError, drop_edges, fly_scene
 from sim.scene import (
     BODY_HALF_HEIGHT_M,
     BODY_RADIUS_M,
@@ -307,6 +308,16 @@ def test_edge_dropouts_remove_both_sides_of_a_jump_only():
     # the last row's slope is kept, except where it meets the 1 m jump of the row above (columns 3-7:
     # 3000 above 2300-2700)
     assert np.array_equal(out[5, :3], depth[5, :3])
+
+
+def test_drift_free_is_the_default_without_the_estimates_correlated_error():
+    assert DRIFT_FREE == dataclasses.replace(Realism(), velocity_error_sigma_mps=0.0)
+    assert scenarios.REALISMS["drift-free"] is DRIFT_FREE
+    drifts = {}
+    for name, realism in (("default", Realism()), ("drift-free", DRIFT_FREE)):
+        error = VelocityError(np.random.default_rng(3), realism)
+        drifts[name] = np.abs(sum(error.step(0.1 * k, 0.1) * 0.1 for k in range(200))[:2]).max()  # 20 s integrated
+    assert drifts["drift-free"] == 0.0 and drifts["default"] > 0.05
 
 
 def test_the_vehicle_lags_is_acceleration_limited_tilts_and_stands_on_the_floor():
