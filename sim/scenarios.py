@@ -1,10 +1,11 @@
 """The scenario suite's runner: fly every scene over several seeds, with and without its obstacles, and report.
 
-    python -m sim.scenarios run [--seeds N] [--jobs J] [--out FILE.md] [--config FILE.toml] [PATH ...]
+    python -m sim.scenarios run [--seeds N] [--seed-offset K] [--no-references] [--jobs J] [--out FILE.md]
+                                [--realism NAME] [--config FILE.toml] [PATH ...]
 
 PATH: scene files or folders of them (default: every scenarios/*.toml). Each scene is flown over
-seeds scene.seed + k, k < N (5 by default), through sim/flight.py, once with its obstacles and
-once without (same seed, same disturbances: the reference time). One progress line per flight;
+seeds scene.seed + K + k, k < N (5 by default, K 0), through sim/flight.py, once with its obstacles and
+once without (same seed, same disturbances: the reference time; not with --no-references). One progress line per flight;
 then a table per scene (docs/scenarios.md says what each column means), written to FILE.md too.
 --config flies the map and the avoidance of a daemon configuration file (its [camera], [occupancy]
 and [avoidance]; the code defaults otherwise): a tuning tried on the suite before it is flown.
@@ -80,14 +81,14 @@ def _fly(job: Job) -> FlightResult:
 
 def fly_all(scenes: list[Scene], seeds: int, jobs: int = 1, progress: bool = False,
             realism: Realism | None = None, references: bool = True,
-            config: Config | None = None) -> list[FlightResult]:
-    """Every flight of every scene (and its obstacle-free reference unless `references` is False), in `jobs`
-    processes if > 1, with `config`'s map and avoidance (the defaults if None). Results come back in a
-    fixed order, whatever order the workers finish in."""
+            config: Config | None = None, seed_offset: int = 0) -> list[FlightResult]:
+    """Every flight of every scene (seeds seed + seed_offset + k, k < seeds; and its obstacle-free reference
+    unless `references` is False), in `jobs` processes if > 1, with `config`'s map and avoidance (the
+    defaults if None). Results come back in a fixed order, whatever order the workers finish in."""
     realism = realism if realism is not None else Realism()
     kinds = (True, False) if references else (True,)
-    work = [Job(scene, scene.seed + k, with_obstacles, realism, config) for scene in scenes for k in range(seeds)
-            for with_obstacles in kinds]
+    work = [Job(scene, scene.seed + seed_offset + k, with_obstacles, realism, config) for scene in scenes
+            for k in range(seeds) for with_obstacles in kinds]
     results: list[FlightResult] = []
     started = time.perf_counter()
     if jobs > 1:
@@ -191,6 +192,11 @@ def main(argv: list[str] | None = None) -> int:
     run.add_argument("--seeds", type=int, default=DEFAULT_SEEDS, help="seeds per scene (default 5)")
     run.add_argument("--jobs", type=int, default=min(2, os.cpu_count() or 1), help="worker processes")
     run.add_argument("--out", type=Path, help="also write the report (Markdown) here")
+    run.add_argument("--seed-offset", type=int, default=0,
+                     help="fly seeds seed + OFFSET + k instead of seed + k: seeds beyond the suite's own (5 seeds "
+                          "do not tell a contact rate of one in six from none; docs/occupancy.md)")
+    run.add_argument("--no-references", action="store_true",
+                     help="skip the obstacle-free flights (half the time; no time ratio)")
     memory = commands.add_parser("memory", help="fly one scene and print where the map remembers a point of it "
                                                  "(sim/memory_probe.py)")
     memory.add_argument("path", type=Path, help="the scene file")
@@ -211,8 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "memory":
         return _memory(args, parser)
-    if args.seeds < 1 or args.jobs < 1:
-        parser.error("--seeds and --jobs must be at least 1")
+    if args.seeds < 1 or args.jobs < 1 or args.seed_offset < 0:
+        parser.error("--seeds and --jobs must be at least 1, --seed-offset at least 0")
     try:
         scenes = load_scenes(scene_paths(args.paths))
     except SceneError as exc:
@@ -224,14 +230,17 @@ def main(argv: list[str] | None = None) -> int:
         _print_config_problems(args.config, exc)
         return EX_CONFIG
     started = time.perf_counter()
-    results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=REALISMS[args.realism], config=config)
+    results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=REALISMS[args.realism],
+                      references=not args.no_references, config=config, seed_offset=args.seed_offset)
     wall = time.perf_counter() - started
     summaries = summarise(scenes, results)
     flown = sum(r.flown_s for r in results)
     frame_ms = 1000.0 * sum(r.wall_s for r in results) / sum(r.frames for r in results)
     report = "\n".join([table(summaries), "",
-                        f"{len(results)} flights ({len(scenes)} scenes x {args.seeds} seeds, with and without "
-                        f"obstacles, {args.realism} realism{f', {args.config}' if args.config else ''}), "
+                        f"{len(results)} flights ({len(scenes)} scenes x {args.seeds} seeds"
+                        f"{f' from seed + {args.seed_offset}' if args.seed_offset else ''}, "
+                        f"{'with obstacles only' if args.no_references else 'with and without obstacles'}, "
+                        f"{args.realism} realism{f', {args.config}' if args.config else ''}), "
                         f"{flown:.0f} s simulated in {wall:.0f} s of wall "
                         f"time with {args.jobs} process(es); {frame_ms:.1f} ms per frame.",
                         *(["", "Failures:", *failures(summaries)] if any(s.failed for s in summaries) else [])])

@@ -183,6 +183,29 @@ def test_the_runner_flies_a_configuration_file_and_refuses_a_bad_one(tmp_path, c
     assert str(good) in capsys.readouterr().out
 
 
+def test_the_runner_flies_seeds_beyond_the_suites_with_or_without_references(tmp_path, capsys, monkeypatch):
+    scene = tmp_path / "short.toml"
+    scene.write_text('name = "short"\nduration_s = 2.0\nseed = 7\n[start]\nposition_m = [0.0, 0.0, 0.0]\n'
+                     "[operator]\naltitude_m = 1.0\nspeed_mps = 0.5\nwaypoints_m = [[1.0, 0.0, 1.0]]\n",
+                     encoding="utf-8")
+    flown: list[tuple[int, bool]] = []
+
+    def recording(scene, seed, with_obstacles=True, **kwargs):
+        flown.append((seed, with_obstacles))
+        return fly_scene(scene, seed, with_obstacles, **kwargs)
+
+    monkeypatch.setattr(scenarios, "fly_scene", recording)
+    scenarios.main(["run", "--seeds", "2", "--seed-offset", "10", "--no-references", "--jobs", "1", str(scene)])
+    assert sorted(flown) == [(17, True), (18, True)]
+    out = capsys.readouterr().out
+    assert "from seed + 10" in out and "with obstacles only" in out
+    flown.clear()
+    scenarios.main(["run", "--seeds", "1", "--jobs", "1", str(scene)])
+    assert sorted(flown) == [(7, False), (7, True)]
+    with pytest.raises(SystemExit):
+        scenarios.main(["run", "--seed-offset", "-1", str(scene)])
+
+
 def test_the_suite_has_every_class_of_scene_and_every_file_loads():
     scenes = scenarios.load_scenes(scenarios.scene_paths([SUITE]))
     names = {s.name for s in scenes}
