@@ -23,6 +23,7 @@ import numpy as np
 
 from companiond.config import Config
 from occupancy.avoidance import Avoidance
+from occupancy.look import wrap
 from sim.flight import FlightResult, Realism, Vehicle, fly_scene, scene_from_ned
 from sim.scene import Scene
 
@@ -103,7 +104,7 @@ def trace_memory(scene: Scene, seed: int, point_m: tuple[float, float], from_s: 
         estimated = (c * odometry[0] + s * odometry[1], s * odometry[0] - c * odometry[1])  # odometry y right
         moved = p[:2] - start_p[:2]
         dx, dy = point_m[0] - p[0], point_m[1] - p[1]
-        bearing = (math.atan2(dy, dx) - yaw + math.pi) % (2.0 * math.pi) - math.pi
+        bearing = wrap(math.atan2(dy, dx) - yaw)
         sample = MemorySample(t, (float(p[0]), float(p[1])), yaw, math.hypot(dx, dy), bearing,
                               remembered_near(avoidance, p, yaw, point_m),
                               (float(moved[0] - estimated[0]), float(moved[1] - estimated[1])), avoidance.look.kind)

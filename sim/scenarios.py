@@ -219,16 +219,10 @@ def main(argv: list[str] | None = None) -> int:
         return _memory(args, parser)
     if args.seeds < 1 or args.jobs < 1 or args.seed_offset < 0:
         parser.error("--seeds and --jobs must be at least 1, --seed-offset at least 0")
-    try:
-        scenes = load_scenes(scene_paths(args.paths))
-    except SceneError as exc:
-        print("\n".join(exc.problems), file=sys.stderr)
+    loaded = _load(scene_paths(args.paths), args.config)
+    if loaded is None:
         return EX_CONFIG
-    try:
-        config = load_config(args.config) if args.config is not None else None
-    except ConfigError as exc:
-        _print_config_problems(args.config, exc)
-        return EX_CONFIG
+    scenes, config = loaded
     started = time.perf_counter()
     results = fly_all(scenes, args.seeds, args.jobs, progress=True, realism=REALISMS[args.realism],
                       references=not args.no_references, config=config, seed_offset=args.seed_offset)
@@ -250,25 +244,30 @@ def main(argv: list[str] | None = None) -> int:
     return 1 if any(s.failed for s in summaries) else 0
 
 
-def _print_config_problems(path: Path, exc: ConfigError) -> None:
-    """One line per problem, each naming the file (as `companiond check-config` does)."""
-    print("\n".join(line if line.startswith(str(path)) else f"{path}: {line}" for line in exc.problems),
-          file=sys.stderr)
+def _load(paths: list[Path], config_path: Path | None) -> tuple[list[Scene], Config | None] | None:
+    """The scenes and the configuration file (None: the code defaults), or None after printing one line per
+    problem to stderr, each naming its file (as `companiond check-config` does)."""
+    try:
+        scenes = load_scenes(paths)
+    except SceneError as exc:
+        print("\n".join(exc.problems), file=sys.stderr)
+        return None
+    try:
+        config = load_config(config_path) if config_path is not None else None
+    except ConfigError as exc:
+        print("\n".join(line if line.startswith(str(config_path)) else f"{config_path}: {line}"
+                        for line in exc.problems), file=sys.stderr)
+        return None
+    return scenes, config
 
 
 def _memory(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     if args.every <= 0.0 or not args.to_s >= args.from_s:
         parser.error("--every must be positive and --to not before --from")
-    try:
-        scene = load_scenes([args.path])[0]
-    except SceneError as exc:
-        print("\n".join(exc.problems), file=sys.stderr)
+    loaded = _load([args.path], args.config)
+    if loaded is None:
         return EX_CONFIG
-    try:
-        config = load_config(args.config) if args.config is not None else None
-    except ConfigError as exc:
-        _print_config_problems(args.config, exc)
-        return EX_CONFIG
+    (scene,), config = loaded
     point = (args.point[0], args.point[1])
     seed = scene.seed if args.seed is None else args.seed
     _, result = trace_memory(scene, seed, point, args.from_s, args.to_s, args.every, REALISMS[args.realism], config,
