@@ -37,6 +37,7 @@ from filters.estimator import EstimatorSettings
 from occupancy.avoidance import AvoidanceSettings
 from occupancy.geometry import DepthCamera, Region
 from occupancy.map import BofSettings
+from occupancy.registration import RegistrationSettings
 
 EX_CONFIG = 78
 """sysexits.h: configuration error. systemd is told not to restart on it (RestartPreventExitStatus)."""
@@ -209,6 +210,7 @@ class FcParamsConfig(Section):
 _CAM = DepthCamera()
 _REGION = Region()
 _BOF = BofSettings()
+_REG = RegistrationSettings()
 _AVOID = AvoidanceSettings()
 
 
@@ -315,6 +317,16 @@ class OccupancyConfig(Section):
                                           "within no_return_free_m: weak evidence of an empty bin (clears occupancy "
                                           "carried into an opening from a coarse far bin); 1 makes it knowledge "
                                           "only.", "-", gt=0.0, le=1.0)
+    register_frames: bool = setting(_REG.enabled, "Register each depth frame onto a keyframe and move the vehicle's pose "
+                             "in the map by the shift: the velocity estimate's drift taken out of the memory where "
+                             "the camera sees surfaces that fix it (docs/occupancy.md).", "-")
+    register_range_max_m: float = setting(_REG.range_max_m, "Points beyond this are not registered (depth noise "
+                                          "grows with the square of the range).", "m", gt=0.5, le=10.0)
+    register_min_information: float = setting(_REG.min_information, "A direction is corrected only where at least "
+                                              "this many paired points' normals fix it.", "-", ge=5.0, le=10000.0)
+    register_max_step_m: float = setting(_REG.max_step_m, "Largest correction per frame.", "m", gt=0.0, le=0.2)
+    register_keep_fraction: float = setting(_REG.keep_fraction, "The keyframe is kept while the pairs are at least "
+                                            "this fraction of its own surface points.", "-", gt=0.0, lt=1.0)
 
     def to_region(self) -> Region:
         return Region(self.rho_max_m, self.d_rho_m, self.n_psi, self.z_min_m, self.z_max_m, self.d_z_m,
@@ -322,8 +334,12 @@ class OccupancyConfig(Section):
 
     def to_settings(self) -> BofSettings:
         """The filter's settings; the body's size comes from [avoidance] (see companiond/perception.py)."""
-        fields = {name for name in BofSettings.__dataclass_fields__}
-        return BofSettings(**{name: value for name, value in self if name in fields})
+        fields = {name for name in BofSettings.__dataclass_fields__} - {"registration"}
+        registration = RegistrationSettings(enabled=self.register_frames, range_max_m=self.register_range_max_m,
+                                            min_information=self.register_min_information,
+                                            max_step_m=self.register_max_step_m,
+                                            keep_fraction=self.register_keep_fraction)
+        return BofSettings(registration=registration, **{name: value for name, value in self if name in fields})
 
 
 class AvoidanceConfig(Section):

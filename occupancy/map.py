@@ -10,6 +10,7 @@ import numpy as np
 
 from occupancy import _kernels as k
 from occupancy.geometry import DepthCamera, Region
+from occupancy.registration import Registration, RegistrationSettings
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +88,9 @@ class BofSettings:
     body_radius_m: float = 0.35
     """The vehicle's body (a vertical cylinder): the space it occupies is marked known free."""
     body_half_height_m: float = 0.15
+    registration: RegistrationSettings = RegistrationSettings()
+    """Registration of each frame onto a keyframe, taking the velocity estimate's drift out of the map
+    (occupancy/registration.py)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -94,6 +98,8 @@ class UpdateStats:
     detections: int
     free: int
     valid_pixels: int
+    shift_m: tuple[float, float] = (0.0, 0.0)
+    """The registration's correction of the vehicle's pose in the grid this frame."""
 
 
 def pooled_camera(camera: DepthCamera, factor: int) -> DepthCamera:
@@ -153,6 +159,7 @@ class ObstacleMap:
         self.odometry = np.zeros(3)
         """(x, y, yaw) of the vehicle in the map's own world frame (H when the map was created), from
         the same estimated motion as the map: where a consumer stores a place it wants to remember."""
+        self.registration = Registration(grid, settings.registration) if settings.registration.enabled else None
 
     def reset(self) -> None:
         self._ground_origin_m = None
@@ -162,6 +169,8 @@ class ObstacleMap:
         self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
         self._heading = 0.0
         self._spread_var = 0.0
+        if self.registration is not None:
+            self.registration.reset()
 
     # The vehicle's pose in the grid: position `pose[0:3]` and heading (cos, sin) in `pose[3:5]`.
     def _grid_from_h(self) -> np.ndarray:
@@ -192,6 +201,13 @@ class ObstacleMap:
         if self._factor > 1:
             k.pool_min(depth_mm, self._factor, self._pooled)
             depth_mm = self._pooled
+        shift = (0.0, 0.0)
+        if self.registration is not None:
+            shift = self.registration.step(depth_mm, self._ray_x, self._ray_y, R_gc, t_g, meas[k.M_FLOOR_Z],
+                                           meas[k.M_CEILING_Z], c.range_min_m, c.range_max_m).shift_m
+            if shift != (0.0, 0.0):
+                self._move_in_grid(shift)
+                t_g = t_g + (shift[0], shift[1], 0.0)
         k.measure(depth_mm, self._ray_x, self._ray_y, R_gc, t_g, self._geo, meas, self.hits, self._block_min,
                   self._block_valid, self._scratch, self._bin_of_pixel)
         detections, free = k.bof_update(self.prob, self.known, self.hits, self._block_min, self._block_valid,
@@ -199,7 +215,16 @@ class ObstacleMap:
                                         self._ring_threshold, self.sector_cos, self.sector_sin, self.layer_z,
                                         self.observed)
         self.mark_footprint_free()
-        return UpdateStats(int(detections), int(free), int(self._block_valid.sum()))
+        return UpdateStats(int(detections), int(free), int(self._block_valid.sum()), shift)
+
+    def _move_in_grid(self, shift_grid_m: tuple[float, float]) -> None:
+        """Correct the vehicle's horizontal position in the grid (and its odometry, with it)."""
+        self.pose[0] += shift_grid_m[0]
+        self.pose[1] += shift_grid_m[1]
+        turn = self.odometry[2] - self._heading  # the grid's axes, seen from the odometry's frame
+        c, s = math.cos(turn), math.sin(turn)
+        self.odometry[0] += c * shift_grid_m[0] - s * shift_grid_m[1]
+        self.odometry[1] += s * shift_grid_m[0] + c * shift_grid_m[1]
 
     def _anchor_height(self, ground_distance_m: float) -> None:
         """Pull the vehicle's height in the grid toward what the floor says, so the vertical velocity
@@ -269,6 +294,8 @@ class ObstacleMap:
         s = self.settings
         spread = math.sqrt(self._spread_var)
         dx, dy, dz = self.pose[:3]
+        if self.registration is not None:
+            self.registration.recentre(self._heading, self.pose[:3])
         k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading,
                   spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, s.prior, s.eps, self.ring_rho,
                   self.sector_cos, self.sector_sin, self.layer_z, s.recentre_nearest)

@@ -358,3 +358,61 @@ def viewpoint_scores(cols, grid, dist, cell_m, half_cells, ux, uy, r_min, r_max)
             if r_min <= r <= r_max and in_sight(cols, vx, vy, ux, uy, cell_m):
                 score[a, b] = dist[a, b] + r
     return score
+
+
+def surface_frame(depth_mm, rays, R_gc, t_g, range_min, range_max, floor_z, ceiling_z, baseline, edge):
+    """(points (h, w, 3), valid (h, w), normals (h, w, 2)): the registration's surface frame, vectorised."""
+    d = depth_mm.astype(np.float64) * 0.001
+    p = (rays.astype(np.float64) * d[..., None]) @ np.asarray(R_gc).T + t_g
+    valid = (d >= range_min) & (d <= range_max) & (p[..., 2] <= floor_z) & (p[..., 2] >= ceiling_z)
+    normals = np.zeros(p.shape[:2] + (2,))
+    b = baseline
+    c = (slice(b, -b), slice(b, -b))
+    centre, left, right = p[c], p[b:-b, :-2 * b], p[b:-b, 2 * b:]
+    up, down = p[:-2 * b, b:-b], p[2 * b:, b:-b]
+    ok = valid[c] & valid[b:-b, :-2 * b] & valid[b:-b, 2 * b:] & valid[:-2 * b, b:-b] & valid[2 * b:, b:-b]
+    a, bb = right - centre, centre - left
+    a2, b2 = (a * a).sum(-1), (bb * bb).sum(-1)
+    ok &= (a2 <= edge * edge) & (b2 <= edge * edge)
+    ok &= ((a - bb) ** 2).sum(-1) <= 0.25 * (a2 + b2)
+    t = a + bb
+    th2 = t[..., 0] ** 2 + t[..., 1] ** 2
+    ok &= (th2 >= 1e-8) & (th2 >= 4.0 * t[..., 2] ** 2)
+    v = down - up
+    ok &= v[..., 2] ** 2 >= 4.0 * (v[..., 0] ** 2 + v[..., 1] ** 2)
+    th = np.sqrt(np.where(ok, th2, 1.0))
+    normals[c] = np.where(ok[..., None], np.stack([-t[..., 1] / th, t[..., 0] / th], axis=-1), 0.0)
+    return p, valid, normals
+
+
+def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, gates):
+    """(shift (2,), pairs): the kernel's point-to-plane iterations, vectorised."""
+    h, w = valid.shape
+    sample = np.zeros_like(valid)
+    sample[::stride, ::stride] = True
+    cur = points[valid & sample]
+    t = np.zeros(2)
+    pairs = 0
+    for gate in gates:
+        p = cur + (t[0], t[1], 0.0)
+        q = (p - t_k) @ np.asarray(R_kc)
+        front = q[:, 2] >= 0.1
+        z = np.where(front, q[:, 2], 1.0)
+        u = np.floor(fx * q[:, 0] / z + cx + 0.5).astype(int)
+        v = np.floor(fy * q[:, 1] / z + cy + 0.5).astype(int)
+        inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
+        u, v = np.where(inside, u, 0), np.where(inside, v, 0)
+        n, k = key_normals[v, u], key_points[v, u]
+        e = k - p
+        use = inside & ((n != 0.0).any(-1)) & ((e * e).sum(-1) <= gate * gate)
+        n, e = n[use], e[use]
+        pairs = int(use.sum())
+        A = n.T @ n
+        b = n.T @ (n * e[:, :2]).sum(-1)
+        lam, vec = np.linalg.eigh(A)
+        if lam[1] < min_information:
+            break
+        for i in (1, 0):
+            if lam[i] >= min_information:
+                t += vec[:, i] * (vec[:, i] @ b) / lam[i]
+    return t, pairs

@@ -3,11 +3,14 @@
 from __future__ import annotations
 
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
 
 from occupancy.avoidance import AvoidanceSettings, OperatorCommand
+from occupancy.map import BofSettings
+from occupancy.registration import RegistrationSettings
 from sim.avoidance_run import constant, fly
 from sim.depth_camera import Box, World, staircase_wall, wall_ahead
 
@@ -108,11 +111,22 @@ def test_false_alarms_nobody_can_clear_still_decay_beyond_the_blind_range():
 
 
 def test_drift_into_an_obstacle_is_pushed_back_by_the_active_term():
-    # No command; the estimate claims 8 cm/s towards the wall while the vehicle hovers still.
-    flight = fly(World((wall_ahead(0.8),)), constant((0.0, 0.0, 0.0)), 8.0, velocity_bias_h_mps=(0.08, 0.0, 0.0))
+    # No command; the estimate claims 8 cm/s towards the wall while the vehicle hovers still. Without
+    # registration the map drifts the wall onto the vehicle (as it does wherever the camera sees nothing
+    # to register against): the active term pushes it away.
+    unregistered = replace(BofSettings(), registration=RegistrationSettings(enabled=False))
+    flight = fly(World((wall_ahead(0.8),)), constant((0.0, 0.0, 0.0)), 8.0, velocity_bias_h_mps=(0.08, 0.0, 0.0),
+                 bof=unregistered)
     assert any(r.active_h_mps[0] < 0.0 for r in flight.results)
     assert all(r.passive_h_mps == (0.0, 0.0, 0.0) for r in flight.results)
     assert flight.position_ned_m[:, 0].min() < -0.1  # moved away from the wall
+
+
+def test_drift_toward_a_wall_in_view_is_registered_out_and_the_vehicle_stays():
+    # The same drift with the wall in view: registration holds the map on the wall, nothing moves.
+    flight = fly(World((wall_ahead(0.8),)), constant((0.0, 0.0, 0.0)), 8.0, velocity_bias_h_mps=(0.08, 0.0, 0.0))
+    assert np.abs(flight.position_ned_m[:, 0] - flight.position_ned_m[0, 0]).max() < 0.02
+    assert flight.obstacle_map.registration is not None and flight.obstacle_map.registration.corrected_m > 0.5
 
 
 def test_no_command_and_nothing_near_gives_exactly_zero():

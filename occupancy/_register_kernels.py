@@ -1,0 +1,174 @@
+"""numba kernels of the map's registration against a keyframe (occupancy/registration.py); only
+@kernel code lives here. Plain-NumPy references: occupancy/reference.py.
+
+A "surface frame" is a pooled depth frame turned into points of the grid frame, one per pixel, with
+the horizontal normal of the vertical surface through each: float32 (6, n_pixels), rows x, y, z,
+n_x, n_y, valid (1 = a point; its normal is (0, 0) where the pixel is not on a vertical surface).
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from filters.jit import kernel
+
+# surface-frame constants
+S_RANGE_MIN, S_RANGE_MAX, S_FLOOR_Z, S_CEILING_Z, S_BASELINE, S_EDGE = range(6)
+SURFACE_SIZE = 6
+
+# registration constants: intrinsics of the pooled image, sampling, and the acceptance of a direction
+R_FX, R_FY, R_CX, R_CY, R_STRIDE, R_MIN_INFORMATION = range(6)
+REGISTER_SIZE = 6
+
+
+@kernel
+def surface_frame(depth_mm, ray_x, ray_y, R_gc, t_g, surf, out):
+    """Every pixel of `depth_mm` (uint16 mm) as a point in the grid frame (p = R_gc (ray * d) + t_g),
+    valid within the range and between floor and ceiling (H is z-down); and for the points on a vertical
+    surface, its horizontal normal.
+
+    The normal is taken across `baseline` pixels each side along the row: both neighbours valid, each
+    within `edge` of the point and nearly in line with it (no corner, no depth edge), the row's tangent
+    mostly horizontal; and the column's tangent mostly vertical (a wall, a box's side, a pillar: not the
+    underside of a beam, whose points spread over an area of the floor plan, not along a line).
+    """
+    height, width = depth_mm.shape
+    n = height * width
+    depth = depth_mm.reshape(-1)
+    range_min, range_max = surf[S_RANGE_MIN], surf[S_RANGE_MAX]
+    floor_z, ceiling_z = surf[S_FLOOR_Z], surf[S_CEILING_Z]
+    for p in range(n):
+        d = depth[p] * 0.001
+        rx, ry = ray_x[p] * d, ray_y[p] * d
+        x = R_gc[0, 0] * rx + R_gc[0, 1] * ry + R_gc[0, 2] * d + t_g[0]
+        y = R_gc[1, 0] * rx + R_gc[1, 1] * ry + R_gc[1, 2] * d + t_g[1]
+        z = R_gc[2, 0] * rx + R_gc[2, 1] * ry + R_gc[2, 2] * d + t_g[2]
+        out[0, p], out[1, p], out[2, p] = x, y, z
+        out[3, p], out[4, p] = 0.0, 0.0
+        out[5, p] = 1.0 if (d >= range_min) and (d <= range_max) and (z <= floor_z) and (z >= ceiling_z) else 0.0
+    b = int(surf[S_BASELINE])
+    edge2 = surf[S_EDGE] * surf[S_EDGE]
+    for v in range(b, height - b):
+        for u in range(b, width - b):
+            p = v * width + u
+            left, right, up, down = p - b, p + b, p - b * width, p + b * width
+            if out[5, p] == 0.0 or out[5, left] == 0.0 or out[5, right] == 0.0 or out[5, up] == 0.0 \
+                    or out[5, down] == 0.0:
+                continue
+            ax, ay, az = out[0, right] - out[0, p], out[1, right] - out[1, p], out[2, right] - out[2, p]
+            bx, by, bz = out[0, p] - out[0, left], out[1, p] - out[1, left], out[2, p] - out[2, left]
+            a2, b2 = ax * ax + ay * ay + az * az, bx * bx + by * by + bz * bz
+            if a2 > edge2 or b2 > edge2:
+                continue
+            kx, ky, kz = ax - bx, ay - by, az - bz  # zero on a straight line through the three points
+            if kx * kx + ky * ky + kz * kz > 0.25 * (a2 + b2):
+                continue
+            tx, ty, tz = ax + bx, ay + by, az + bz
+            th2 = tx * tx + ty * ty
+            if th2 < 1e-8 or th2 < 4.0 * tz * tz:
+                continue
+            vx, vy, vz = out[0, down] - out[0, up], out[1, down] - out[1, up], out[2, down] - out[2, up]
+            if vz * vz < 4.0 * (vx * vx + vy * vy):
+                continue
+            th = math.sqrt(th2)
+            out[3, p], out[4, p] = -ty / th, tx / th
+
+
+@kernel
+def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
+    """The horizontal shift t of the current surface frame onto the keyframe's (point to plane).
+
+    Current points sampled every `stride` pixels, shifted by the estimate so far, are projected into the
+    keyframe's image (its camera: R_kc_T = R_gc^T and t_k of that frame) and paired with the keyframe
+    point there if it has a normal and lies within the iteration's gate. Each iteration solves
+    sum (n n^T) dt = sum n (n . (k - p)) along the eigenvectors of the 2 x 2 information matrix whose
+    eigenvalue (in pairs) is at least `min_information`: a flat wall fixes the shift across it and says
+    nothing along it. result: [t_x, t_y, pairs (last iteration), points sampled, lambda_max, lambda_min].
+    """
+    fx, fy, cx, cy = reg[R_FX], reg[R_FY], reg[R_CX], reg[R_CY]
+    stride, min_information = int(reg[R_STRIDE]), reg[R_MIN_INFORMATION]
+    tx, ty = 0.0, 0.0
+    pairs, sampled, lam_max, lam_min = 0, 0, 0.0, 0.0
+    for it in range(gates.shape[0]):
+        gate2 = gates[it] * gates[it]
+        a00, a01, a11, b0, b1 = 0.0, 0.0, 0.0, 0.0, 0.0
+        pairs, sampled = 0, 0
+        for v in range(0, height, stride):
+            for u in range(0, width, stride):
+                p = v * width + u
+                if current[5, p] == 0.0:
+                    continue
+                sampled += 1
+                px, py, pz = current[0, p] + tx, current[1, p] + ty, current[2, p]
+                dx, dy, dz = px - t_k[0], py - t_k[1], pz - t_k[2]
+                qx = R_kc_T[0, 0] * dx + R_kc_T[0, 1] * dy + R_kc_T[0, 2] * dz
+                qy = R_kc_T[1, 0] * dx + R_kc_T[1, 1] * dy + R_kc_T[1, 2] * dz
+                qz = R_kc_T[2, 0] * dx + R_kc_T[2, 1] * dy + R_kc_T[2, 2] * dz
+                if qz < 0.1:
+                    continue
+                ku = int(math.floor(fx * qx / qz + cx + 0.5))
+                kv = int(math.floor(fy * qy / qz + cy + 0.5))
+                if ku < 0 or ku >= width or kv < 0 or kv >= height:
+                    continue
+                k = kv * width + ku
+                nx, ny = keyframe[3, k], keyframe[4, k]
+                if nx == 0.0 and ny == 0.0:
+                    continue
+                ex, ey, ez = keyframe[0, k] - px, keyframe[1, k] - py, keyframe[2, k] - pz
+                if ex * ex + ey * ey + ez * ez > gate2:
+                    continue
+                r = nx * ex + ny * ey
+                a00 += nx * nx
+                a01 += nx * ny
+                a11 += ny * ny
+                b0 += nx * r
+                b1 += ny * r
+                pairs += 1
+        half_trace = 0.5 * (a00 + a11)
+        root = math.sqrt(0.25 * (a00 - a11) * (a00 - a11) + a01 * a01)
+        lam_max, lam_min = half_trace + root, half_trace - root
+        if lam_max < min_information:
+            break
+        # The eigenvector of lam_max: the better conditioned of the two forms.
+        e1x, e1y = a01, lam_max - a00
+        f1x, f1y = lam_max - a11, a01
+        if e1x * e1x + e1y * e1y < f1x * f1x + f1y * f1y:
+            e1x, e1y = f1x, f1y
+        norm = math.sqrt(e1x * e1x + e1y * e1y)
+        if norm < 1e-12:  # isotropic: any pair of axes are eigenvectors
+            e1x, e1y = 1.0, 0.0
+        else:
+            e1x, e1y = e1x / norm, e1y / norm
+        step = (e1x * b0 + e1y * b1) / lam_max
+        tx += step * e1x
+        ty += step * e1y
+        if lam_min >= min_information:
+            e2x, e2y = -e1y, e1x
+            step = (e2x * b0 + e2y * b1) / lam_min
+            tx += step * e2x
+            ty += step * e2y
+    result[0], result[1], result[2], result[3] = tx, ty, pairs, sampled
+    result[4], result[5] = lam_max, lam_min
+
+
+@kernel
+def shift_frame(frame, dx, dy):
+    """Move a surface frame's points by (dx, dy) (the pose correction applied to the frame that measured it)."""
+    n = frame.shape[1]
+    for p in range(n):
+        frame[0, p] += np.float32(dx)
+        frame[1, p] += np.float32(dy)
+
+
+@kernel
+def transform_frame(frame, c, s, ox, oy, oz):
+    """Re-express a surface frame in a re-centred grid: p' = R(-heading) (p - offset), normals rotated."""
+    n = frame.shape[1]
+    for p in range(n):
+        x, y = frame[0, p] - ox, frame[1, p] - oy
+        frame[0, p], frame[1, p] = c * x + s * y, -s * x + c * y
+        frame[2, p] -= oz
+        nx, ny = frame[3, p], frame[4, p]
+        frame[3, p], frame[4, p] = c * nx + s * ny, -s * nx + c * ny

@@ -1,0 +1,124 @@
+"""Registration of the map against what the camera sees: the velocity estimate's drift, taken out.
+
+The map moves with the estimated velocity, and the estimate's correlated error (a few cm/s, for
+seconds) carries the memory of what the camera no longer sees against the world: 0.1-0.4 m in 5-10 s,
+the cause of every contact the scenario suite has found beyond its seeds (docs/occupancy.md). What
+the camera sees now and saw a moment ago are the same walls: registering each depth frame onto a
+keyframe (point to plane, over the vertical surfaces, a horizontal shift) measures that drift, and
+moving the vehicle's pose in the grid by it moves every remembered obstacle back with the world.
+
+Against a keyframe, not the previous frame: the keyframe is fixed, so the shift's error does not
+accumulate frame by frame; it is replaced only when the view has moved on (too few of its surfaces
+still paired) and then by the current, corrected frame. Only directions the surfaces fix are
+corrected (a flat wall says nothing about motion along it), each frame's correction is bounded, and
+a frame that sees no surface (closer than the minimum range, open space) keeps the keyframe for
+when the camera sees it again.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from occupancy import _register_kernels as rk
+from occupancy.geometry import DepthCamera
+
+
+@dataclass(frozen=True, slots=True)
+class RegistrationSettings:
+    enabled: bool = True
+    range_max_m: float = 3.0
+    """Points beyond this are not registered (the depth's noise grows with the square of the range)."""
+    stride_px: int = 2
+    """Every stride-th pooled pixel of the current frame, in both directions, is paired."""
+    gates_m: tuple[float, ...] = (0.12, 0.06, 0.04)
+    """Pairs further apart than this are not the same surface; one iteration per gate."""
+    min_information: float = 40.0
+    """A direction is corrected only where at least this many pairs' normals (in sum n n^T) fix it."""
+    max_step_m: float = 0.03
+    """Largest correction per frame: the drift moves the map by millimetres per frame."""
+    keep_fraction: float = 0.5
+    """The keyframe is kept while the pairs are at least this fraction of its own surface points."""
+    baseline_px: int = 4
+    """Normals from the neighbours this many pooled pixels away, each side."""
+    edge_m: float = 0.2
+    """A neighbour further than this is across a depth edge: no normal there."""
+
+
+@dataclass(frozen=True, slots=True)
+class Registered:
+    shift_m: tuple[float, float]
+    """The correction applied to the vehicle's pose in the grid this frame (grid frame)."""
+    pairs: int
+    new_keyframe: bool
+
+
+class Registration:
+    """Registers pooled depth frames onto a keyframe; the map applies the shifts it returns."""
+
+    def __init__(self, grid_camera: DepthCamera, settings: RegistrationSettings = RegistrationSettings()):
+        if settings.stride_px < 1 or settings.baseline_px < 1 or not settings.gates_m:
+            raise ValueError("registration needs stride_px >= 1, baseline_px >= 1 and at least one gate")
+        self.settings, self.camera = settings, grid_camera
+        n = grid_camera.width * grid_camera.height
+        self._current = np.zeros((6, n), dtype=np.float32)
+        self._keyframe = np.zeros((6, n), dtype=np.float32)
+        self._key_R_T = np.eye(3)
+        self._key_t = np.zeros(3)
+        self._key_surface = 0
+        self._gates = np.asarray(settings.gates_m, dtype=np.float64)
+        self._reg = np.array([grid_camera.fx, grid_camera.fy, grid_camera.cx, grid_camera.cy, settings.stride_px,
+                              settings.min_information], dtype=np.float64)
+        self._result = np.zeros(6)
+        self.keyframes = 0
+        self.corrected_m = 0.0
+        """Sum of the corrections' lengths since the start (how much drift registration took out)."""
+
+    def reset(self) -> None:
+        self._key_surface = 0
+
+    def step(self, depth_mm: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray, R_gc: np.ndarray, t_g: np.ndarray,
+             floor_z: float, ceiling_z: float, range_min_m: float, range_max_m: float) -> Registered:
+        """Register one pooled frame (points by R_gc, t_g: the pose before correction); the shift to apply."""
+        s = self.settings
+        surf = np.array([range_min_m, min(range_max_m, s.range_max_m), min(floor_z, 1e30), max(ceiling_z, -1e30),
+                         s.baseline_px, s.edge_m])
+        rk.surface_frame(depth_mm, ray_x, ray_y, R_gc, t_g, surf, self._current)
+        height, width = depth_mm.shape
+        shift, pairs = (0.0, 0.0), 0
+        if self._key_surface:
+            rk.register(self._current, self._keyframe, self._key_R_T, self._key_t, width, height, self._reg,
+                        self._gates, self._result)
+            tx, ty, pairs = float(self._result[0]), float(self._result[1]), int(self._result[2])
+            length = math.hypot(tx, ty)
+            if length > 0.0 and math.isfinite(length):
+                scale = min(1.0, s.max_step_m / length)
+                shift = (tx * scale, ty * scale)
+                rk.shift_frame(self._current, shift[0], shift[1])
+                self.corrected_m += length * scale
+        new_keyframe = False
+        surface = self._surface_points(width, height)
+        if (not self._key_surface or pairs < s.keep_fraction * self._key_surface) and surface >= s.min_information:
+            self._keyframe[:] = self._current
+            self._key_R_T = np.ascontiguousarray(np.asarray(R_gc, dtype=np.float64).T)
+            self._key_t = np.asarray(t_g, dtype=np.float64) + (shift[0], shift[1], 0.0)
+            self._key_surface = surface
+            self.keyframes += 1
+            new_keyframe = True
+        return Registered(shift, pairs, new_keyframe)
+
+    def _surface_points(self, width: int, height: int) -> int:
+        """Sampled points of the current frame with a normal: what a keyframe made of it pairs with itself."""
+        stride = self.settings.stride_px
+        normals = self._current[3:5].reshape(2, height, width)[:, ::stride, ::stride]
+        return int(np.count_nonzero((normals[0] != 0.0) | (normals[1] != 0.0)))
+
+    def recentre(self, heading_rad: float, offset: np.ndarray) -> None:
+        """The grid was resampled around the vehicle (offset, heading): re-express the keyframe in it."""
+        c, s = math.cos(heading_rad), math.sin(heading_rad)
+        rk.transform_frame(self._keyframe, c, s, float(offset[0]), float(offset[1]), float(offset[2]))
+        R_new_old = np.array([[c, s, 0.0], [-s, c, 0.0], [0.0, 0.0, 1.0]])
+        self._key_R_T = np.ascontiguousarray(self._key_R_T @ R_new_old.T)
+        self._key_t = R_new_old @ (self._key_t - np.asarray(offset, dtype=np.float64))
