@@ -319,7 +319,8 @@ class OccupancyConfig(Section):
                                           "only.", "-", gt=0.0, le=1.0)
     register_frames: bool = setting(_REG.enabled, "Register each depth frame onto a keyframe and move the "
                                     "vehicle's pose in the map by the shift: the velocity estimate's drift taken "
-                                    "out of the memory where the camera sees surfaces that fix it (docs/occupancy.md).", "-")
+                                    "out of the memory where the camera sees surfaces that fix it "
+                                    "(docs/occupancy.md).", "-")
     register_range_max_m: float = setting(_REG.range_max_m, "Points beyond this are not registered (depth noise "
                                           "grows with the square of the range).", "m", gt=0.5, le=10.0)
     register_min_information: float = setting(_REG.min_information, "A direction is corrected only where at least "
