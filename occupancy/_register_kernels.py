@@ -19,8 +19,8 @@ S_RANGE_MIN, S_RANGE_MAX, S_FLOOR_Z, S_CEILING_Z, S_BASELINE, S_EDGE = range(6)
 SURFACE_SIZE = 6
 
 # registration constants: intrinsics of the pooled image, sampling, and the acceptance of a direction
-R_FX, R_FY, R_CX, R_CY, R_STRIDE, R_MIN_INFORMATION = range(6)
-REGISTER_SIZE = 6
+R_FX, R_FY, R_CX, R_CY, R_STRIDE, R_MIN_INFORMATION, R_MIN_RATIO = range(7)
+REGISTER_SIZE = 7
 
 
 @kernel
@@ -84,11 +84,13 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
     keyframe's image (its camera: R_kc_T = R_gc^T and t_k of that frame) and paired with the keyframe
     point there if it has a normal and lies within the iteration's gate. Each iteration solves
     sum (n n^T) dt = sum n (n . (k - p)) along the eigenvectors of the 2 x 2 information matrix whose
-    eigenvalue (in pairs) is at least `min_information`: a flat wall fixes the shift across it and says
-    nothing along it. result: [t_x, t_y, pairs (last iteration), points sampled, lambda_max, lambda_min].
+    eigenvalue (in pairs) is at least `min_information`, the weaker one also at least `min_ratio` of the
+    stronger: a flat wall fixes the shift across it and says nothing along it (its normals' noise gives
+    the other direction about 1 % of the information: corrected on that, the shift along the wall was
+    noise). result: [t_x, t_y, pairs (last iteration), points sampled, lambda_max, lambda_min].
     """
     fx, fy, cx, cy = reg[R_FX], reg[R_FY], reg[R_CX], reg[R_CY]
-    stride, min_information = int(reg[R_STRIDE]), reg[R_MIN_INFORMATION]
+    stride, min_information, min_ratio = int(reg[R_STRIDE]), reg[R_MIN_INFORMATION], reg[R_MIN_RATIO]
     tx, ty = 0.0, 0.0
     pairs, sampled, lam_max, lam_min = 0, 0, 0.0, 0.0
     for it in range(gates.shape[0]):
@@ -144,7 +146,7 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
         step = (e1x * b0 + e1y * b1) / lam_max
         tx += step * e1x
         ty += step * e1y
-        if lam_min >= min_information:
+        if lam_min >= min_information and lam_min >= min_ratio * lam_max:
             e2x, e2y = -e1y, e1x
             step = (e2x * b0 + e2y * b1) / lam_min
             tx += step * e2x

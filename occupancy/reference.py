@@ -385,7 +385,8 @@ def surface_frame(depth_mm, rays, R_gc, t_g, range_min, range_max, floor_z, ceil
     return p, valid, normals
 
 
-def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, gates):
+def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, min_ratio,
+             gates):
     """(shift (2,), pairs): the kernel's point-to-plane iterations, vectorised."""
     h, w = valid.shape
     sample = np.zeros_like(valid)
@@ -413,6 +414,6 @@ def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, 
         if lam[1] < min_information:
             break
         for i in (1, 0):
-            if lam[i] >= min_information:
+            if lam[i] >= min_information and lam[i] >= min_ratio * lam[1]:
                 t += vec[:, i] * (vec[:, i] @ b) / lam[i]
     return t, pairs

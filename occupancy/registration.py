@@ -36,12 +36,14 @@ class RegistrationSettings:
     gates_m: tuple[float, ...] = (0.12, 0.06, 0.04)
     """Pairs further apart than this are not the same surface; one iteration per gate."""
     min_information: float = 40.0
-    """A direction is corrected only where at least this many pairs' normals (in sum n n^T) fix it."""
+    """A direction is corrected only where at least this many pairs' normals (in sum n n^T) fix it ..."""
+    min_ratio: float = 0.03
+    """... and the weaker direction only where it has this fraction of the stronger's information."""
     max_step_m: float = 0.03
     """Largest correction per frame: the drift moves the map by millimetres per frame."""
     keep_fraction: float = 0.5
     """The keyframe is kept while the pairs are at least this fraction of its own surface points."""
-    baseline_px: int = 4
+    baseline_px: int = 6
     """Normals from the neighbours this many pooled pixels away, each side."""
     edge_m: float = 0.2
     """A neighbour further than this is across a depth edge: no normal there."""
@@ -70,7 +72,7 @@ class Registration:
         self._key_surface = 0
         self._gates = np.asarray(settings.gates_m, dtype=np.float64)
         self._reg = np.array([grid_camera.fx, grid_camera.fy, grid_camera.cx, grid_camera.cy, settings.stride_px,
-                              settings.min_information], dtype=np.float64)
+                              settings.min_information, settings.min_ratio], dtype=np.float64)
         self._result = np.zeros(6)
         self.keyframes = 0
         self.corrected_m = 0.0

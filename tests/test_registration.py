@@ -69,14 +69,14 @@ def test_register_kernel_matches_numpy():
     key = _surface(_frame(WALL_AND_CORNER, seed=1), R_gc, t_g)
     moved = _frame(WALL_AND_CORNER, position_ned=(0.05, -0.03, -1.0), seed=2)
     current = _surface(moved, R_gc, t_g)  # computed at the old pose: off by the motion
-    reg = np.array([GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0])
+    reg = np.array([GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0, 0.03])
     gates = np.array(SETTINGS.gates_m)
     result = np.zeros(6)
     rk.register(current, key, np.ascontiguousarray(R_gc.T), t_g, GRID.width, GRID.height, reg, gates, result)
     h, w = GRID.height, GRID.width
     shift, pairs = reference.register(current[:3].T.reshape(h, w, 3).astype(np.float64), current[5].reshape(h, w) == 1,
                                       key[:3].T.reshape(h, w, 3).astype(np.float64), key[3:5].T.reshape(h, w, 2),
-                                      R_gc, t_g, GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0, gates)
+                                      R_gc, t_g, GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0, 0.03, gates)
     assert abs(result[2] - pairs) <= max(2, 0.002 * pairs)
     np.testing.assert_allclose(result[:2], shift, atol=2e-4)
     # and it measured the motion: the camera moved 5 cm forward and 3 cm left, the frame's points came as
@@ -125,10 +125,14 @@ def test_moving_and_turning_through_recentres_the_drift_stays_bounded():
     assert np.hypot(errors[:, 0], errors[:, 1]).max() < 0.05  # 0.45 m without
 
 
-def test_a_flat_wall_corrects_across_it_and_invents_nothing_along_it():
-    errors, _ = _fly_biased(WALL_ONLY, 8.0)
-    assert abs(errors[-1][0]) < 0.02  # across the wall: the drift is gone
-    assert errors[-1][1] == pytest.approx(-0.04 * 8.0, abs=0.06)  # along it: the estimate's, untouched
+@pytest.mark.parametrize("along_mps", [0.0, 0.1, -0.15])
+def test_a_flat_wall_corrects_across_it_and_invents_nothing_along_it(along_mps):
+    # The vehicle moving along the wall too (a dead end's end wall, the vehicle sliding): the noise of a
+    # flat wall's normals once passed for information along it and walked the map 0.5 m in 5 s.
+    errors, _ = _fly_biased(WALL_ONLY, 8.0, velocity_h=(0.0, along_mps))
+    assert np.abs(errors[:, 0]).max() < 0.02  # across the wall: the drift is gone
+    along = errors[:, 1] - (-0.04) * np.arange(len(errors)) / 30.0  # the estimate's own drift along it ...
+    assert np.abs(along).max() < 0.03  # ... untouched: no correction invented
 
 
 def test_a_blind_spell_keeps_the_keyframe_and_the_drift_is_taken_out_when_the_view_returns():
