@@ -24,18 +24,10 @@ REGISTER_SIZE = 7
 
 
 @kernel
-def surface_frame(depth_mm, ray_x, ray_y, R_gc, t_g, surf, out):
+def surface_points(depth_mm, ray_x, ray_y, R_gc, t_g, surf, out):
     """Every pixel of `depth_mm` (uint16 mm) as a point in the grid frame (p = R_gc (ray * d) + t_g),
-    valid within the range and between floor and ceiling (H is z-down); and for the points on a vertical
-    surface, its horizontal normal.
-
-    The normal is taken across `baseline` pixels each side along the row: both neighbours valid, each
-    within `edge` of the point and nearly in line with it (no corner, no depth edge), the row's tangent
-    mostly horizontal; and the column's tangent mostly vertical (a wall, a box's side, a pillar: not the
-    underside of a beam, whose points spread over an area of the floor plan, not along a line).
-    """
-    height, width = depth_mm.shape
-    n = height * width
+    valid within the range and between floor and ceiling (H is z-down); no normals yet (all (0, 0))."""
+    n = depth_mm.shape[0] * depth_mm.shape[1]
     depth = depth_mm.reshape(-1)
     range_min, range_max = surf[S_RANGE_MIN], surf[S_RANGE_MAX]
     floor_z, ceiling_z = surf[S_FLOOR_Z], surf[S_CEILING_Z]
@@ -48,6 +40,18 @@ def surface_frame(depth_mm, ray_x, ray_y, R_gc, t_g, surf, out):
         out[0, p], out[1, p], out[2, p] = x, y, z
         out[3, p], out[4, p] = 0.0, 0.0
         out[5, p] = 1.0 if (d >= range_min) and (d <= range_max) and (z <= floor_z) and (z >= ceiling_z) else 0.0
+
+
+@kernel
+def surface_normals(height, width, surf, out):
+    """The horizontal normal of the vertical surface through each point of a surface frame (only a
+    keyframe needs them: the current frame's points are paired with the keyframe's normals).
+
+    The normal is taken across `baseline` pixels each side along the row: both neighbours valid, each
+    within `edge` of the point and nearly in line with it (no corner, no depth edge), the row's tangent
+    mostly horizontal; and the column's tangent mostly vertical (a wall, a box's side, a pillar: not the
+    underside of a beam, whose points spread over an area of the floor plan, not along a line).
+    """
     b = int(surf[S_BASELINE])
     edge2 = surf[S_EDGE] * surf[S_EDGE]
     for v in range(b, height - b):

@@ -362,9 +362,18 @@ def viewpoint_scores(cols, grid, dist, cell_m, half_cells, ux, uy, r_min, r_max)
 
 def surface_frame(depth_mm, rays, R_gc, t_g, range_min, range_max, floor_z, ceiling_z, baseline, edge):
     """(points (h, w, 3), valid (h, w), normals (h, w, 2)): the registration's surface frame, vectorised."""
+    p, valid = surface_points(depth_mm, rays, R_gc, t_g, range_min, range_max, floor_z, ceiling_z)
+    return p, valid, surface_normals(p, valid, baseline, edge)
+
+
+def surface_points(depth_mm, rays, R_gc, t_g, range_min, range_max, floor_z, ceiling_z):
     d = depth_mm.astype(np.float64) * 0.001
     p = (rays.astype(np.float64) * d[..., None]) @ np.asarray(R_gc).T + t_g
     valid = (d >= range_min) & (d <= range_max) & (p[..., 2] <= floor_z) & (p[..., 2] >= ceiling_z)
+    return p, valid
+
+
+def surface_normals(p, valid, baseline, edge):
     normals = np.zeros(p.shape[:2] + (2,))
     b = baseline
     c = (slice(b, -b), slice(b, -b))
@@ -382,7 +391,7 @@ def surface_frame(depth_mm, rays, R_gc, t_g, range_min, range_max, floor_z, ceil
     ok &= v[..., 2] ** 2 >= 4.0 * (v[..., 0] ** 2 + v[..., 1] ** 2)
     th = np.sqrt(np.where(ok, th2, 1.0))
     normals[c] = np.where(ok[..., None], np.stack([-t[..., 1] / th, t[..., 0] / th], axis=-1), 0.0)
-    return p, valid, normals
+    return normals
 
 
 def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, min_ratio,

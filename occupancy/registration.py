@@ -87,7 +87,7 @@ class Registration:
         s = self.settings
         surf = np.array([range_min_m, min(range_max_m, s.range_max_m), min(floor_z, 1e30), max(ceiling_z, -1e30),
                          s.baseline_px, s.edge_m])
-        rk.surface_frame(depth_mm, ray_x, ray_y, R_gc, t_g, surf, self._current)
+        rk.surface_points(depth_mm, ray_x, ray_y, R_gc, t_g, surf, self._current)
         height, width = depth_mm.shape
         shift, pairs = (0.0, 0.0), 0
         if self._key_surface:
@@ -101,14 +101,16 @@ class Registration:
                 rk.shift_frame(self._current, shift[0], shift[1])
                 self.corrected_m += length * scale
         new_keyframe = False
-        surface = self._surface_points(width, height)
-        if (not self._key_surface or pairs < s.keep_fraction * self._key_surface) and surface >= s.min_information:
-            self._keyframe[:] = self._current
-            self._key_R_T = np.ascontiguousarray(np.asarray(R_gc, dtype=np.float64).T)
-            self._key_t = np.asarray(t_g, dtype=np.float64) + (shift[0], shift[1], 0.0)
-            self._key_surface = surface
-            self.keyframes += 1
-            new_keyframe = True
+        if not self._key_surface or pairs < s.keep_fraction * self._key_surface:
+            rk.surface_normals(height, width, surf, self._current)
+            surface = self._surface_points(width, height)
+            if surface >= s.min_information:
+                self._keyframe, self._current = self._current, self._keyframe
+                self._key_R_T = np.ascontiguousarray(np.asarray(R_gc, dtype=np.float64).T)
+                self._key_t = np.asarray(t_g, dtype=np.float64) + (shift[0], shift[1], 0.0)
+                self._key_surface = surface
+                self.keyframes += 1
+                new_keyframe = True
         return Registered(shift, pairs, new_keyframe)
 
     def _surface_points(self, width: int, height: int) -> int:

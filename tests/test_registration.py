@@ -37,8 +37,9 @@ def _surface(depth_mm: np.ndarray, R_gc: np.ndarray, t_g: np.ndarray) -> np.ndar
     rays = GRID.rays_c()
     out = np.zeros((6, GRID.width * GRID.height), dtype=np.float32)
     surf = np.array([0.5, 3.0, 0.85, -1e30, SETTINGS.baseline_px, SETTINGS.edge_m])
-    rk.surface_frame(depth_mm, np.ascontiguousarray(rays[..., 0]).reshape(-1),
-                     np.ascontiguousarray(rays[..., 1]).reshape(-1), R_gc, t_g, surf, out)
+    rk.surface_points(depth_mm, np.ascontiguousarray(rays[..., 0]).reshape(-1),
+                      np.ascontiguousarray(rays[..., 1]).reshape(-1), R_gc, t_g, surf, out)
+    rk.surface_normals(GRID.height, GRID.width, surf, out)
     return out
 
 

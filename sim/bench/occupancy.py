@@ -113,8 +113,9 @@ def _time_kernels(camera: DepthCamera, frames) -> tuple[list[float], ObstacleMap
 
 
 def _time_numpy(camera: DepthCamera, frames) -> list[float]:
-    """The reference pipeline, the same work as the kernels': pool, measure, block statistics, update of
-    occupancy and knowledge, the body's footprint, decay of both, and re-centring."""
+    """The reference pipeline, the same work as the kernels': pool, registration onto a keyframe, measure,
+    block statistics, update of occupancy and knowledge, the body's footprint, decay of both, and
+    re-centring."""
     m = ObstacleMap(camera=camera)
     s, grid, region = m.settings, m.grid_camera, m.region
     prob = m.prob.astype(np.float64)
@@ -126,6 +127,8 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
     offset, heading = np.zeros(3), 0.0
     survival = s.survival_per_s ** (1.0 / RATE_HZ)
     centres = region.centres_h()  # constant: not part of the per-frame work
+    r = s.registration
+    key: tuple | None = None
     times = []
     for depth, _, _ in frames:
         started = time.perf_counter()
@@ -147,8 +150,22 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         R_hc, t_h = camera.pose_h(0.0, 0.0)
         R_gh = rot_z(heading)
         R_gc, t_g = R_gh @ R_hc, R_gh @ t_h + offset
-        hits = ref.measure(pooled, rays, R_gc, t_g, region, grid.range_min_m, grid.range_max_m,
-                           1.0 - s.floor_margin_m + offset[2], -math.inf)
+        floor_z = 1.0 - s.floor_margin_m + offset[2]
+        points, valid = ref.surface_points(pooled, rays, R_gc, t_g, grid.range_min_m,
+                                           min(grid.range_max_m, r.range_max_m), floor_z, -1e30)
+        pairs = 0
+        if key is not None:
+            shift, pairs = ref.register(points, valid, key[0], key[1], key[2], key[3], grid.fx, grid.fy, grid.cx,
+                                        grid.cy, r.stride_px, r.min_information, r.min_ratio, r.gates_m)
+            offset[:2] += shift
+            t_g = t_g + (shift[0], shift[1], 0.0)
+            points = points + (shift[0], shift[1], 0.0)
+        if key is None or pairs < r.keep_fraction * key[4]:  # a new keyframe: only then its normals
+            normals = ref.surface_normals(points, valid, r.baseline_px, r.edge_m)
+            surface = int((normals[::r.stride_px, ::r.stride_px] != 0).any(-1).sum())
+            if surface >= r.min_information:
+                key = (points, normals, R_gc, t_g, surface)
+        hits = ref.measure(pooled, rays, R_gc, t_g, region, grid.range_min_m, grid.range_max_m, floor_z, -math.inf)
         block_min, block_valid = ref.block_statistics(pooled, s.block_px)
         prob, _, _, known = ref.bof_update(
             prob, hits, block_min, block_valid, R_gc.T, t_g, region, grid.fx, grid.fy, grid.cx, grid.cy,
