@@ -2,8 +2,10 @@
 @kernel code lives here. Plain-NumPy references: occupancy/reference.py.
 
 A "surface frame" is a pooled depth frame turned into points of the grid frame, one per pixel, with
-the horizontal normal of the vertical surface through each: float32 (6, n_pixels), rows x, y, z,
-n_x, n_y, valid (1 = a point; its normal is (0, 0) where the pixel is not on a vertical surface).
+the horizontal normal of the vertical surface through each: float32 (7, n_pixels), rows x, y, z,
+n_x, n_y, valid (1 = a point; its normal is (0, 0) where the pixel is not on a vertical surface), and
+edge: +1 / -1 where a vertical surface ends there toward +u / -u in the image (a wall's end, a box's
+side seen edge on), else 0.
 """
 
 from __future__ import annotations
@@ -15,12 +17,12 @@ import numpy as np
 from filters.jit import kernel
 
 # surface-frame constants
-S_RANGE_MIN, S_RANGE_MAX, S_FLOOR_Z, S_CEILING_Z, S_BASELINE, S_EDGE = range(6)
-SURFACE_SIZE = 6
+S_RANGE_MIN, S_RANGE_MAX, S_FLOOR_Z, S_CEILING_Z, S_BASELINE, S_EDGE, S_JUMP, S_EDGE_RANGE_MAX = range(8)
+SURFACE_SIZE = 8
 
 # registration constants: intrinsics of the pooled image, sampling, and the acceptance of a direction
-R_FX, R_FY, R_CX, R_CY, R_STRIDE, R_MIN_INFORMATION, R_MIN_RATIO = range(7)
-REGISTER_SIZE = 7
+R_FX, R_FY, R_CX, R_CY, R_STRIDE, R_MIN_INFORMATION, R_MIN_RATIO, R_MIN_EDGES, R_EDGE_SEARCH = range(9)
+REGISTER_SIZE = 9
 
 
 @kernel
@@ -38,7 +40,7 @@ def surface_points(depth_mm, ray_x, ray_y, R_gc, t_g, surf, out):
         y = R_gc[1, 0] * rx + R_gc[1, 1] * ry + R_gc[1, 2] * d + t_g[1]
         z = R_gc[2, 0] * rx + R_gc[2, 1] * ry + R_gc[2, 2] * d + t_g[2]
         out[0, p], out[1, p], out[2, p] = x, y, z
-        out[3, p], out[4, p] = 0.0, 0.0
+        out[3, p], out[4, p], out[6, p] = 0.0, 0.0, 0.0
         out[5, p] = 1.0 if (d >= range_min) and (d <= range_max) and (z <= floor_z) and (z >= ceiling_z) else 0.0
 
 
@@ -81,6 +83,57 @@ def surface_normals(height, width, surf, out):
 
 
 @kernel
+def surface_edges(depth_mm, surf, out):
+    """Mark the points where a vertical surface ends along the image row (out[6] = +1 toward +u, -1 toward
+    -u): on one side `baseline` pixels of the same surface (each within `edge` of the last), on the other
+    the same number of pixels that return nothing or lie `jump` farther (the background past a wall's
+    end; a nearer pixel is an occluder and the point no end of anything), and the column through the
+    point the same surface too (a vertical edge, not a box's top). Only within `edge_range_max`: a far
+    edge's pixel is centimetres wide. Returns the number of edge points."""
+    height, width = depth_mm.shape
+    b = int(surf[S_BASELINE])
+    edge2 = surf[S_EDGE] * surf[S_EDGE]
+    jump, far = surf[S_JUMP], surf[S_EDGE_RANGE_MAX]
+    count = 0
+    for v in range(b, height - b):
+        for u in range(b, width - b):
+            p = v * width + u
+            d = depth_mm[v, u] * 0.001
+            if out[5, p] == 0.0 or d > far:
+                continue
+            up, down = p - b * width, p + b * width
+            if out[5, up] == 0.0 or out[5, down] == 0.0:
+                continue
+            ux, uy, uz = out[0, up] - out[0, p], out[1, up] - out[1, p], out[2, up] - out[2, p]
+            wx, wy, wz = out[0, down] - out[0, p], out[1, down] - out[1, p], out[2, down] - out[2, p]
+            if ux * ux + uy * uy + uz * uz > edge2 or wx * wx + wy * wy + wz * wz > edge2:
+                continue
+            for side in (1, -1):
+                ok = True
+                for j in range(1, b + 1):  # the surface behind the point, continuous
+                    q, q_prev = p - side * j, p - side * (j - 1)
+                    if out[5, q] == 0.0:
+                        ok = False
+                        break
+                    ex, ey, ez = out[0, q] - out[0, q_prev], out[1, q] - out[1, q_prev], out[2, q] - out[2, q_prev]
+                    if ex * ex + ey * ey + ez * ez > edge2:
+                        ok = False
+                        break
+                if not ok:
+                    continue
+                for j in range(1, b + 1):  # nothing, or something farther, beyond it
+                    dq = depth_mm[v, u + side * j] * 0.001
+                    if dq != 0.0 and dq < d + jump:
+                        ok = False
+                        break
+                if ok:
+                    out[6, p] = side
+                    count += 1
+                    break
+    return count
+
+
+@kernel
 def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
     """The horizontal shift t of the current surface frame onto the keyframe's (point to plane).
 
@@ -91,12 +144,17 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
     eigenvalue (in pairs) is at least `min_information`, the weaker one also at least `min_ratio` of the
     stronger: a flat wall fixes the shift across it and says nothing along it (its normals' noise gives
     the other direction about 1 % of the information: corrected on that, the shift along the wall was
-    noise). result: [t_x, t_y, pairs (last iteration), points sampled, lambda_max, lambda_min].
+    noise). Edge points (a surface's end, in rows sampled every `stride`) pair with the keyframe's edge
+    of the same side nearest in 3D within `edge_search` pixels of the row they project to, point to
+    point (the information of both directions); `min_edges` such pairs fix the weaker direction
+    whatever the planes' ratio. result: [t_x, t_y, plane pairs (last iteration), points sampled,
+    lambda_max, lambda_min, edge pairs].
     """
     fx, fy, cx, cy = reg[R_FX], reg[R_FY], reg[R_CX], reg[R_CY]
     stride, min_information, min_ratio = int(reg[R_STRIDE]), reg[R_MIN_INFORMATION], reg[R_MIN_RATIO]
+    min_edges, search = reg[R_MIN_EDGES], int(reg[R_EDGE_SEARCH])
     tx, ty = 0.0, 0.0
-    pairs, sampled, lam_max, lam_min = 0, 0, 0.0, 0.0
+    pairs, sampled, edges, lam_max, lam_min = 0, 0, 0, 0.0, 0.0
     for it in range(gates.shape[0]):
         gate2 = gates[it] * gates[it]
         a00, a01, a11, b0, b1 = 0.0, 0.0, 0.0, 0.0, 0.0
@@ -132,6 +190,41 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
                 b0 += nx * r
                 b1 += ny * r
                 pairs += 1
+        # Edges: a wall's end fixes the shift along the wall too (point to point, both directions).
+        edges = 0
+        for v in range(0, height, stride):
+            for u in range(width):
+                p = v * width + u
+                side = current[6, p]
+                if side == 0.0:
+                    continue
+                px, py, pz = current[0, p] + tx, current[1, p] + ty, current[2, p]
+                dx, dy, dz = px - t_k[0], py - t_k[1], pz - t_k[2]
+                qx = R_kc_T[0, 0] * dx + R_kc_T[0, 1] * dy + R_kc_T[0, 2] * dz
+                qy = R_kc_T[1, 0] * dx + R_kc_T[1, 1] * dy + R_kc_T[1, 2] * dz
+                qz = R_kc_T[2, 0] * dx + R_kc_T[2, 1] * dy + R_kc_T[2, 2] * dz
+                if qz < 0.1:
+                    continue
+                ku = int(math.floor(fx * qx / qz + cx + 0.5))
+                kv = int(math.floor(fy * qy / qz + cy + 0.5))
+                if kv < 0 or kv >= height:
+                    continue
+                best, best_k = gate2, -1
+                for kk in range(max(0, ku - search), min(width, ku + search + 1)):
+                    k = kv * width + kk
+                    if keyframe[6, k] != side:
+                        continue
+                    ex, ey, ez = keyframe[0, k] - px, keyframe[1, k] - py, keyframe[2, k] - pz
+                    dist2 = ex * ex + ey * ey + ez * ez
+                    if dist2 < best:
+                        best, best_k = dist2, k
+                if best_k < 0:
+                    continue
+                a00 += 1.0
+                a11 += 1.0
+                b0 += keyframe[0, best_k] - px
+                b1 += keyframe[1, best_k] - py
+                edges += 1
         half_trace = 0.5 * (a00 + a11)
         root = math.sqrt(0.25 * (a00 - a11) * (a00 - a11) + a01 * a01)
         lam_max, lam_min = half_trace + root, half_trace - root
@@ -150,13 +243,13 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
         step = (e1x * b0 + e1y * b1) / lam_max
         tx += step * e1x
         ty += step * e1y
-        if lam_min >= min_information and lam_min >= min_ratio * lam_max:
+        if (lam_min >= min_information and lam_min >= min_ratio * lam_max) or edges >= min_edges:
             e2x, e2y = -e1y, e1x
             step = (e2x * b0 + e2y * b1) / lam_min
             tx += step * e2x
             ty += step * e2y
     result[0], result[1], result[2], result[3] = tx, ty, pairs, sampled
-    result[4], result[5] = lam_max, lam_min
+    result[4], result[5], result[6] = lam_max, lam_min, edges
 
 
 @kernel

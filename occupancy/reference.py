@@ -394,22 +394,58 @@ def surface_normals(p, valid, baseline, edge):
     return normals
 
 
+def surface_edges(depth_mm, p, valid, baseline, edge, jump, far):
+    """(h, w) of +1 / -1 / 0: the kernel's edge points (a vertical surface ending toward +u / -u), vectorised."""
+    h, w = valid.shape
+    b = baseline
+    d = depth_mm.astype(np.float64) * 0.001
+    out = np.zeros((h, w))
+    vs, us = np.mgrid[b:h - b, b:w - b]
+
+    def at(dv, du):
+        return vs + dv, us + du
+
+    def close(a, c):
+        return ((p[a] - p[c]) ** 2).sum(-1) <= edge * edge
+
+    centre = (vs, us)
+    base = valid[centre] & (d[centre] <= far) & valid[at(-b, 0)] & valid[at(b, 0)] \
+        & close(at(-b, 0), centre) & close(at(b, 0), centre)
+    for side in (-1, 1):  # +1 last: the kernel tries it first
+        ok = base.copy()
+        for j in range(1, b + 1):
+            ok &= valid[at(0, -side * j)] & close(at(0, -side * j), at(0, -side * (j - 1)))
+            beyond = d[at(0, side * j)]
+            ok &= (beyond == 0.0) | (beyond >= d[centre] + jump)
+        out[b:h - b, b:w - b] = np.where(ok, side, out[b:h - b, b:w - b])
+    return out
+
+
 def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, min_ratio,
-             gates):
-    """(shift (2,), pairs): the kernel's point-to-plane iterations, vectorised."""
+             gates, edges=None, key_edges=None, min_edges=np.inf, search=0):
+    """(shift (2,), plane pairs, edge pairs): the kernel's iterations, vectorised."""
     h, w = valid.shape
     sample = np.zeros_like(valid)
     sample[::stride, ::stride] = True
     cur = points[valid & sample]
+    rows = np.zeros_like(valid)
+    rows[::stride, :] = True
+    edge_at = (edges != 0) & rows if edges is not None else np.zeros_like(valid)
+    cur_edge, cur_side = points[edge_at], (edges[edge_at] if edges is not None else np.zeros(0))
     t = np.zeros(2)
-    pairs = 0
-    for gate in gates:
-        p = cur + (t[0], t[1], 0.0)
-        q = (p - t_k) @ np.asarray(R_kc)
+    pairs = n_edges = 0
+
+    def project(q_points):
+        q = (q_points - t_k) @ np.asarray(R_kc)
         front = q[:, 2] >= 0.1
         z = np.where(front, q[:, 2], 1.0)
         u = np.floor(fx * q[:, 0] / z + cx + 0.5).astype(int)
         v = np.floor(fy * q[:, 1] / z + cy + 0.5).astype(int)
+        return front, u, v
+
+    for gate in gates:
+        p = cur + (t[0], t[1], 0.0)
+        front, u, v = project(p)
         inside = front & (u >= 0) & (u < w) & (v >= 0) & (v < h)
         u, v = np.where(inside, u, 0), np.where(inside, v, 0)
         n, k = key_normals[v, u], key_points[v, u]
@@ -419,10 +455,30 @@ def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, 
         pairs = int(use.sum())
         A = n.T @ n
         b = n.T @ (n * e[:, :2]).sum(-1)
+        pe = cur_edge + (t[0], t[1], 0.0)
+        front, u, v = project(pe)
+        ok_row = front & (v >= 0) & (v < h)
+        best = np.full(len(pe), gate * gate)
+        best_e = np.zeros((len(pe), 2))
+        found = np.zeros(len(pe), dtype=bool)
+        for o in range(-search, search + 1):
+            kk = u + o
+            ok = ok_row & (kk >= 0) & (kk < w)
+            kv, ku = np.where(ok, v, 0), np.where(ok, kk, 0)
+            ok &= key_edges[kv, ku] == cur_side if key_edges is not None else False
+            diff = key_points[kv, ku] - pe
+            dist2 = (diff * diff).sum(-1)
+            better = ok & (dist2 < best)
+            best = np.where(better, dist2, best)
+            best_e = np.where(better[:, None], diff[:, :2], best_e)
+            found |= better
+        n_edges = int(found.sum())
+        A = A + n_edges * np.eye(2)
+        b = b + best_e[found].sum(axis=0)
         lam, vec = np.linalg.eigh(A)
         if lam[1] < min_information:
             break
-        for i in (1, 0):
-            if lam[i] >= min_information and lam[i] >= min_ratio * lam[1]:
-                t += vec[:, i] * (vec[:, i] @ b) / lam[i]
-    return t, pairs
+        t += vec[:, 1] * (vec[:, 1] @ b) / lam[1]
+        if (lam[0] >= min_information and lam[0] >= min_ratio * lam[1]) or n_edges >= min_edges:
+            t += vec[:, 0] * (vec[:, 0] @ b) / lam[0]
+    return t, pairs, n_edges

@@ -47,6 +47,14 @@ class RegistrationSettings:
     """Normals from the neighbours this many pooled pixels away, each side."""
     edge_m: float = 0.2
     """A neighbour further than this is across a depth edge: no normal there."""
+    edge_jump_m: float = 0.2
+    """A surface ends (an edge point) where the pixels beyond it return nothing or lie this much farther."""
+    edge_range_max_m: float = 2.5
+    """Edge points only this near (a pooled pixel is 1.7 cm wide at 2.5 m)."""
+    min_edges: int = 12
+    """This many edge pairs fix the weaker direction (a wall's end: the shift along the wall)."""
+    edge_search_px: int = 4
+    """An edge point pairs with the keyframe's nearest edge of its side within this many pixels of its row."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -65,29 +73,33 @@ class Registration:
             raise ValueError("registration needs stride_px >= 1, baseline_px >= 1 and at least one gate")
         self.settings, self.camera = settings, grid_camera
         n = grid_camera.width * grid_camera.height
-        self._current = np.zeros((6, n), dtype=np.float32)
-        self._keyframe = np.zeros((6, n), dtype=np.float32)
+        self._current = np.zeros((7, n), dtype=np.float32)
+        self._keyframe = np.zeros((7, n), dtype=np.float32)
         self._key_R_T = np.eye(3)
         self._key_t = np.zeros(3)
         self._key_surface = 0
+        self._key_edges = 0
         self._gates = np.asarray(settings.gates_m, dtype=np.float64)
         self._reg = np.array([grid_camera.fx, grid_camera.fy, grid_camera.cx, grid_camera.cy, settings.stride_px,
-                              settings.min_information, settings.min_ratio], dtype=np.float64)
-        self._result = np.zeros(6)
+                              settings.min_information, settings.min_ratio, settings.min_edges,
+                              settings.edge_search_px], dtype=np.float64)
+        self._result = np.zeros(7)
         self.keyframes = 0
         self.corrected_m = 0.0
         """Sum of the corrections' lengths since the start (how much drift registration took out)."""
 
     def reset(self) -> None:
         self._key_surface = 0
+        self._key_edges = 0
 
     def step(self, depth_mm: np.ndarray, ray_x: np.ndarray, ray_y: np.ndarray, R_gc: np.ndarray, t_g: np.ndarray,
              floor_z: float, ceiling_z: float, range_min_m: float, range_max_m: float) -> Registered:
         """Register one pooled frame (points by R_gc, t_g: the pose before correction); the shift to apply."""
         s = self.settings
         surf = np.array([range_min_m, min(range_max_m, s.range_max_m), min(floor_z, 1e30), max(ceiling_z, -1e30),
-                         s.baseline_px, s.edge_m])
+                         s.baseline_px, s.edge_m, s.edge_jump_m, s.edge_range_max_m])
         rk.surface_points(depth_mm, ray_x, ray_y, R_gc, t_g, surf, self._current)
+        edges = int(rk.surface_edges(depth_mm, surf, self._current))
         height, width = depth_mm.shape
         shift, pairs = (0.0, 0.0), 0
         if self._key_surface:
@@ -101,7 +113,10 @@ class Registration:
                 rk.shift_frame(self._current, shift[0], shift[1])
                 self.corrected_m += length * scale
         new_keyframe = False
-        if not self._key_surface or pairs < s.keep_fraction * self._key_surface:
+        # A new keyframe once the view has moved on, or once it shows much more of the surfaces' ends (a
+        # wall's end come into view fixes what the wall alone cannot).
+        if not self._key_surface or pairs < s.keep_fraction * self._key_surface \
+                or edges >= 2 * self._key_edges + s.min_edges:
             rk.surface_normals(height, width, surf, self._current)
             surface = self._surface_points(width, height)
             if surface >= s.min_information:
@@ -109,6 +124,7 @@ class Registration:
                 self._key_R_T = np.ascontiguousarray(np.asarray(R_gc, dtype=np.float64).T)
                 self._key_t = np.asarray(t_g, dtype=np.float64) + (shift[0], shift[1], 0.0)
                 self._key_surface = surface
+                self._key_edges = edges
                 self.keyframes += 1
                 new_keyframe = True
         return Registered(shift, pairs, new_keyframe)

@@ -25,6 +25,9 @@ WALL_AND_CORNER = World((wall_ahead(2.2), rotated_wall((1.2, -1.8), math.radians
 """A wall ahead (fixes motion toward it) and a wall at 60 degrees (fixes the rest): every direction."""
 WALL_ONLY = World((wall_ahead(2.0, width_m=20.0),))
 """A flat wall: it fixes motion across it and says nothing about motion along it."""
+WALL_WITH_END = World((Box((2.0, -3.0, -2.5), (2.15, 0.4, 0.0)), Box((1.4, -0.6, -2.0), (1.6, -0.3, 0.0))))
+"""A cross wall ending 0.4 m right of the vehicle's line (a zig-zag's wall and its gap) and a box before
+it: their ends fix the shift along the wall."""
 
 
 def _pooled(depth_mm: np.ndarray) -> np.ndarray:
@@ -35,11 +38,13 @@ def _pooled(depth_mm: np.ndarray) -> np.ndarray:
 
 def _surface(depth_mm: np.ndarray, R_gc: np.ndarray, t_g: np.ndarray) -> np.ndarray:
     rays = GRID.rays_c()
-    out = np.zeros((6, GRID.width * GRID.height), dtype=np.float32)
-    surf = np.array([0.5, 3.0, 0.85, -1e30, SETTINGS.baseline_px, SETTINGS.edge_m])
+    out = np.zeros((7, GRID.width * GRID.height), dtype=np.float32)
+    surf = np.array([0.5, 3.0, 0.85, -1e30, SETTINGS.baseline_px, SETTINGS.edge_m, SETTINGS.edge_jump_m,
+                     SETTINGS.edge_range_max_m])
     rk.surface_points(depth_mm, np.ascontiguousarray(rays[..., 0]).reshape(-1),
                       np.ascontiguousarray(rays[..., 1]).reshape(-1), R_gc, t_g, surf, out)
     rk.surface_normals(GRID.height, GRID.width, surf, out)
+    rk.surface_edges(depth_mm, surf, out)
     return out
 
 
@@ -48,8 +53,9 @@ def _frame(world: World, position_ned=(0.0, 0.0, -1.0), yaw=0.0, noise=0.0025, s
     return _pooled(renderer.render(np.asarray(position_ned, dtype=float), yaw))
 
 
-def test_surface_frame_kernel_matches_numpy():
-    depth = _frame(WALL_AND_CORNER)
+@pytest.mark.parametrize("world", [WALL_AND_CORNER, WALL_WITH_END], ids=["corner", "ends"])
+def test_surface_frame_kernel_matches_numpy(world):
+    depth = _frame(world)
     R_gc, t_g = CAMERA.pose_h(0.02, -0.03)
     out = _surface(depth, R_gc, t_g)
     p, valid, normals = reference.surface_frame(depth, GRID.rays_c(), R_gc, t_g, 0.5, 3.0, 0.85, -1e30,
@@ -59,26 +65,36 @@ def test_surface_frame_kernel_matches_numpy():
     np.testing.assert_allclose(out[:3].reshape(3, h, w).transpose(1, 2, 0)[valid], p[valid], atol=1e-4)
     kernel_normals = out[3:5].reshape(2, h, w).transpose(1, 2, 0)
     has_k, has_r = (kernel_normals != 0).any(-1), (normals != 0).any(-1)
-    assert has_r.sum() > 2000  # the scene is mostly vertical surface
+    assert has_r.sum() > 1500  # the scene is mostly vertical surface
     assert (has_k != has_r).mean() < 0.002  # float32 against float64 at the thresholds' edges only
     both = has_k & has_r
     np.testing.assert_allclose(kernel_normals[both], normals[both], atol=1e-3)
+    kernel_edges = out[6].reshape(h, w)
+    edges = reference.surface_edges(depth, out[:3].reshape(3, h, w).transpose(1, 2, 0).astype(np.float64),
+                                    out[5].reshape(h, w) == 1.0, SETTINGS.baseline_px, SETTINGS.edge_m,
+                                    SETTINGS.edge_jump_m, SETTINGS.edge_range_max_m)
+    assert np.array_equal(kernel_edges, edges)
+    if world is WALL_WITH_END:  # the wall's end and both ends of the box before it
+        assert (edges == 1).sum() > 40 and (edges == -1).sum() > 20
 
 
 def test_register_kernel_matches_numpy():
     R_gc, t_g = CAMERA.pose_h(0.0, 0.0)
-    key = _surface(_frame(WALL_AND_CORNER, seed=1), R_gc, t_g)
-    moved = _frame(WALL_AND_CORNER, position_ned=(0.05, -0.03, -1.0), seed=2)
+    key = _surface(_frame(WALL_WITH_END, seed=1), R_gc, t_g)
+    moved = _frame(WALL_WITH_END, position_ned=(0.05, -0.03, -1.0), seed=2)
     current = _surface(moved, R_gc, t_g)  # computed at the old pose: off by the motion
-    reg = np.array([GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0, 0.03])
+    reg = np.array([GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0, 0.03, SETTINGS.min_edges, SETTINGS.edge_search_px])
     gates = np.array(SETTINGS.gates_m)
-    result = np.zeros(6)
+    result = np.zeros(7)
     rk.register(current, key, np.ascontiguousarray(R_gc.T), t_g, GRID.width, GRID.height, reg, gates, result)
     h, w = GRID.height, GRID.width
-    shift, pairs = reference.register(current[:3].T.reshape(h, w, 3).astype(np.float64), current[5].reshape(h, w) == 1,
-                                      key[:3].T.reshape(h, w, 3).astype(np.float64), key[3:5].T.reshape(h, w, 2),
-                                      R_gc, t_g, GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0, 0.03, gates)
+    shift, pairs, edges = reference.register(
+        current[:3].T.reshape(h, w, 3).astype(np.float64), current[5].reshape(h, w) == 1,
+        key[:3].T.reshape(h, w, 3).astype(np.float64), key[3:5].T.reshape(h, w, 2), R_gc, t_g, GRID.fx, GRID.fy,
+        GRID.cx, GRID.cy, 2, 40.0, 0.03, gates, current[6].reshape(h, w), key[6].reshape(h, w), SETTINGS.min_edges,
+        SETTINGS.edge_search_px)
     assert abs(result[2] - pairs) <= max(2, 0.002 * pairs)
+    assert edges >= SETTINGS.min_edges and abs(result[6] - edges) <= 1
     np.testing.assert_allclose(result[:2], shift, atol=2e-4)
     # and it measured the motion: the camera moved 5 cm forward and 3 cm left, the frame's points came as
     # much nearer and to the right; shifted by this they lie on the keyframe's surfaces
@@ -134,6 +150,13 @@ def test_a_flat_wall_corrects_across_it_and_invents_nothing_along_it(along_mps):
     assert np.abs(errors[:, 0]).max() < 0.02  # across the wall: the drift is gone
     along = errors[:, 1] - (-0.04) * np.arange(len(errors)) / 30.0  # the estimate's own drift along it ...
     assert np.abs(along).max() < 0.03  # ... untouched: no correction invented
+
+
+def test_a_wall_s_end_in_view_fixes_the_drift_along_the_wall_too():
+    errors, obstacle_map = _fly_biased(WALL_WITH_END, 8.0)
+    assert np.hypot(*errors[-1]) < 0.03 and np.abs(errors[:, 1]).max() < 0.04  # 0.32 m along it without
+    errors_flat, _ = _fly_biased(WALL_ONLY, 8.0)
+    assert abs(errors_flat[-1][1]) > 0.25  # the same drift, and no end in view: nothing to fix it with
 
 
 def test_a_blind_spell_keeps_the_keyframe_and_the_drift_is_taken_out_when_the_view_returns():
