@@ -89,7 +89,8 @@ def surface_edges(depth_mm, surf, out):
     the same number of pixels that return nothing or lie `jump` farther (the background past a wall's
     end; a nearer pixel is an occluder and the point no end of anything), and the column through the
     point the same surface too (a vertical edge, not a box's top). Only within `edge_range_max`: a far
-    edge's pixel is centimetres wide. Returns the number of edge points."""
+    edge's pixel is centimetres wide. An edge point is moved half a pixel on along its surface (the end
+    lies between it and the next pixel). Returns the number of edge points."""
     height, width = depth_mm.shape
     b = int(surf[S_BASELINE])
     edge2 = surf[S_EDGE] * surf[S_EDGE]
@@ -130,6 +131,14 @@ def surface_edges(depth_mm, surf, out):
                     out[6, p] = side
                     count += 1
                     break
+    # The end lies between an edge pixel and the next: half a pixel on along the surface, so that the
+    # pixel grid's quantisation of it has no bias (after the search: the neighbours' tests saw the pixels).
+    for p in range(height * width):
+        side = int(out[6, p])
+        if side != 0:
+            q = p - side  # on the surface, never an edge itself
+            for axis in range(3):
+                out[axis, p] += 0.5 * (out[axis, p] - out[axis, q])
     return count
 
 
@@ -148,17 +157,18 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
     of the same side nearest in 3D within `edge_search` pixels of the row they project to, point to
     point (the information of both directions); `min_edges` such pairs fix the weaker direction
     whatever the planes' ratio. result: [t_x, t_y, plane pairs (last iteration), points sampled,
-    lambda_max, lambda_min, edge pairs].
+    lambda_max, lambda_min, edge pairs, overlap: the sampled points that land on a keyframe point with a
+    normal, paired or not (how much of the keyframe's view is still in view, however far it drifted)].
     """
     fx, fy, cx, cy = reg[R_FX], reg[R_FY], reg[R_CX], reg[R_CY]
     stride, min_information, min_ratio = int(reg[R_STRIDE]), reg[R_MIN_INFORMATION], reg[R_MIN_RATIO]
     min_edges, search = reg[R_MIN_EDGES], int(reg[R_EDGE_SEARCH])
     tx, ty = 0.0, 0.0
-    pairs, sampled, edges, lam_max, lam_min = 0, 0, 0, 0.0, 0.0
+    pairs, sampled, edges, overlap, lam_max, lam_min = 0, 0, 0, 0, 0.0, 0.0
     for it in range(gates.shape[0]):
         gate2 = gates[it] * gates[it]
         a00, a01, a11, b0, b1 = 0.0, 0.0, 0.0, 0.0, 0.0
-        pairs, sampled = 0, 0
+        pairs, sampled, overlap = 0, 0, 0
         for v in range(0, height, stride):
             for u in range(0, width, stride):
                 p = v * width + u
@@ -180,6 +190,7 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
                 nx, ny = keyframe[3, k], keyframe[4, k]
                 if nx == 0.0 and ny == 0.0:
                     continue
+                overlap += 1
                 ex, ey, ez = keyframe[0, k] - px, keyframe[1, k] - py, keyframe[2, k] - pz
                 if ex * ex + ey * ey + ez * ez > gate2:
                     continue
@@ -249,7 +260,7 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
             tx += step * e2x
             ty += step * e2y
     result[0], result[1], result[2], result[3] = tx, ty, pairs, sampled
-    result[4], result[5], result[6] = lam_max, lam_min, edges
+    result[4], result[5], result[6], result[7] = lam_max, lam_min, edges, overlap
 
 
 @kernel

@@ -395,7 +395,7 @@ def surface_normals(p, valid, baseline, edge):
 
 
 def surface_edges(depth_mm, p, valid, baseline, edge, jump, far):
-    """(h, w) of +1 / -1 / 0: the kernel's edge points (a vertical surface ending toward +u / -u), vectorised."""
+    """((h, w) of +1 / -1 / 0, points with the edge points moved half a pixel on): the kernel's edges, vectorised."""
     h, w = valid.shape
     b = baseline
     d = depth_mm.astype(np.float64) * 0.001
@@ -418,12 +418,16 @@ def surface_edges(depth_mm, p, valid, baseline, edge, jump, far):
             beyond = d[at(0, side * j)]
             ok &= (beyond == 0.0) | (beyond >= d[centre] + jump)
         out[b:h - b, b:w - b] = np.where(ok, side, out[b:h - b, b:w - b])
-    return out
+    moved = p.copy()
+    for side in (-1, 1):
+        v, u = np.nonzero(out == side)
+        moved[v, u] += 0.5 * (p[v, u] - p[v, u - side])
+    return out, moved
 
 
 def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, min_ratio,
              gates, edges=None, key_edges=None, min_edges=np.inf, search=0):
-    """(shift (2,), plane pairs, edge pairs): the kernel's iterations, vectorised."""
+    """(shift (2,), plane pairs, edge pairs, overlap): the kernel's iterations, vectorised."""
     h, w = valid.shape
     sample = np.zeros_like(valid)
     sample[::stride, ::stride] = True
@@ -433,7 +437,7 @@ def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, 
     edge_at = (edges != 0) & rows if edges is not None else np.zeros_like(valid)
     cur_edge, cur_side = points[edge_at], (edges[edge_at] if edges is not None else np.zeros(0))
     t = np.zeros(2)
-    pairs = n_edges = 0
+    pairs = n_edges = overlap = 0
 
     def project(q_points):
         q = (q_points - t_k) @ np.asarray(R_kc)
@@ -450,6 +454,7 @@ def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, 
         u, v = np.where(inside, u, 0), np.where(inside, v, 0)
         n, k = key_normals[v, u], key_points[v, u]
         e = k - p
+        overlap = int((inside & ((n != 0.0).any(-1))).sum())
         use = inside & ((n != 0.0).any(-1)) & ((e * e).sum(-1) <= gate * gate)
         n, e = n[use], e[use]
         pairs = int(use.sum())
@@ -481,4 +486,4 @@ def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, 
         t += vec[:, 1] * (vec[:, 1] @ b) / lam[1]
         if (lam[0] >= min_information and lam[0] >= min_ratio * lam[1]) or n_edges >= min_edges:
             t += vec[:, 0] * (vec[:, 0] @ b) / lam[0]
-    return t, pairs, n_edges
+    return t, pairs, n_edges, overlap

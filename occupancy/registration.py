@@ -33,16 +33,20 @@ class RegistrationSettings:
     """Points beyond this are not registered (the depth's noise grows with the square of the range)."""
     stride_px: int = 2
     """Every stride-th pooled pixel of the current frame, in both directions, is paired."""
-    gates_m: tuple[float, ...] = (0.12, 0.06, 0.04)
+    gates_m: tuple[float, ...] = (0.2, 0.1, 0.05)
     """Pairs further apart than this are not the same surface; one iteration per gate."""
     min_information: float = 40.0
     """A direction is corrected only where at least this many pairs' normals (in sum n n^T) fix it ..."""
     min_ratio: float = 0.03
     """... and the weaker direction only where it has this fraction of the stronger's information."""
+    gain: float = 0.3
+    """Fraction of the measured shift applied per frame: the drift moves the map by millimetres per frame,
+    while one frame's measurement jitters by about a pixel's width where ends fix it (1.4 cm at 2 m)."""
     max_step_m: float = 0.03
-    """Largest correction per frame: the drift moves the map by millimetres per frame."""
+    """Largest correction per frame."""
     keep_fraction: float = 0.5
-    """The keyframe is kept while the pairs are at least this fraction of its own surface points."""
+    """The keyframe is kept while this fraction of its own surface points is still in view (current points
+    landing on them in its image, paired or not: a view drifted beyond the gates is still the same view)."""
     baseline_px: int = 6
     """Normals from the neighbours this many pooled pixels away, each side."""
     edge_m: float = 0.2
@@ -62,6 +66,7 @@ class Registered:
     shift_m: tuple[float, float]
     """The correction applied to the vehicle's pose in the grid this frame (grid frame)."""
     pairs: int
+    overlap: int
     new_keyframe: bool
 
 
@@ -69,8 +74,9 @@ class Registration:
     """Registers pooled depth frames onto a keyframe; the map applies the shifts it returns."""
 
     def __init__(self, grid_camera: DepthCamera, settings: RegistrationSettings = RegistrationSettings()):
-        if settings.stride_px < 1 or settings.baseline_px < 1 or not settings.gates_m:
-            raise ValueError("registration needs stride_px >= 1, baseline_px >= 1 and at least one gate")
+        if settings.stride_px < 1 or settings.baseline_px < 1 or not settings.gates_m or not 0.0 < settings.gain <= 1.0:
+            raise ValueError("registration needs stride_px >= 1, baseline_px >= 1, at least one gate and a gain "
+                             "in (0, 1]")
         self.settings, self.camera = settings, grid_camera
         n = grid_camera.width * grid_camera.height
         self._current = np.zeros((7, n), dtype=np.float32)
@@ -83,7 +89,7 @@ class Registration:
         self._reg = np.array([grid_camera.fx, grid_camera.fy, grid_camera.cx, grid_camera.cy, settings.stride_px,
                               settings.min_information, settings.min_ratio, settings.min_edges,
                               settings.edge_search_px], dtype=np.float64)
-        self._result = np.zeros(7)
+        self._result = np.zeros(8)
         self.keyframes = 0
         self.corrected_m = 0.0
         """Sum of the corrections' lengths since the start (how much drift registration took out)."""
@@ -101,11 +107,12 @@ class Registration:
         rk.surface_points(depth_mm, ray_x, ray_y, R_gc, t_g, surf, self._current)
         edges = int(rk.surface_edges(depth_mm, surf, self._current))
         height, width = depth_mm.shape
-        shift, pairs = (0.0, 0.0), 0
+        shift, pairs, overlap = (0.0, 0.0), 0, 0
         if self._key_surface:
             rk.register(self._current, self._keyframe, self._key_R_T, self._key_t, width, height, self._reg,
                         self._gates, self._result)
-            tx, ty, pairs = float(self._result[0]), float(self._result[1]), int(self._result[2])
+            tx, ty, pairs = s.gain * self._result[0], s.gain * self._result[1], int(self._result[2])
+            overlap = int(self._result[7])
             length = math.hypot(tx, ty)
             if length > 0.0 and math.isfinite(length):
                 scale = min(1.0, s.max_step_m / length)
@@ -115,7 +122,7 @@ class Registration:
         new_keyframe = False
         # A new keyframe once the view has moved on, or once it shows much more of the surfaces' ends (a
         # wall's end come into view fixes what the wall alone cannot).
-        if not self._key_surface or pairs < s.keep_fraction * self._key_surface \
+        if not self._key_surface or overlap < s.keep_fraction * self._key_surface \
                 or edges >= 2 * self._key_edges + s.min_edges:
             rk.surface_normals(height, width, surf, self._current)
             surface = self._surface_points(width, height)
@@ -127,7 +134,7 @@ class Registration:
                 self._key_edges = edges
                 self.keyframes += 1
                 new_keyframe = True
-        return Registered(shift, pairs, new_keyframe)
+        return Registered(shift, pairs, overlap, new_keyframe)
 
     def _surface_points(self, width: int, height: int) -> int:
         """Sampled points of the current frame with a normal: what a keyframe made of it pairs with itself."""

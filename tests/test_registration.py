@@ -44,7 +44,7 @@ def _surface(depth_mm: np.ndarray, R_gc: np.ndarray, t_g: np.ndarray) -> np.ndar
     rk.surface_points(depth_mm, np.ascontiguousarray(rays[..., 0]).reshape(-1),
                       np.ascontiguousarray(rays[..., 1]).reshape(-1), R_gc, t_g, surf, out)
     rk.surface_normals(GRID.height, GRID.width, surf, out)
-    rk.surface_edges(depth_mm, surf, out)
+    rk.surface_edges(depth_mm, surf, out)  # after the normals, as a keyframe's are made
     return out
 
 
@@ -61,19 +61,17 @@ def test_surface_frame_kernel_matches_numpy(world):
     p, valid, normals = reference.surface_frame(depth, GRID.rays_c(), R_gc, t_g, 0.5, 3.0, 0.85, -1e30,
                                                 SETTINGS.baseline_px, SETTINGS.edge_m)
     h, w = depth.shape
+    edges, moved = reference.surface_edges(depth, p, valid, SETTINGS.baseline_px, SETTINGS.edge_m,
+                                           SETTINGS.edge_jump_m, SETTINGS.edge_range_max_m)
     assert np.array_equal(out[5].reshape(h, w) == 1.0, valid)
-    np.testing.assert_allclose(out[:3].reshape(3, h, w).transpose(1, 2, 0)[valid], p[valid], atol=1e-4)
+    np.testing.assert_allclose(out[:3].reshape(3, h, w).transpose(1, 2, 0)[valid], moved[valid], atol=1e-4)
     kernel_normals = out[3:5].reshape(2, h, w).transpose(1, 2, 0)
     has_k, has_r = (kernel_normals != 0).any(-1), (normals != 0).any(-1)
     assert has_r.sum() > 1500  # the scene is mostly vertical surface
     assert (has_k != has_r).mean() < 0.002  # float32 against float64 at the thresholds' edges only
     both = has_k & has_r
     np.testing.assert_allclose(kernel_normals[both], normals[both], atol=1e-3)
-    kernel_edges = out[6].reshape(h, w)
-    edges = reference.surface_edges(depth, out[:3].reshape(3, h, w).transpose(1, 2, 0).astype(np.float64),
-                                    out[5].reshape(h, w) == 1.0, SETTINGS.baseline_px, SETTINGS.edge_m,
-                                    SETTINGS.edge_jump_m, SETTINGS.edge_range_max_m)
-    assert np.array_equal(kernel_edges, edges)
+    assert np.array_equal(out[6].reshape(h, w), edges)
     if world is WALL_WITH_END:  # the wall's end and both ends of the box before it
         assert (edges == 1).sum() > 40 and (edges == -1).sum() > 20
 
@@ -85,16 +83,17 @@ def test_register_kernel_matches_numpy():
     current = _surface(moved, R_gc, t_g)  # computed at the old pose: off by the motion
     reg = np.array([GRID.fx, GRID.fy, GRID.cx, GRID.cy, 2, 40.0, 0.03, SETTINGS.min_edges, SETTINGS.edge_search_px])
     gates = np.array(SETTINGS.gates_m)
-    result = np.zeros(7)
+    result = np.zeros(8)
     rk.register(current, key, np.ascontiguousarray(R_gc.T), t_g, GRID.width, GRID.height, reg, gates, result)
     h, w = GRID.height, GRID.width
-    shift, pairs, edges = reference.register(
+    shift, pairs, edges, overlap = reference.register(
         current[:3].T.reshape(h, w, 3).astype(np.float64), current[5].reshape(h, w) == 1,
         key[:3].T.reshape(h, w, 3).astype(np.float64), key[3:5].T.reshape(h, w, 2), R_gc, t_g, GRID.fx, GRID.fy,
         GRID.cx, GRID.cy, 2, 40.0, 0.03, gates, current[6].reshape(h, w), key[6].reshape(h, w), SETTINGS.min_edges,
         SETTINGS.edge_search_px)
     assert abs(result[2] - pairs) <= max(2, 0.002 * pairs)
     assert edges >= SETTINGS.min_edges and abs(result[6] - edges) <= 1
+    assert abs(result[7] - overlap) <= max(2, 0.002 * overlap) and overlap >= pairs
     np.testing.assert_allclose(result[:2], shift, atol=2e-4)
     # and it measured the motion: the camera moved 5 cm forward and 3 cm left, the frame's points came as
     # much nearer and to the right; shifted by this they lie on the keyframe's surfaces
