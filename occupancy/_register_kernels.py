@@ -89,8 +89,10 @@ def surface_edges(depth_mm, surf, out):
     the same number of pixels that return nothing or lie `jump` farther (the background past a wall's
     end; a nearer pixel is an occluder and the point no end of anything), and the column through the
     point the same surface too (a vertical edge, not a box's top). Only within `edge_range_max`: a far
-    edge's pixel is centimetres wide. An edge point is moved half a pixel on along its surface (the end
-    lies between it and the next pixel). Returns the number of edge points."""
+    edge's pixel is centimetres wide. Returns the number of edge points. (Moving each half a pixel on
+    along its surface, toward where the end lies between it and the next pixel, made it worse: the
+    min-pooling already carries the surface into the pixel the end falls in, and the extrapolation
+    adds the neighbours' noise; session 12, the 1.0 m door and the 1.2 m zig-zag over 10 seeds.)"""
     height, width = depth_mm.shape
     b = int(surf[S_BASELINE])
     edge2 = surf[S_EDGE] * surf[S_EDGE]
@@ -131,14 +133,6 @@ def surface_edges(depth_mm, surf, out):
                     out[6, p] = side
                     count += 1
                     break
-    # The end lies between an edge pixel and the next: half a pixel on along the surface, so that the
-    # pixel grid's quantisation of it has no bias (after the search: the neighbours' tests saw the pixels).
-    for p in range(height * width):
-        side = int(out[6, p])
-        if side != 0:
-            q = p - side  # on the surface, never an edge itself
-            for axis in range(3):
-                out[axis, p] += 0.5 * (out[axis, p] - out[axis, q])
     return count
 
 

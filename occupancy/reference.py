@@ -395,7 +395,7 @@ def surface_normals(p, valid, baseline, edge):
 
 
 def surface_edges(depth_mm, p, valid, baseline, edge, jump, far):
-    """((h, w) of +1 / -1 / 0, points with the edge points moved half a pixel on): the kernel's edges, vectorised."""
+    """(h, w) of +1 / -1 / 0: the kernel's edge points (a vertical surface ending toward +u / -u), vectorised."""
     h, w = valid.shape
     b = baseline
     d = depth_mm.astype(np.float64) * 0.001
@@ -418,11 +418,7 @@ def surface_edges(depth_mm, p, valid, baseline, edge, jump, far):
             beyond = d[at(0, side * j)]
             ok &= (beyond == 0.0) | (beyond >= d[centre] + jump)
         out[b:h - b, b:w - b] = np.where(ok, side, out[b:h - b, b:w - b])
-    moved = p.copy()
-    for side in (-1, 1):
-        v, u = np.nonzero(out == side)
-        moved[v, u] += 0.5 * (p[v, u] - p[v, u - side])
-    return out, moved
+    return out
 
 
 def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, min_ratio,

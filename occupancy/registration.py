@@ -33,17 +33,16 @@ class RegistrationSettings:
     """Points beyond this are not registered (the depth's noise grows with the square of the range)."""
     stride_px: int = 2
     """Every stride-th pooled pixel of the current frame, in both directions, is paired."""
-    gates_m: tuple[float, ...] = (0.2, 0.1, 0.05)
+    gates_m: tuple[float, ...] = (0.12, 0.06, 0.04)
     """Pairs further apart than this are not the same surface; one iteration per gate."""
     min_information: float = 40.0
     """A direction is corrected only where at least this many pairs' normals (in sum n n^T) fix it ..."""
     min_ratio: float = 0.03
     """... and the weaker direction only where it has this fraction of the stronger's information."""
-    gain: float = 0.3
-    """Fraction of the measured shift applied per frame: the drift moves the map by millimetres per frame,
-    while one frame's measurement jitters by about a pixel's width where ends fix it (1.4 cm at 2 m)."""
     max_step_m: float = 0.03
-    """Largest correction per frame."""
+    """Largest correction per frame: the drift moves the map by millimetres per frame. (Applying only a
+    fraction of each frame's shift, to smooth the pixel-wide jitter of the ends, cost the 1.0 m door
+    contacts: session 12.)"""
     keep_fraction: float = 0.5
     """The keyframe is kept while this fraction of its own surface points is still in view (current points
     landing on them in its image, paired or not: a view drifted beyond the gates is still the same view)."""
@@ -74,9 +73,8 @@ class Registration:
     """Registers pooled depth frames onto a keyframe; the map applies the shifts it returns."""
 
     def __init__(self, grid_camera: DepthCamera, settings: RegistrationSettings = RegistrationSettings()):
-        if settings.stride_px < 1 or settings.baseline_px < 1 or not settings.gates_m or not 0.0 < settings.gain <= 1.0:
-            raise ValueError("registration needs stride_px >= 1, baseline_px >= 1, at least one gate and a gain "
-                             "in (0, 1]")
+        if settings.stride_px < 1 or settings.baseline_px < 1 or not settings.gates_m:
+            raise ValueError("registration needs stride_px >= 1, baseline_px >= 1 and at least one gate")
         self.settings, self.camera = settings, grid_camera
         n = grid_camera.width * grid_camera.height
         self._current = np.zeros((7, n), dtype=np.float32)
@@ -111,7 +109,7 @@ class Registration:
         if self._key_surface:
             rk.register(self._current, self._keyframe, self._key_R_T, self._key_t, width, height, self._reg,
                         self._gates, self._result)
-            tx, ty, pairs = s.gain * self._result[0], s.gain * self._result[1], int(self._result[2])
+            tx, ty, pairs = float(self._result[0]), float(self._result[1]), int(self._result[2])
             overlap = int(self._result[7])
             length = math.hypot(tx, ty)
             if length > 0.0 and math.isfinite(length):

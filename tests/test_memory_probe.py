@@ -53,9 +53,9 @@ def test_a_wall_in_view_is_remembered_where_it_is_and_a_perfect_estimate_stays_n
     for s in in_view:
         offset = s.memory_offset_m(WALL_FACE)
         assert offset is not None and math.hypot(*offset) < 0.15  # within a bin of the surface
-    # what is left is the registration's own error (occupancy/registration.py): a pixel's width of the
-    # wall's ends at most, averaged over frames
-    assert all(math.hypot(*s.estimate_error_m) < 0.01 for s in samples)
+    # what is left is the registration's own error (occupancy/registration.py): about a pixel's width
+    # of the wall's ends (1.4 cm at 2 m)
+    assert all(math.hypot(*s.estimate_error_m) < 0.02 for s in samples)
 
 
 def test_the_estimate_error_of_the_default_realism_is_what_the_probe_reports(short_scene_file):

@@ -61,10 +61,10 @@ def test_surface_frame_kernel_matches_numpy(world):
     p, valid, normals = reference.surface_frame(depth, GRID.rays_c(), R_gc, t_g, 0.5, 3.0, 0.85, -1e30,
                                                 SETTINGS.baseline_px, SETTINGS.edge_m)
     h, w = depth.shape
-    edges, moved = reference.surface_edges(depth, p, valid, SETTINGS.baseline_px, SETTINGS.edge_m,
-                                           SETTINGS.edge_jump_m, SETTINGS.edge_range_max_m)
+    edges = reference.surface_edges(depth, p, valid, SETTINGS.baseline_px, SETTINGS.edge_m, SETTINGS.edge_jump_m,
+                                    SETTINGS.edge_range_max_m)
     assert np.array_equal(out[5].reshape(h, w) == 1.0, valid)
-    np.testing.assert_allclose(out[:3].reshape(3, h, w).transpose(1, 2, 0)[valid], moved[valid], atol=1e-4)
+    np.testing.assert_allclose(out[:3].reshape(3, h, w).transpose(1, 2, 0)[valid], p[valid], atol=1e-4)
     kernel_normals = out[3:5].reshape(2, h, w).transpose(1, 2, 0)
     has_k, has_r = (kernel_normals != 0).any(-1), (normals != 0).any(-1)
     assert has_r.sum() > 1500  # the scene is mostly vertical surface
