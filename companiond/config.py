@@ -326,8 +326,8 @@ class OccupancyConfig(Section):
     register_min_information: float = setting(_REG.min_information, "A direction is corrected only where at least "
                                               "this many paired points' normals fix it.", "-", ge=5.0, le=10000.0)
     register_max_step_m: float = setting(_REG.max_step_m, "Largest correction per frame.", "m", gt=0.0, le=0.2)
-    register_keep_fraction: float = setting(_REG.keep_fraction, "The keyframe is kept while the pairs are at least "
-                                            "this fraction of its own surface points.", "-", gt=0.0, lt=1.0)
+    register_keep_fraction: float = setting(_REG.keep_fraction, "The keyframe is kept while this fraction of its own "
+                                            "surface points is still in view.", "-", gt=0.0, lt=1.0)
 
     def to_region(self) -> Region:
         return Region(self.rho_max_m, self.d_rho_m, self.n_psi, self.z_min_m, self.z_max_m, self.d_z_m,

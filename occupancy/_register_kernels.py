@@ -104,15 +104,16 @@ def surface_edges(depth_mm, surf, out):
             d = depth_mm[v, u] * 0.001
             if out[5, p] == 0.0 or d > far:
                 continue
-            up, down = p - b * width, p + b * width
-            if out[5, up] == 0.0 or out[5, down] == 0.0:
-                continue
-            ux, uy, uz = out[0, up] - out[0, p], out[1, up] - out[1, p], out[2, up] - out[2, p]
-            wx, wy, wz = out[0, down] - out[0, p], out[1, down] - out[1, p], out[2, down] - out[2, p]
-            if ux * ux + uy * uy + uz * uz > edge2 or wx * wx + wy * wy + wz * wz > edge2:
-                continue
             for side in (1, -1):
+                # Cheapest test first: on a continuous surface the next pixel already fails it.
                 ok = True
+                for j in range(1, b + 1):  # nothing, or something farther, beyond it
+                    dq = depth_mm[v, u + side * j] * 0.001
+                    if dq != 0.0 and dq < d + jump:
+                        ok = False
+                        break
+                if not ok:
+                    continue
                 for j in range(1, b + 1):  # the surface behind the point, continuous
                     q, q_prev = p - side * j, p - side * (j - 1)
                     if out[5, q] == 0.0:
@@ -124,15 +125,16 @@ def surface_edges(depth_mm, surf, out):
                         break
                 if not ok:
                     continue
-                for j in range(1, b + 1):  # nothing, or something farther, beyond it
-                    dq = depth_mm[v, u + side * j] * 0.001
-                    if dq != 0.0 and dq < d + jump:
-                        ok = False
-                        break
-                if ok:
-                    out[6, p] = side
-                    count += 1
+                up, down = p - b * width, p + b * width  # the column through it: the same surface
+                if out[5, up] == 0.0 or out[5, down] == 0.0:
                     break
+                ux, uy, uz = out[0, up] - out[0, p], out[1, up] - out[1, p], out[2, up] - out[2, p]
+                wx, wy, wz = out[0, down] - out[0, p], out[1, down] - out[1, p], out[2, down] - out[2, p]
+                if ux * ux + uy * uy + uz * uz > edge2 or wx * wx + wy * wy + wz * wz > edge2:
+                    break
+                out[6, p] = side
+                count += 1
+                break
     return count
 
 
