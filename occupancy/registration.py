@@ -9,10 +9,12 @@ moving the vehicle's pose in the grid by it moves every remembered obstacle back
 
 Against a keyframe, not the previous frame: the keyframe is fixed, so the shift's error does not
 accumulate frame by frame; it is replaced only when the view has moved on (too few of its surfaces
-still paired) and then by the current, corrected frame. Only directions the surfaces fix are
-corrected (a flat wall says nothing about motion along it), each frame's correction is bounded, and
-a frame that sees no surface (closer than the minimum range, open space) keeps the keyframe for
-when the camera sees it again.
+still in view) or shows many more surfaces' ends, and then by the current, corrected frame. Planes
+pair point to plane; the ends of vertical surfaces (a wall's end) point to point, which fixes the
+shift along a wall that its plane cannot. Only directions the surfaces fix are corrected (a flat wall
+says nothing about motion along it), each frame's correction is bounded, and a frame that sees no
+surface (closer than the minimum range, open space) keeps the keyframe for when the camera sees it
+again. What nothing in view fixes drifts as before: docs/occupancy.md, "Registration".
 """
 
 from __future__ import annotations
@@ -65,7 +67,9 @@ class Registered:
     shift_m: tuple[float, float]
     """The correction applied to the vehicle's pose in the grid this frame (grid frame)."""
     pairs: int
+    """Plane pairs of the last iteration (edge pairs are not counted here)."""
     overlap: int
+    """Sampled points that landed on a keyframe point with a normal: how much of its view is in view."""
     new_keyframe: bool
 
 
