@@ -207,3 +207,26 @@ def test_the_occupancy_section_reaches_the_registration():
     settings = OccupancyConfig(register_frames=False, register_max_step_m=0.01).to_settings().registration
     assert settings.enabled is False and settings.max_step_m == 0.01
     assert OccupancyConfig().to_settings().registration == RegistrationSettings()
+
+
+@pytest.mark.parametrize("seed", range(10))
+def test_random_clutter_registration_never_adds_drift(seed):
+    # Boxes of random size, place and turn around a vehicle moving and turning under a biased estimate:
+    # whatever the scene fixes or leaves open, registered memory is never further from the world than
+    # unregistered memory (a wrong pairing, a noise-driven correction, would show as more error).
+    rng = np.random.default_rng(100 + seed)
+    boxes = []
+    for _ in range(rng.integers(3, 9)):
+        cx, cy = rng.uniform(1.0, 3.2), rng.uniform(-2.0, 2.0)
+        sx, sy = rng.uniform(0.05, 1.2, 2)
+        boxes.append(Box((cx - sx / 2, cy - sy / 2, -2.5), (cx + sx / 2, cy + sy / 2, 0.0),
+                         yaw_rad=float(rng.uniform(-1.0, 1.0))))
+    world = World(tuple(boxes))
+    bias = tuple(rng.uniform(-0.05, 0.05, 2))
+    motion = dict(velocity_h=(float(rng.uniform(0.0, 0.12)), float(rng.uniform(-0.08, 0.08))),
+                  yaw_rate=float(rng.uniform(-0.15, 0.15)))
+    on, _ = _fly_biased(world, 6.0, bias_h=bias, seed=seed, **motion)
+    off, _ = _fly_biased(world, 6.0, bias_h=bias, seed=seed, registration=False, **motion)
+    assert np.hypot(*on[-1]) <= np.hypot(*off[-1]) + 0.03
+    assert np.hypot(on[:, 0], on[:, 1]).max() <= np.hypot(off[:, 0], off[:, 1]).max() + 0.03
+    # (measured over seeds 0-15: 0.17-0.33 m without, 0.001-0.13 m with)
