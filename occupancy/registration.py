@@ -47,7 +47,10 @@ class RegistrationSettings:
     contacts: session 12.)"""
     keep_fraction: float = 0.5
     """The keyframe is kept while this fraction of its own surface points is still in view (current points
-    landing on them in its image, paired or not: a view drifted beyond the gates is still the same view)."""
+    landing on them in its image, paired or not: a view drifted a little is still the same view) ..."""
+    aligned_fraction: float = 0.25
+    """... and while at least this fraction of those pair with it: drifted beyond the gates (after a blind
+    spell longer than the gates allow), it would correct nothing for as long as it stayed in view."""
     baseline_px: int = 6
     """Normals from the neighbours this many pooled pixels away, each side."""
     edge_m: float = 0.2
@@ -122,10 +125,12 @@ class Registration:
                 rk.shift_frame(self._current, shift[0], shift[1])
                 self.corrected_m += length * scale
         new_keyframe = False
-        # A new keyframe once the view has moved on, or once it shows much more of the surfaces' ends (a
-        # wall's end come into view fixes what the wall alone cannot).
+        # A new keyframe once the view has moved on, once the frame no longer pairs with the view it
+        # overlaps (drifted beyond the gates: kept, it would correct nothing for as long as it is in
+        # view), or once it shows much more of the surfaces' ends (a wall's end come into view fixes
+        # what the wall alone cannot).
         if not self._key_surface or overlap < s.keep_fraction * self._key_surface \
-                or edges >= 2 * self._key_edges + s.min_edges:
+                or pairs < s.aligned_fraction * overlap or edges >= 2 * self._key_edges + s.min_edges:
             rk.surface_normals(height, width, surf, self._current)
             surface = self._surface_points(width, height)
             if surface >= s.min_information:

@@ -166,6 +166,16 @@ def test_a_blind_spell_keeps_the_keyframe_and_the_drift_is_taken_out_when_the_vi
     assert obstacle_map.registration is not None and obstacle_map.registration.keyframes == 1
 
 
+def test_a_blind_spell_beyond_the_gates_starts_a_new_keyframe_and_the_drift_stops_growing():
+    # 2.5 s of nothing at a 0.14 m/s bias: 0.35 m, beyond every gate. The old keyframe still overlaps
+    # the view but pairs with nothing; kept, it would correct nothing for as long as it is in view.
+    errors, obstacle_map = _fly_biased(WALL_AND_CORNER, 7.0, bias_h=(0.1, -0.1), blind=lambda t: 1.0 <= t < 3.5)
+    back = round(3.7 * 30)
+    assert np.hypot(*errors[back]) > 0.25  # what the blind spell left: nothing could see it
+    assert np.hypot(*(errors[-1] - errors[back])) < 0.03  # from there on held to the world again
+    assert obstacle_map.registration is not None and obstacle_map.registration.keyframes >= 2
+
+
 def test_an_obstacle_appearing_in_view_does_not_move_the_map():
     appeared = World(WALL_AND_CORNER.boxes + (Box((1.0, -0.3, -1.5), (1.3, 0.3, -0.5)),))
     settings = BofSettings()
