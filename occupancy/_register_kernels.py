@@ -140,7 +140,8 @@ def surface_edges(depth_mm, surf, out):
 
 @kernel
 def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
-    """The horizontal shift t of the current surface frame onto the keyframe's (point to plane).
+    """The horizontal shift t of the current surface frame onto the keyframe's (point to plane, and point
+    to point at the ends of surfaces).
 
     Current points sampled every `stride` pixels, shifted by the estimate so far, are projected into the
     keyframe's image (its camera: R_kc_T = R_gc^T and t_k of that frame) and paired with the keyframe

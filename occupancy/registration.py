@@ -94,6 +94,7 @@ class Registration:
         self._reg = np.array([grid_camera.fx, grid_camera.fy, grid_camera.cx, grid_camera.cy, settings.stride_px,
                               settings.min_information, settings.min_ratio, settings.min_edges,
                               settings.edge_search_px], dtype=np.float64)
+        assert len(self._reg) == rk.REGISTER_SIZE
         self._result = np.zeros(8)
         self.keyframes = 0
         self.corrected_m = 0.0
@@ -109,6 +110,7 @@ class Registration:
         s = self.settings
         surf = np.array([range_min_m, min(range_max_m, s.range_max_m), min(floor_z, 1e30), max(ceiling_z, -1e30),
                          s.baseline_px, s.edge_m, s.edge_jump_m, s.edge_range_max_m])
+        assert len(surf) == rk.SURFACE_SIZE
         rk.surface_points(depth_mm, ray_x, ray_y, R_gc, t_g, surf, self._current)
         edges = int(rk.surface_edges(depth_mm, surf, self._current))
         height, width = depth_mm.shape
