@@ -112,7 +112,10 @@ class Registration:
                          s.baseline_px, s.edge_m, s.edge_jump_m, s.edge_range_max_m])
         assert len(surf) == rk.SURFACE_SIZE
         rk.surface_points(depth_mm, ray_x, ray_y, R_gc, t_g, surf, self._current)
-        edges = int(rk.surface_edges(depth_mm, surf, self._current))
+        # Ends are searched along image rows: only while the rows lie level enough in the world (a camera
+        # mounted rolled would find a box's top edge there, whose points slide along it).
+        level_rows = abs(float(R_gc[2][0])) < 0.5
+        edges = int(rk.surface_edges(depth_mm, surf, self._current)) if level_rows else 0
         height, width = depth_mm.shape
         shift, pairs, overlap = (0.0, 0.0), 0, 0
         if self._key_surface:

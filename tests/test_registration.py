@@ -204,6 +204,22 @@ def test_frames_without_surfaces_or_with_garbage_register_nothing_and_do_not_fai
     assert np.all(np.isfinite(obstacle_map.pose))
 
 
+def test_a_camera_mounted_rolled_finds_no_ends_along_its_rows():
+    # Image rows vertical in the world: a "row end" would be a horizontal edge, no fix along anything.
+    rolled = Registration(GRID)
+    R_gc, t_g = CAMERA.pose_h(math.radians(80.0), 0.0)
+    depth = _frame(WALL_WITH_END)
+    rays = GRID.rays_c()
+    ray_x, ray_y = np.ascontiguousarray(rays[..., 0]).reshape(-1), np.ascontiguousarray(rays[..., 1]).reshape(-1)
+    rolled.step(depth, ray_x, ray_y, R_gc, t_g, 0.85, -1e30, 0.5, 3.5)
+    made = rolled._keyframe if rolled._key_surface else rolled._current  # noqa: SLF001
+    assert not np.any(made[6]) and np.any(made[5])  # points, and no ends among them
+    level = Registration(GRID)
+    R_gc, t_g = CAMERA.pose_h(0.0, 0.0)
+    level.step(depth, ray_x, ray_y, R_gc, t_g, 0.85, -1e30, 0.5, 3.5)
+    assert np.count_nonzero(level._keyframe[6] if level._key_surface else level._current[6]) > 20  # noqa: SLF001
+
+
 def test_registration_can_be_turned_off_and_rejects_a_meaningless_setting():
     off = ObstacleMap(settings=replace(BofSettings(), registration=RegistrationSettings(enabled=False)))
     assert off.registration is None
