@@ -345,5 +345,6 @@ def warm_up() -> None:
     obstacle_map.update(np.full((240, 320), 2000, dtype=np.uint16), 0.0, 0.0, 1.0)
     obstacle_map.predict((0.1, 0.0, 0.0), 0.1, 0.033, 0.5)
     obstacle_map.recentre()
+    obstacle_map.update(np.full((240, 320), 2030, dtype=np.uint16), 0.0, 0.0, 1.0)  # registered: a shift
     obstacle_map.collision_probability()
     ObstacleMap(camera=DepthCamera.xtion(640)).update(np.zeros((480, 640), dtype=np.uint16), 0.0, 0.0, 1.0)

@@ -227,6 +227,19 @@ def test_registration_can_be_turned_off_and_rejects_a_meaningless_setting():
         Registration(GRID, RegistrationSettings(stride_px=0))
 
 
+def test_the_map_s_warm_up_compiles_every_registration_kernel():
+    # The daemon compiles (or loads) every kernel before it reports ready, not on the first frames in flight.
+    import subprocess
+    import sys
+
+    code = ("import occupancy.map as m, occupancy._register_kernels as rk; m.warm_up(); "
+            "kernels = [getattr(rk, n) for n in dir(rk) if hasattr(getattr(rk, n), 'signatures')]; "
+            "missing = [k.__name__ for k in kernels if not k.signatures]; "
+            "assert kernels and not missing, missing")
+    result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
+    assert result.returncode == 0, result.stderr
+
+
 def test_the_occupancy_section_reaches_the_registration():
     from companiond.config import OccupancyConfig
 
