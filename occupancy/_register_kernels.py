@@ -139,6 +139,18 @@ def surface_edges(depth_mm, surf, out):
 
 
 @kernel
+def _project(R_kc_T, t_k, fx, fy, cx, cy, px, py, pz):
+    """(in front, u, v): the keyframe camera's pixel nearest the grid-frame point (px, py, pz)."""
+    dx, dy, dz = px - t_k[0], py - t_k[1], pz - t_k[2]
+    qx = R_kc_T[0, 0] * dx + R_kc_T[0, 1] * dy + R_kc_T[0, 2] * dz
+    qy = R_kc_T[1, 0] * dx + R_kc_T[1, 1] * dy + R_kc_T[1, 2] * dz
+    qz = R_kc_T[2, 0] * dx + R_kc_T[2, 1] * dy + R_kc_T[2, 2] * dz
+    if qz < 0.1:
+        return False, 0, 0
+    return True, int(math.floor(fx * qx / qz + cx + 0.5)), int(math.floor(fy * qy / qz + cy + 0.5))
+
+
+@kernel
 def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
     """The horizontal shift t of the current surface frame onto the keyframe's (point to plane, and point
     to point at the ends of surfaces).
@@ -173,14 +185,9 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
                     continue
                 sampled += 1
                 px, py, pz = current[0, p] + tx, current[1, p] + ty, current[2, p]
-                dx, dy, dz = px - t_k[0], py - t_k[1], pz - t_k[2]
-                qx = R_kc_T[0, 0] * dx + R_kc_T[0, 1] * dy + R_kc_T[0, 2] * dz
-                qy = R_kc_T[1, 0] * dx + R_kc_T[1, 1] * dy + R_kc_T[1, 2] * dz
-                qz = R_kc_T[2, 0] * dx + R_kc_T[2, 1] * dy + R_kc_T[2, 2] * dz
-                if qz < 0.1:
+                front, ku, kv = _project(R_kc_T, t_k, fx, fy, cx, cy, px, py, pz)
+                if not front:
                     continue
-                ku = int(math.floor(fx * qx / qz + cx + 0.5))
-                kv = int(math.floor(fy * qy / qz + cy + 0.5))
                 if ku < 0 or ku >= width or kv < 0 or kv >= height:
                     continue
                 k = kv * width + ku
@@ -207,14 +214,9 @@ def register(current, keyframe, R_kc_T, t_k, width, height, reg, gates, result):
                 if side == 0.0:
                     continue
                 px, py, pz = current[0, p] + tx, current[1, p] + ty, current[2, p]
-                dx, dy, dz = px - t_k[0], py - t_k[1], pz - t_k[2]
-                qx = R_kc_T[0, 0] * dx + R_kc_T[0, 1] * dy + R_kc_T[0, 2] * dz
-                qy = R_kc_T[1, 0] * dx + R_kc_T[1, 1] * dy + R_kc_T[1, 2] * dz
-                qz = R_kc_T[2, 0] * dx + R_kc_T[2, 1] * dy + R_kc_T[2, 2] * dz
-                if qz < 0.1:
+                front, ku, kv = _project(R_kc_T, t_k, fx, fy, cx, cy, px, py, pz)
+                if not front:
                     continue
-                ku = int(math.floor(fx * qx / qz + cx + 0.5))
-                kv = int(math.floor(fy * qy / qz + cy + 0.5))
                 if kv < 0 or kv >= height:
                     continue
                 best, best_k = gate2, -1

@@ -233,7 +233,8 @@ def test_the_map_s_warm_up_compiles_every_registration_kernel():
     import sys
 
     code = ("import occupancy.map as m, occupancy._register_kernels as rk; m.warm_up(); "
-            "kernels = [getattr(rk, n) for n in dir(rk) if hasattr(getattr(rk, n), 'signatures')]; "
+            "kernels = [getattr(rk, n) for n in dir(rk) if hasattr(getattr(rk, n), 'signatures') "
+            "and not n.startswith('_')]; "  # a _helper is compiled into the kernels that call it
             "missing = [k.__name__ for k in kernels if not k.signatures]; "
             "assert kernels and not missing, missing")
     result = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300)
