@@ -23,6 +23,8 @@ SURFACE_SIZE = 8
 # registration constants: intrinsics of the pooled image, sampling, and the acceptance of a direction
 R_FX, R_FY, R_CX, R_CY, R_STRIDE, R_MIN_INFORMATION, R_MIN_RATIO, R_MIN_EDGES, R_EDGE_SEARCH = range(9)
 REGISTER_SIZE = 9
+RESULT_SIZE = 8
+"""register's result: t_x, t_y, plane pairs, points sampled, lambda_max, lambda_min, edge pairs, overlap."""
 
 
 @kernel

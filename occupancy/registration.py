@@ -76,13 +76,24 @@ class Registered:
     new_keyframe: bool
 
 
+def needs_keyframe(settings: RegistrationSettings, key_surface: int, key_edges: int, overlap: int, pairs: int,
+                   edges: int) -> bool:
+    """A new keyframe (key_surface 0: there is none yet) once the view has moved on, once the frame no
+    longer pairs with the view it overlaps (drifted beyond the gates: kept, it would correct nothing for
+    as long as it is in view), or once it shows much more of the surfaces' ends (a wall's end come into
+    view fixes what the wall alone cannot). Shared with the benchmark's NumPy pipeline."""
+    s = settings
+    return (not key_surface or overlap < s.keep_fraction * key_surface or pairs < s.aligned_fraction * overlap
+            or edges >= 2 * key_edges + s.min_edges)
+
+
 class Registration:
     """Registers pooled depth frames onto a keyframe; the map applies the shifts it returns."""
 
     def __init__(self, grid_camera: DepthCamera, settings: RegistrationSettings = RegistrationSettings()):
         if settings.stride_px < 1 or settings.baseline_px < 1 or not settings.gates_m:
             raise ValueError("registration needs stride_px >= 1, baseline_px >= 1 and at least one gate")
-        self.settings, self.camera = settings, grid_camera
+        self.settings = settings
         n = grid_camera.width * grid_camera.height
         self._current = np.zeros((7, n), dtype=np.float32)
         self._keyframe = np.zeros((7, n), dtype=np.float32)
@@ -95,7 +106,7 @@ class Registration:
                               settings.min_information, settings.min_ratio, settings.min_edges,
                               settings.edge_search_px], dtype=np.float64)
         assert len(self._reg) == rk.REGISTER_SIZE
-        self._result = np.zeros(8)
+        self._result = np.zeros(rk.RESULT_SIZE)
         self.keyframes = 0
         self.corrected_m = 0.0
         """Sum of the corrections' lengths since the start (how much drift registration took out)."""
@@ -130,12 +141,7 @@ class Registration:
                 rk.shift_frame(self._current, shift[0], shift[1])
                 self.corrected_m += length * scale
         new_keyframe = False
-        # A new keyframe once the view has moved on, once the frame no longer pairs with the view it
-        # overlaps (drifted beyond the gates: kept, it would correct nothing for as long as it is in
-        # view), or once it shows much more of the surfaces' ends (a wall's end come into view fixes
-        # what the wall alone cannot).
-        if not self._key_surface or overlap < s.keep_fraction * self._key_surface \
-                or pairs < s.aligned_fraction * overlap or edges >= 2 * self._key_edges + s.min_edges:
+        if needs_keyframe(s, self._key_surface, self._key_edges, overlap, pairs, edges):
             rk.surface_normals(height, width, surf, self._current)
             surface = self._surface_points(width, height)
             if surface >= s.min_information:

@@ -29,6 +29,7 @@ from occupancy.avoidance import Avoidance, OperatorCommand
 from occupancy.avoidance import warm_up as warm_up_avoidance
 from occupancy.geometry import DepthCamera
 from occupancy.map import ObstacleMap, warm_up
+from occupancy.registration import needs_keyframe
 from sim.depth_camera import Box, DepthRenderer, World
 from sim.depth_camera import warm_up as warm_up_renderer
 
@@ -154,16 +155,16 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         points, valid = ref.surface_points(pooled, rays, R_gc, t_g, grid.range_min_m,
                                            min(grid.range_max_m, r.range_max_m), floor_z, -1e30)
         edges = ref.surface_edges(pooled, points, valid, r.baseline_px, r.edge_m, r.edge_jump_m, r.edge_range_max_m)
-        overlap = 0
+        overlap = pairs = 0
         if key is not None:
-            shift, _, _, overlap = ref.register(points, valid, key[0], key[1], key[2], key[3], grid.fx, grid.fy,
+            shift, pairs, _, overlap = ref.register(points, valid, key[0], key[1], key[2], key[3], grid.fx, grid.fy,
                                                 grid.cx, grid.cy, r.stride_px, r.min_information, r.min_ratio,
                                                 r.gates_m, edges, key[5], r.min_edges, r.edge_search_px)
             offset[:2] += shift
             t_g = t_g + (shift[0], shift[1], 0.0)
             points = points + (shift[0], shift[1], 0.0)
         n_edges = int((edges != 0).sum())
-        if key is None or overlap < r.keep_fraction * key[4] or n_edges >= 2 * key[6] + r.min_edges:
+        if needs_keyframe(r, 0 if key is None else key[4], 0 if key is None else key[6], overlap, pairs, n_edges):
             normals = ref.surface_normals(points, valid, r.baseline_px, r.edge_m)  # a new keyframe: its normals
             surface = int((normals[::r.stride_px, ::r.stride_px] != 0).any(-1).sum())
             if surface >= r.min_information:
