@@ -177,11 +177,27 @@ def failures(summaries: list[SceneSummary]) -> list[str]:
                                      (f"error: {f.error}", f.error is not None),
                                      ("not completed", s.scene.expect_complete and not f.completed)) if bad]
             if what:
-                x, y, z = f.min_clearance_at_m
-                lines.append(f"- {s.scene.name} seed {f.seed}: {', '.join(what)}; min clearance "
-                             f"{f.min_clearance_m:+.2f} m at t = {f.min_clearance_at_s:.1f} s, ({x:.2f}, {y:.2f}, "
-                             f"{z:.2f}) m; {f.waypoints_reached}/{len(s.scene.operator.waypoints_m)} waypoints")
+                lines.append(f"- {s.scene.name} seed {f.seed}: {', '.join(what)}; {_where(f)}; "
+                             f"{f.waypoints_reached}/{len(s.scene.operator.waypoints_m)} waypoints")
     return lines
+
+
+CLOSE_CALL_M = 0.05
+"""A flight that came this close to a box without touching it is listed under "Close calls": within the
+estimate's drift of a few seconds, one the table's per-scene minimum does not tell apart from the rest."""
+
+
+def _where(f: FlightResult) -> str:
+    x, y, z = f.min_clearance_at_m
+    return (f"min clearance {f.min_clearance_m:+.2f} m at t = {f.min_clearance_at_s:.1f} s, "
+            f"({x:.2f}, {y:.2f}, {z:.2f}) m")
+
+
+def close_calls(summaries: list[SceneSummary], within_m: float = CLOSE_CALL_M) -> list[str]:
+    """One line per flight without contact whose clearance came below `within_m`, closest first."""
+    close = sorted(((f.min_clearance_m, s.scene.name, f) for s in summaries for f in s.flights
+                    if 0.0 <= f.min_clearance_m < within_m), key=lambda item: (item[0], item[1], item[2].seed))
+    return [f"- {name} seed {f.seed}: {_where(f)}; {f.waypoints_reached} waypoint(s) reached" for _, name, f in close]
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -237,7 +253,9 @@ def main(argv: list[str] | None = None) -> int:
                         f"{args.realism} realism{f', {args.config}' if args.config else ''}), "
                         f"{flown:.0f} s simulated in {wall:.0f} s of wall "
                         f"time with {args.jobs} process(es); {frame_ms:.1f} ms per frame.",
-                        *(["", "Failures:", *failures(summaries)] if any(s.failed for s in summaries) else [])])
+                        *(["", "Failures:", *failures(summaries)] if any(s.failed for s in summaries) else []),
+                        *(["", f"Close calls (no contact, clearance below {CLOSE_CALL_M:.2f} m):", *close]
+                          if (close := close_calls(summaries)) else [])])
     print(report)
     if args.out is not None:
         args.out.write_text(report + "\n", encoding="utf-8")

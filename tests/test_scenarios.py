@@ -206,6 +206,30 @@ def test_the_runner_flies_seeds_beyond_the_suites_with_or_without_references(tmp
         scenarios.main(["run", "--seed-offset", "-1", str(scene)])
 
 
+def test_the_report_lists_close_calls_closest_first_apart_from_contacts(tmp_path, capsys, monkeypatch):
+    """A table row shows a scene's closest flight only; +0.004 m in one seed of thirty (the 1.0 m door,
+    session 13) needed a script of its own to find. Contacts are failures, not close calls."""
+    scene = tmp_path / "short.toml"
+    scene.write_text('name = "short"\nduration_s = 2.0\nseed = 7\n[start]\nposition_m = [0.0, 0.0, 0.0]\n'
+                     "[operator]\naltitude_m = 1.0\nspeed_mps = 0.5\nwaypoints_m = [[1.0, 0.0, 1.0]]\n",
+                     encoding="utf-8")
+    clearance = {7: 0.3, 8: 0.031, 9: -0.02, 10: 0.004, 11: scenarios.CLOSE_CALL_M}
+
+    def with_clearance(scene, seed, with_obstacles=True, **kwargs):
+        return dataclasses.replace(fly_scene(scene, seed, with_obstacles, **kwargs),
+                                   min_clearance_m=clearance[seed])
+
+    monkeypatch.setattr(scenarios, "fly_scene", with_clearance)
+    scenarios.main(["run", "--seeds", "5", "--no-references", "--jobs", "1", str(scene)])
+    out = capsys.readouterr().out
+    calls = out.split("Close calls")[1].strip().splitlines()[1:]
+    assert [line.split(":")[0] for line in calls] == ["- short seed 10", "- short seed 8"]
+    assert "+0.00 m" in calls[0] and "+0.03 m" in calls[1]
+    assert "- short seed 9: collision" in out.split("Close calls")[0]
+    summaries = scenarios.summarise(scenarios.load_scenes([scene]), [])
+    assert scenarios.close_calls(summaries) == []
+
+
 def test_the_suite_has_every_class_of_scene_and_every_file_loads():
     scenes = scenarios.load_scenes(scenarios.scene_paths([SUITE]))
     names = {s.name for s in scenes}
