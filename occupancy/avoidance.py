@@ -431,14 +431,22 @@ class Avoidance:
             if out[0] >= 0.5:
                 self._exploring = False
                 return None  # there: search
-        retreat = self._still_s >= s.retreat_after_s and self._nearest_gap_m(count) < self._r_plan
-        if retreat:
-            target = (math.nan, math.nan)
-        elif unknown is not None and (self._exploring or self.look.searched_around):
+        if self._still_s >= s.retreat_after_s and self._nearest_gap_m(count) < self._r_plan:
+            route = self._go_to_viewpoint(count, (math.nan, math.nan))
+            if route is not None:
+                return route
+            # Room within view_arrived_m (or none reachable): on to what the search asks for. Returning
+            # here held a vehicle 0.47 m from a wall's end for 65 s: its room 0.22 m away counted as
+            # reached, so the viewpoint past the end was never chosen (the 1.2 m zig-zag, seed 203).
+        if unknown is not None and (self._exploring or self.look.searched_around):
             # (A viewpoint lost on the way, its path no longer seen free, is replaced at once.)
-            target = unknown
-        else:
-            return None
+            return self._go_to_viewpoint(count, unknown)
+        return None
+
+    def _go_to_viewpoint(self, count: int, target: tuple[float, float]) -> tuple[float, float] | None:
+        """The lookahead point (H) toward the viewpoint that sees `target` (H), or toward the nearest place
+        with room around it for a NaN target; None where it is nearer than view_arrived_m or there is none."""
+        s, out = self.settings, self._view_out
         ak.viewpoint(self._columns, count, s.plan_cell_m, s.plan_half_cells, self._grid, self._dist, self._length,
                      self._pred, target[0], target[1], self._standoff + s.view_extra_m, s.view_range_m, s.lookahead_m,
                      out)

@@ -330,6 +330,31 @@ def test_a_way_the_vehicle_does_not_get_on_along_is_given_up_for_a_search() -> N
     assert not any(flight(moving=True))
 
 
+def test_room_close_by_does_not_keep_a_vehicle_from_the_viewpoint_its_search_asks_for(monkeypatch) -> None:
+    """Held inside an obstacle's planning clearance, the vehicle first goes where it has room; where that
+    place is nearer than view_arrived_m (it is there already), the viewpoint the search asks for is still
+    chosen. Until session 13 that case returned "wait here": the 1.2 m zig-zag's seed 203 searched 65 s
+    0.47 m from a wall's end, the gap behind the end never in view, and ran out of its 120 s."""
+    avoidance = Avoidance(ObstacleMap(Region()))
+    asked: list[tuple[float, float]] = []
+
+    def go_to_viewpoint(count: int, target: tuple[float, float]) -> tuple[float, float] | None:
+        asked.append(target)
+        return None if math.isnan(target[0]) else (0.3, -0.2)  # room: here already; the viewpoint: a trip
+
+    monkeypatch.setattr(avoidance, "_go_to_viewpoint", go_to_viewpoint)
+    monkeypatch.setattr(avoidance, "_nearest_gap_m", lambda count: 0.45)  # inside the planning clearance
+    monkeypatch.setattr(type(avoidance.look), "searched_around", property(lambda look: True))
+    avoidance._still_s = AvoidanceSettings().retreat_after_s
+    assert avoidance._route_to_viewpoint(0, (1.3, -1.1)) == (0.3, -0.2)
+    assert math.isnan(asked[0][0]) and asked[1:] == [(1.3, -1.1)]  # room first, then the viewpoint
+    asked.clear()
+    assert avoidance._route_to_viewpoint(0, None) is None and len(asked) == 1  # nothing to see: it waits
+    monkeypatch.setattr(type(avoidance.look), "searched_around", property(lambda look: False))
+    asked.clear()
+    assert avoidance._route_to_viewpoint(0, (1.3, -1.1)) is None and len(asked) == 1  # search first
+
+
 def test_a_passage_too_narrow_at_every_height_is_not_climbed_at_in_place() -> None:
     """Memory of two pillars either side, narrowing ahead below the squeeze margin at every height: the
     way ahead is stopped at this height and a climb changes nothing, so the vehicle neither climbs in
