@@ -290,12 +290,18 @@ class ObstacleMap:
             self.recentre()
 
     def recentre(self) -> None:
-        """Resample the grid around the vehicle, aligned with H (nearest bin, or trilinear)."""
+        """Resample the grid around the vehicle, aligned with H (nearest bin, or trilinear), moving it
+        vertically by whole layers (the rest of the vehicle's height stays in pose[2])."""
         s = self.settings
         spread = math.sqrt(self._spread_var)
-        dx, dy, dz = self.pose[:3]
+        dx, dy, height = self.pose[:3]
+        # Vertically the grid moves by whole layers only, the rest stays in the pose: a layer is then
+        # copied exactly, never to its nearest neighbour up to half a layer off. (Nearest-bin resampling
+        # in z moved a beam's underside 0.05 m down onto the height band of a vehicle flying under it,
+        # which stopped and turned back: beam_low_ceiling, seeds 615 and 626.)
+        dz = round(height / self.region.d_z_m) * self.region.d_z_m
         if self.registration is not None:
-            self.registration.recentre(self._heading, self.pose[:3])
+            self.registration.recentre(self._heading, np.array([dx, dy, dz]))
         k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading,
                   spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, s.prior, s.eps, self.ring_rho,
                   self.sector_cos, self.sector_sin, self.layer_z, s.recentre_nearest)
@@ -305,9 +311,9 @@ class ObstacleMap:
         k.predict(self.known, self._next, self._geo, dx, dy, dz, self._heading, 0.0, 1.0, 0.0, 0.0, 0.0,
                   self.ring_rho, self.sector_cos, self.sector_sin, self.layer_z, True)
         self.known, self._next = self._next, self.known
-        if self._ground_origin_m is not None:  # the new origin is here: the floor is where it is now
-            self._ground_origin_m -= self.pose[2]
-        self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
+        if self._ground_origin_m is not None:  # the new origin is dz lower (or higher) than the old
+            self._ground_origin_m -= dz
+        self.pose[:] = (0.0, 0.0, height - dz, 1.0, 0.0)
         self._heading = 0.0
         self._spread_var = 0.0
         self.recentres += 1

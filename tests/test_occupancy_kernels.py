@@ -120,6 +120,23 @@ def test_recentring_matches_the_reference(seed, nearest):
     np.testing.assert_allclose(out, expected, rtol=1e-5, atol=1e-7)
 
 
+@pytest.mark.parametrize("climb_m", [0.148, 0.33, -0.27])
+def test_recentring_moves_the_grid_by_whole_layers_and_keeps_every_height(climb_m):
+    """A layer is copied whole (the rest of the vertical move stays in the pose): what the map holds at a
+    height relative to the vehicle is at the same height after the re-centring, not at the nearest
+    layer's (up to half a layer off: a beam's underside moved 0.05 m onto a vehicle flying under it)."""
+    obstacle_map = ObstacleMap(settings=BofSettings(survival_per_s=1.0, birth_per_s=0.0))
+    c = REGION.centres_h()
+    beam = (np.abs(c[..., 0] - 1.5) < 0.1) & (np.abs(c[..., 2] + 0.35) < 0.01)  # one layer, 0.35 m up
+    obstacle_map.prob[beam] = 0.9
+    obstacle_map.pose[0] = 0.31  # far enough along to re-centre
+    obstacle_map.pose[2] = climb_m
+    before = sorted({round(float(z - climb_m), 9) for z in c[..., 2][obstacle_map.prob > 0.5]})
+    obstacle_map.recentre()
+    after = sorted({round(float(z - obstacle_map.pose[2]), 9) for z in c[..., 2][obstacle_map.prob > 0.5]})
+    assert after == before and abs(obstacle_map.pose[2]) <= 0.5 * REGION.d_z_m + 1e-12
+
+
 def test_a_pure_rotation_and_small_moves_do_not_resample():
     obstacle_map = ObstacleMap()
     rng = np.random.default_rng(1)
