@@ -401,13 +401,7 @@ class Avoidance:
         route = self._route_to_viewpoint(count, unknown) if s.viewpoints else None
         if route is None:
             return heading, False
-        direction = math.atan2(route[1], route[0])
-        if abs(wrap(direction - heading)) > math.radians(s.max_deflection_deg):
-            # No candidate flies further than max_deflection_deg from the command: kept, such a trip held
-            # the vehicle for good, the camera turned round to lead it (pillars_0_8, seed 319: 70 s).
-            self._forget_viewpoint()
-            return heading, False
-        return direction, True
+        return math.atan2(route[1], route[0]), True
 
     def _route_to_viewpoint(self, count: int, unknown: tuple[float, float] | None) -> tuple[float, float] | None:
         """The lookahead point (H) of the seen-free path to the viewpoint, or None: the vehicle waits

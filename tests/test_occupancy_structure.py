@@ -355,25 +355,6 @@ def test_room_close_by_does_not_keep_a_vehicle_from_the_viewpoint_its_search_ask
     assert avoidance._route_to_viewpoint(0, (1.3, -1.1)) is None and len(asked) == 1  # search first
 
 
-@pytest.mark.parametrize(("route", "flown"), [((0.3, 0.2), True), ((-0.4, -0.1), False), ((-0.1, 0.5), True)])
-def test_a_viewpoint_trip_is_flown_only_within_the_candidates_reach(monkeypatch, route, flown) -> None:
-    """No way known; the viewpoint's route leads `route` (H; the operator's direction is +x). Within
-    max_deflection_deg (120) of the command the way leads there; further (behind) no candidate could
-    fly it, and kept, it held the vehicle for good with the camera turned round to lead it (pillars_0_8,
-    seed 319, session 13): it is given up and the vehicle waits and searches."""
-    avoidance = Avoidance(ObstacleMap(Region()))
-    monkeypatch.setattr(avoidance, "_plan", lambda *args, **kwargs: np.zeros(8))  # no way through seen-free space
-    monkeypatch.setattr(avoidance, "_unknown_on_the_way", lambda *args: (1.5, -1.0))
-    monkeypatch.setattr(avoidance, "_route_to_viewpoint", lambda count, unknown: route)
-    avoidance._viewpoint_world = (0.0, 0.0)
-    way, open_way = avoidance._way(0, 0.0)
-    assert open_way is flown
-    if flown:
-        assert way == pytest.approx(math.atan2(route[1], route[0]))
-    else:
-        assert way == 0.0 and avoidance._viewpoint_world is None
-
-
 def test_a_passage_too_narrow_at_every_height_is_not_climbed_at_in_place() -> None:
     """Memory of two pillars either side, narrowing ahead below the squeeze margin at every height: the
     way ahead is stopped at this height and a climb changes nothing, so the vehicle neither climbs in
