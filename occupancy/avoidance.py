@@ -316,9 +316,9 @@ class Avoidance:
         self._moving_world: float | None = None
         """The direction the vehicle last moved in (odometry frame, rad), while it did; None once at rest."""
         self._search: float | None = None
+        """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
         self._to_viewpoint = False
         """This step's way leads to a viewpoint (_way): its direction is a candidate however far it turns."""
-        """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
         self.look = Look(LookSettings(
             rate_radps=s.look_rate_radps, gain_per_s=s.look_gain_per_s,
             max_deg=s.look_max_deg, deadband_deg=s.look_deadband_deg, release_deg=s.look_release_deg,
