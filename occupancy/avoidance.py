@@ -317,8 +317,6 @@ class Avoidance:
         """The direction the vehicle last moved in (odometry frame, rad), while it did; None once at rest."""
         self._search: float | None = None
         """Where a way might be while none is known (H, rad), or None: where the look turns to search."""
-        self._to_viewpoint = False
-        """This step's way leads to a viewpoint (_way): its direction is a candidate however far it turns."""
         self.look = Look(LookSettings(
             rate_radps=s.look_rate_radps, gain_per_s=s.look_gain_per_s,
             max_deg=s.look_max_deg, deadband_deg=s.look_deadband_deg, release_deg=s.look_release_deg,
@@ -403,7 +401,6 @@ class Avoidance:
         route = self._route_to_viewpoint(count, unknown) if s.viewpoints else None
         if route is None:
             return heading, False
-        self._to_viewpoint = True
         return math.atan2(route[1], route[0]), True
 
     def _route_to_viewpoint(self, count: int, unknown: tuple[float, float] | None) -> tuple[float, float] | None:
@@ -554,7 +551,6 @@ class Avoidance:
         # otherwise the way the plan found (through space seen free) becomes the reference.
         command_dir = self._direction_index(heading)
         command_open = self._l_free[command_dir, 0] >= s.open_run_m
-        self._to_viewpoint = False
         if speed > 0.0 and not command_open:
             way, open_way = self._way(count, heading)
         else:
@@ -571,11 +567,6 @@ class Avoidance:
         # Candidates: direction d, scale, climb c (plus stops for each climb).
         offsets = _wrap(self._directions - heading)
         allowed_dir = np.abs(offsets) <= math.radians(s.max_deflection_deg) + 1e-9
-        if self._to_viewpoint:
-            # On the way to a viewpoint, its route's direction too, wherever it leads: the trip is the
-            # vehicle's, not the operator's, and held to max_deflection_deg a route leading behind held
-            # a vehicle in the pillar field for 70 s, the camera turned round to lead it (seed 319).
-            allowed_dir[self._direction_index(way)] = True
         run = np.minimum(self._l_free, self._l_known)  # (n_dir, n_slices)
         cap = stopping_speed(run, s.latency_s, s.brake_mps2)
         # Each scale of the operator's speed, but never faster than the vehicle can stop from.

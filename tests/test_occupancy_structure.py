@@ -355,26 +355,6 @@ def test_room_close_by_does_not_keep_a_vehicle_from_the_viewpoint_its_search_ask
     assert avoidance._route_to_viewpoint(0, (1.3, -1.1)) is None and len(asked) == 1  # search first
 
 
-def test_a_viewpoint_behind_the_vehicle_is_flown_to_straight(monkeypatch) -> None:
-    """A wall 0.85 m ahead, everything else seen free; no way through seen-free space, and the viewpoint's
-    route leads straight back (H). The trip's direction is a candidate however far it turns from the
-    operator's: held to max_deflection_deg (120), a route behind held a vehicle in the pillar field for
-    70 s with the camera turned round to lead it (pillars_0_8, seed 319, session 13)."""
-    region = Region()
-    obstacle_map = ObstacleMap(region)
-    c = region.centres_h()
-    wall = (np.abs(c[..., 0] - 1.0) < 0.15) & (np.abs(c[..., 1]) < 1.5) & (np.abs(c[..., 2]) < 1.4)
-    obstacle_map.prob[wall] = 0.95
-    obstacle_map.known[~wall] = 1.0
-    avoidance = Avoidance(obstacle_map, AvoidanceSettings(look_rate_radps=0.0, climb_offsets_mps=(0.0,)))
-    monkeypatch.setattr(avoidance, "_plan", lambda *args, **kwargs: np.zeros(8))  # no way seen free
-    monkeypatch.setattr(avoidance, "_route_to_viewpoint", lambda count, unknown: (-0.6, 0.0))
-    for _ in range(30):
-        result = avoidance.step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 1 / 30, 1.0)
-    vx, vy, _ = result.passive_h_mps
-    assert vx < -0.2 and abs(vy) < 0.05 * abs(vx)
-
-
 def test_a_passage_too_narrow_at_every_height_is_not_climbed_at_in_place() -> None:
     """Memory of two pillars either side, narrowing ahead below the squeeze margin at every height: the
     way ahead is stopped at this height and a climb changes nothing, so the vehicle neither climbs in
