@@ -450,8 +450,9 @@ def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, 
         u, v = np.where(inside, u, 0), np.where(inside, v, 0)
         n, k = key_normals[v, u], key_points[v, u]
         e = k - p
-        overlap = int((inside & ((n != 0.0).any(-1))).sum())
-        use = inside & ((n != 0.0).any(-1)) & ((e * e).sum(-1) <= gate * gate)
+        on_keyframe = inside & (n != 0.0).any(-1)  # lands on a keyframe point with a normal
+        overlap = int(on_keyframe.sum())
+        use = on_keyframe & ((e * e).sum(-1) <= gate * gate)
         n, e = n[use], e[use]
         pairs = int(use.sum())
         A = n.T @ n
