@@ -30,7 +30,7 @@ bench: $(STAMP)
 	$(BIN)/companiond bench
 
 # The obstacle scenario suite (docs/scenarios.md): every scenarios/*.toml over 5 seeds, with and without its
-# obstacles, about 10 min on 2 cores. The table goes to scenarios-report.md (for docs/occupancy.md); exit 1 on
+# obstacles, about 4 min on 2 cores. The table goes to scenarios-report.md (for docs/occupancy.md); exit 1 on
 # any collision or missed completion, so the report is written first and make then says the suite failed.
 SCENARIO_SEEDS ?= 5
 scenarios: $(STAMP)

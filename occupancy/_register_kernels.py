@@ -19,6 +19,14 @@ from filters.jit import kernel
 # surface-frame constants
 S_RANGE_MIN, S_RANGE_MAX, S_FLOOR_Z, S_CEILING_Z, S_BASELINE, S_EDGE, S_JUMP, S_EDGE_RANGE_MAX = range(8)
 SURFACE_SIZE = 8
+NEAR_MARGIN_M = 0.05
+"""A surface that returns nothing beyond a point is not taken to end there where, continued as far
+again as the baseline behind it, it would come within this of the minimum range or of the range
+(surface_edges): it may be the surface itself, out of the camera's range."""
+STEP_FACTOR = 3.0
+"""A point is a surface's end only where the first pixel beyond it lies at least this many times the
+surface's own step per pixel (over the baseline behind it) farther: a wall at a grazing angle steps
+0.2 m per pixel, each pixel an "end" by the jump alone (surface_edges)."""
 
 # registration constants: intrinsics of the pooled image, sampling, and the acceptance of a direction
 R_FX, R_FY, R_CX, R_CY, R_STRIDE, R_MIN_INFORMATION, R_MIN_RATIO, R_MIN_EDGES, R_EDGE_SEARCH = range(9)
@@ -90,8 +98,11 @@ def surface_edges(depth_mm, surf, out):
     -u): on one side `baseline` pixels of the same surface (each within `edge` of the last), on the other
     the same number of pixels that return nothing or lie `jump` farther (the background past a wall's
     end; a nearer pixel is an occluder and the point no end of anything), and the column through the
-    point the same surface too (a vertical edge, not a box's top). Only within `edge_range_max`: a far
-    edge's pixel is centimetres wide. Returns the number of edge points. (Moving each half a pixel on
+    point the same surface too (a vertical edge, not a box's top). Not where the camera's own limits
+    make the "end": nothing beyond where the surface, carried on, would be closer than the minimum range
+    or beyond the range, nor a first pixel beyond that lies less than STEP_FACTOR times the surface's own
+    step farther (a wall at a grazing angle). Only within `edge_range_max`: a far edge's pixel is
+    centimetres wide. Returns the number of edge points. (Moving each half a pixel on
     along its surface, toward where the end lies between it and the next pixel, made it worse: the
     min-pooling already carries the surface into the pixel the end falls in, and the extrapolation
     adds the neighbours' noise; session 12, the 1.0 m door and the 1.2 m zig-zag over 10 seeds.)"""
@@ -109,12 +120,25 @@ def surface_edges(depth_mm, surf, out):
             for side in (1, -1):
                 # Cheapest test first: on a continuous surface the next pixel already fails it.
                 ok = True
+                nothing = False
                 for j in range(1, b + 1):  # nothing, or something farther, beyond it
                     dq = depth_mm[v, u + side * j] * 0.001
-                    if dq != 0.0 and dq < d + jump:
+                    if dq == 0.0:
+                        nothing = True
+                    elif dq < d + jump:
                         ok = False
                         break
                 if not ok:
+                    continue
+                # Such "ends" lie at a fixed place relative to the camera and move with it: registered
+                # onto, they took the vehicle's true motion out of the map (0.12 m in 0.6 s in a door's
+                # mouth, 0.36 m in a second looking along a wall; docs/occupancy.md, Registration).
+                behind = depth_mm[v, u - side * b] * 0.001
+                ahead = 2.0 * d - behind
+                if nothing and not surf[S_RANGE_MIN] + NEAR_MARGIN_M <= ahead <= surf[S_RANGE_MAX] - NEAR_MARGIN_M:
+                    continue
+                first = depth_mm[v, u + side] * 0.001
+                if first != 0.0 and first - d < STEP_FACTOR * abs(d - behind) / b:
                     continue
                 for j in range(1, b + 1):  # the surface behind the point, continuous
                     q, q_prev = p - side * j, p - side * (j - 1)

@@ -10,6 +10,7 @@ import math
 
 import numpy as np
 
+from occupancy._register_kernels import NEAR_MARGIN_M, STEP_FACTOR
 from occupancy.geometry import Region
 
 
@@ -394,7 +395,7 @@ def surface_normals(p, valid, baseline, edge):
     return normals
 
 
-def surface_edges(depth_mm, p, valid, baseline, edge, jump, far):
+def surface_edges(depth_mm, p, valid, baseline, edge, jump, far, range_min, range_max):
     """(h, w) of +1 / -1 / 0: the kernel's edge points (a vertical surface ending toward +u / -u), vectorised."""
     h, w = valid.shape
     b = baseline
@@ -413,10 +414,20 @@ def surface_edges(depth_mm, p, valid, baseline, edge, jump, far):
         & close(at(-b, 0), centre) & close(at(b, 0), centre)
     for side in (-1, 1):  # +1 last: the kernel tries it first
         ok = base.copy()
+        nothing = np.zeros_like(ok)
         for j in range(1, b + 1):
             ok &= valid[at(0, -side * j)] & close(at(0, -side * j), at(0, -side * (j - 1)))
             beyond = d[at(0, side * j)]
             ok &= (beyond == 0.0) | (beyond >= d[centre] + jump)
+            nothing |= beyond == 0.0
+        # nothing beyond may be the surface itself, closer than the minimum range or beyond the range; and
+        # something farther must be farther than the surface's own step would put it (a grazing angle)
+        behind = d[at(0, -side * b)]
+        ahead = 2.0 * d[centre] - behind
+        in_range = (ahead >= range_min + NEAR_MARGIN_M) & (ahead <= range_max - NEAR_MARGIN_M)
+        ok &= ~(nothing & ~in_range)
+        first = d[at(0, side)]
+        ok &= (first == 0.0) | (first - d[centre] >= STEP_FACTOR * np.abs(d[centre] - behind) / b)
         out[b:h - b, b:w - b] = np.where(ok, side, out[b:h - b, b:w - b])
     return out
 

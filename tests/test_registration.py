@@ -28,6 +28,12 @@ WALL_ONLY = World((wall_ahead(2.0, width_m=20.0),))
 WALL_WITH_END = World((Box((2.0, -3.0, -2.5), (2.15, 0.4, 0.0)), Box((1.4, -0.6, -2.0), (1.6, -0.3, 0.0))))
 """A cross wall ending 0.4 m right of the vehicle's line (a zig-zag's wall and its gap) and a box before
 it: their ends fix the shift along the wall."""
+WALL_INTO_MIN_RANGE = World((rotated_wall((0.3, -0.3), math.radians(40), 3.0),))
+"""A wall across the view at 40 degrees from 0.5 m ahead-left to 2 m ahead-right: its near part is closer
+than the camera's minimum range, where it returns nothing."""
+WALL_ALONG_THE_VIEW = World((Box((0.3, 0.25, -3.0), (8.0, 0.45, 0.0)),))
+"""A wall 0.25 m right of the vehicle, along its heading (a corridor's side): seen at a grazing angle, each
+pixel along a row lies up to 0.2 m and more farther than the last."""
 
 
 def _pooled(depth_mm: np.ndarray) -> np.ndarray:
@@ -62,7 +68,7 @@ def test_surface_frame_kernel_matches_numpy(world):
                                                 SETTINGS.baseline_px, SETTINGS.edge_m)
     h, w = depth.shape
     edges = reference.surface_edges(depth, p, valid, SETTINGS.baseline_px, SETTINGS.edge_m, SETTINGS.edge_jump_m,
-                                    SETTINGS.edge_range_max_m)
+                                    SETTINGS.edge_range_max_m, 0.5, 3.0)
     assert np.array_equal(out[5].reshape(h, w) == 1.0, valid)
     np.testing.assert_allclose(out[:3].reshape(3, h, w).transpose(1, 2, 0)[valid], p[valid], atol=1e-4)
     kernel_normals = out[3:5].reshape(2, h, w).transpose(1, 2, 0)
@@ -74,6 +80,27 @@ def test_surface_frame_kernel_matches_numpy(world):
     assert np.array_equal(out[6].reshape(h, w), edges)
     if world is WALL_WITH_END:  # the wall's end and both ends of the box before it
         assert (edges == 1).sum() > 40 and (edges == -1).sum() > 20
+
+
+@pytest.mark.parametrize("world", [WALL_INTO_MIN_RANGE, WALL_ALONG_THE_VIEW], ids=["min-range", "grazing"])
+def test_the_camera_s_limits_make_no_ends_and_true_motion_is_not_taken_out(world):
+    # Where a surface comes closer than the minimum range the camera returns nothing, as past a wall's
+    # end; along a wall seen at a grazing angle each pixel lies farther than the last by the jump. Taken
+    # for ends, those places move with the camera, and registered onto them cancelled the vehicle's true
+    # motion: 0.19-0.30 m in 3 s toward the first wall, 0.31-0.45 m along the second (session 13's code).
+    depth = _frame(world)
+    R_gc, t_g = CAMERA.pose_h(0.0, 0.0)
+    out = _surface(depth, R_gc, t_g)
+    h, w = depth.shape
+    p, valid, _ = reference.surface_frame(depth, GRID.rays_c(), R_gc, t_g, 0.5, 3.0, 0.85, -1e30,
+                                          SETTINGS.baseline_px, SETTINGS.edge_m)
+    edges = reference.surface_edges(depth, p, valid, SETTINGS.baseline_px, SETTINGS.edge_m, SETTINGS.edge_jump_m,
+                                    SETTINGS.edge_range_max_m, 0.5, 3.0)
+    assert np.array_equal(out[6].reshape(h, w), edges)
+    assert not edges.any()
+    for velocity in ((0.15, 0.0), (-0.15, 0.0), (0.0, 0.1)):  # forward, backward, sideways
+        errors, _ = _fly_biased(world, 3.0, bias_h=(0.0, 0.0), velocity_h=velocity)
+        assert np.abs(errors).max() < 0.02, velocity
 
 
 def test_register_kernel_matches_numpy():

@@ -154,7 +154,8 @@ def _time_numpy(camera: DepthCamera, frames) -> list[float]:
         floor_z = 1.0 - s.floor_margin_m + offset[2]
         points, valid = ref.surface_points(pooled, rays, R_gc, t_g, grid.range_min_m,
                                            min(grid.range_max_m, r.range_max_m), floor_z, -1e30)
-        edges = ref.surface_edges(pooled, points, valid, r.baseline_px, r.edge_m, r.edge_jump_m, r.edge_range_max_m)
+        edges = ref.surface_edges(pooled, points, valid, r.baseline_px, r.edge_m, r.edge_jump_m, r.edge_range_max_m,
+                                  grid.range_min_m, min(grid.range_max_m, r.range_max_m))
         overlap = pairs = 0
         if key is not None:
             shift, pairs, _, overlap = ref.register(points, valid, key[0], key[1], key[2], key[3], grid.fx, grid.fy,
