@@ -518,7 +518,7 @@ def test_the_pillar_field_is_completed_with_a_perfect_estimate():
 
 @pytest.mark.slow
 @pytest.mark.skipif(os.environ.get("COMPANIOND_FULL_SCENARIOS") != "1",
-                    reason="the full scenario suite (about 10 min): COMPANIOND_FULL_SCENARIOS=1 or make scenarios")
+                    reason="the full scenario suite (about 4 min): COMPANIOND_FULL_SCENARIOS=1 or make scenarios")
 def test_full_suite_no_collision_and_completion_where_a_way_exists():
     scenes = scenarios.load_scenes(scenarios.scene_paths([SUITE]))
     results = scenarios.fly_all(scenes, seeds=scenarios.DEFAULT_SEEDS, jobs=2, references=False)
