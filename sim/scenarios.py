@@ -2,6 +2,8 @@
 
     python -m sim.scenarios run [--seeds N] [--seed-offset K] [--no-references] [--jobs J] [--out FILE.md]
                                 [--realism NAME] [--config FILE.toml] [PATH ...]
+    python -m sim.scenarios memory SCENE --point X Y [--seed N] [--from S] [--to S]   (sim/memory_probe.py)
+    python -m sim.scenarios opening [--width W] [--config FILE.toml]                 (sim/opening_probe.py)
 
 PATH: scene files or folders of them (default: every scenarios/*.toml). Each scene is flown over
 seeds scene.seed + K + k, k < N (5 by default, K 0), through sim/flight.py, once with its obstacles and
@@ -32,6 +34,7 @@ from companiond.config import EX_CONFIG, Config
 from companiond.config_files import ConfigError, load_config
 from sim.flight import DRIFT_FREE, HARSH, IDEAL, FlightResult, Realism, fly_scene
 from sim.memory_probe import format_sample, trace_memory
+from sim.opening_probe import format_survey, survey
 from sim.scene import Scene, SceneError, load_scene
 
 REALISMS = {"default": Realism(), "ideal": IDEAL, "harsh": HARSH, "drift-free": DRIFT_FREE}
@@ -222,6 +225,11 @@ def main(argv: list[str] | None = None) -> int:
     memory.add_argument("--from", dest="from_s", type=float, default=0.0, help="first sample, s")
     memory.add_argument("--to", dest="to_s", type=float, default=math.inf, help="last sample, s")
     memory.add_argument("--every", type=float, default=0.25, help="seconds between samples")
+    opening = commands.add_parser("opening", help="fly the map alone, drift-free, straight at a door and print how "
+                                                   "far inside its true edges it remembers them (sim/opening_probe.py)")
+    opening.add_argument("--width", type=float, default=1.1, help="the door's width, m (default 1.1)")
+    opening.add_argument("--config", type=Path, help="a daemon configuration file: its [camera], [occupancy] and "
+                                                     "[avoidance] (default: the code defaults)")
     for sub in (run, memory):
         sub.add_argument("--realism", choices=tuple(REALISMS), default="default",
                          help="ideal: perfect estimates and camera, instant response (to tell method from "
@@ -233,6 +241,8 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)
     if args.command == "memory":
         return _memory(args, parser)
+    if args.command == "opening":
+        return _opening(args, parser)
     if args.seeds < 1 or args.jobs < 1 or args.seed_offset < 0:
         parser.error("--seeds and --jobs must be at least 1, --seed-offset at least 0")
     loaded = _load(scene_paths(args.paths), args.config)
@@ -270,13 +280,19 @@ def _load(paths: list[Path], config_path: Path | None) -> tuple[list[Scene], Con
     except SceneError as exc:
         print("\n".join(exc.problems), file=sys.stderr)
         return None
+    ok, config = _load_config(config_path)
+    return (scenes, config) if ok else None
+
+
+def _load_config(config_path: Path | None) -> tuple[bool, Config | None]:
+    """(True, the configuration file or None for the code defaults), or (False, None) after printing one line
+    per problem to stderr, each naming the file."""
     try:
-        config = load_config(config_path) if config_path is not None else None
+        return True, (load_config(config_path) if config_path is not None else None)
     except ConfigError as exc:
         print("\n".join(line if line.startswith(str(config_path)) else f"{config_path}: {line}"
                         for line in exc.problems), file=sys.stderr)
-        return None
-    return scenes, config
+        return False, None
 
 
 def _memory(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
@@ -293,6 +309,16 @@ def _memory(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
     x, y, z = result.min_clearance_at_m
     print(f"{scene.name} seed {seed}: {'completed' if result.completed else 'not completed'}, min clearance "
           f"{result.min_clearance_m:+.2f} m at t = {result.min_clearance_at_s:.1f} s, ({x:.2f}, {y:.2f}, {z:.2f}) m")
+    return 0
+
+
+def _opening(args: argparse.Namespace, parser: argparse.ArgumentParser) -> int:
+    if not 0.3 <= args.width <= 3.0:
+        parser.error("--width must be within 0.3-3.0 m")
+    ok, config = _load_config(args.config)
+    if not ok:
+        return EX_CONFIG
+    print(format_survey(args.width, survey(args.width, config)))
     return 0
 
 
