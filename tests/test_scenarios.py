@@ -242,6 +242,15 @@ def test_the_suite_has_every_class_of_scene_and_every_file_loads():
     assert not any(s.expect_complete for s in scenes if s.name.startswith("dead_end_"))
 
 
+def test_the_door_sweep_loads_and_spans_the_widths_around_the_promise():
+    """scenarios/door_sweep (not in the suite): 1.0 m traps and 1.1-1.3 m doors that must be flown."""
+    scenes = scenarios.load_scenes(scenarios.scene_paths([SUITE / "door_sweep"]))
+    assert {p.stem for p in (SUITE / "door_sweep").glob("*.toml")} == {s.name for s in scenes}
+    widths = {round(s.obstacles[2].size_m[1], 2): s.expect_complete for s in scenes}  # the lintel spans the door
+    assert widths == {1.0: False, 1.1: True, 1.2: True, 1.3: True}
+    assert not set(scenarios.scene_paths([SUITE])) & set(scenarios.scene_paths([SUITE / "door_sweep"]))
+
+
 def test_the_documentation_names_every_field_and_every_scene():
     doc = (Path(__file__).resolve().parent.parent / "docs" / "scenarios.md").read_text(encoding="utf-8")
     for model in (Scene, Start, Room, Obstacle, Operator):
