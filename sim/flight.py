@@ -37,7 +37,8 @@ import numpy as np
 from companiond.config import Config
 from companiond.perception import build_avoidance
 from occupancy.avoidance import Avoidance
-from sim.depth_camera import DepthRenderer
+from occupancy.geometry import DepthCamera
+from sim.depth_camera import DepthRenderer, World
 from sim.scene import (
     BODY_HALF_HEIGHT_M,
     Scene,
@@ -222,6 +223,13 @@ class FlightResult:
         return self.min_floor_m is not None and self.min_floor_m <= 1e-9
 
 
+def depth_renderer(camera: DepthCamera, realism: Realism, world: World, seed: int) -> DepthRenderer:
+    """The harness's depth camera: the daemon's camera seeing out to the realism's sensor range (the map
+    still drops what lies beyond its own), with the realism's depth noise and invalid pixels."""
+    sensor = replace(camera, range_max_m=max(realism.sensor_max_range_m, camera.range_max_m))
+    return DepthRenderer(sensor, world, realism.depth_noise_m_per_m2, realism.invalid_fraction, seed)
+
+
 def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Config | None = None,
               realism: Realism = Realism(), record: bool = False,
               on_frame: Callable[[float, Vehicle, Avoidance], None] | None = None) -> FlightResult:
@@ -233,12 +241,11 @@ def fly_scene(scene: Scene, seed: int, with_obstacles: bool = True, config: Conf
     started = time.perf_counter()
     config = config if config is not None else Config()
     camera = config.camera.to_camera()
-    sensor = replace(camera, range_max_m=max(realism.sensor_max_range_m, camera.range_max_m))
     avoidance = build_avoidance(config)
     obstacle_map = avoidance.map
     obstacles = scene_obstacles(scene, with_obstacles)
-    renderers = [(t0, DepthRenderer(sensor, world, realism.depth_noise_m_per_m2, realism.invalid_fraction,
-                                    seed * 1000 + i)) for i, (t0, world) in enumerate(world_epochs(obstacles))]
+    renderers = [(t0, depth_renderer(camera, realism, world, seed * 1000 + i))
+                 for i, (t0, world) in enumerate(world_epochs(obstacles))]
     table = box_table(obstacles)
     rng = np.random.default_rng(seed)  # the same disturbances with and without obstacles
     velocity_error = VelocityError(rng, realism)

@@ -5,7 +5,8 @@ columns, each inflated by its bin's half-diagonal (the obstacle is somewhere in 
 that play the representation itself eats decides whether the door is judged passable at all, before
 any drift: under `--realism drift-free` the suite's 1.1 m head-on door was passed in only 50 of 100
 flights with 60 sectors (docs/occupancy.md, What remains, "Door widths"). This probe flies the map
-alone (no avoidance, no operator, a perfect velocity, the default depth noise) straight at a door,
+alone (no avoidance, no operator, a perfect velocity, the default depth noise and invalid pixels, but
+neither the harness's edge dropouts nor its tilt) straight at a door,
 over several wall positions (the grid re-centres every `recentre_m`, so where the re-centrings fall
 against the wall matters) and lateral offsets, and reports at a few distances before the wall how far
 inside the true edge the remembered one lies: per side, the nearest occupied column at the body's
@@ -19,15 +20,14 @@ nearer than it is).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, replace
+from dataclasses import dataclass
 from itertools import pairwise
 
 import numpy as np
 
 from companiond.config import Config
 from companiond.perception import build_avoidance
-from sim.depth_camera import DepthRenderer
-from sim.flight import Realism
+from sim.flight import Realism, depth_renderer
 from sim.scene import Obstacle, ned_from_scene, world_epochs
 
 WALL_THICKNESS_M = 0.15
@@ -70,11 +70,8 @@ def read_opening(width_m: float, wall_x_m: float, offset_m: float, seed: int, co
     config = config if config is not None else Config()
     avoidance = build_avoidance(config)
     obstacle_map = avoidance.map
-    realism = Realism()
-    camera = config.camera.to_camera()
-    sensor = replace(camera, range_max_m=max(realism.sensor_max_range_m, camera.range_max_m))
     world = world_epochs(door_obstacles(width_m, wall_x_m))[0][1]
-    renderer = DepthRenderer(sensor, world, realism.depth_noise_m_per_m2, realism.invalid_fraction, seed)
+    renderer = depth_renderer(config.camera.to_camera(), Realism(), world, seed)
     near_face = wall_x_m - 0.5 * WALL_THICKNESS_M
     dt, x, half = 1.0 / RATE_HZ, 0.0, 0.5 * width_m
     pending, readings = list(distances_m), []
