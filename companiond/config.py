@@ -255,7 +255,7 @@ class OccupancyConfig(Section):
 
     rho_max_m: float = setting(_REGION.rho_max_m, "Radius of S.", "m", gt=0.5, le=10.0)
     d_rho_m: float = setting(_REGION.d_rho_m, "Radial bin size.", "m", ge=0.02, le=1.0)
-    n_psi: int = setting(_REGION.n_psi, "Azimuth sectors (pi/30 rad each by default).", "-", ge=8, le=360)
+    n_psi: int = setting(_REGION.n_psi, "Azimuth sectors (pi/60 rad each by default).", "-", ge=8, le=360)
     z_min_m: float = setting(_REGION.z_min_m, "Top of S (H is z-down: negative is above).", "m", ge=-10.0, le=0.0)
     z_max_m: float = setting(_REGION.z_max_m, "Bottom of S.", "m", ge=0.0, le=10.0)
     d_z_m: float = setting(_REGION.d_z_m, "Vertical bin size.", "m", ge=0.02, le=1.0)
@@ -378,6 +378,19 @@ class AvoidanceConfig(Section):
                                       "flown only where the body keeps this on both sides (at least the hard "
                                       "margin); narrower, the vehicle waits in front of it (the camera's standoff).",
                                       "m", ge=0.0, le=1.0)
+    opening_gate: bool = setting(_AVOID.opening_gate, "The width of the opening ahead as the depth frame measures "
+                                 "it (1-2 cm; the map's bins blur a door's edges by up to a bin each) decides "
+                                 "whether it is flown through (docs/occupancy.md, Openings); needs "
+                                 "register_frames.", "-")
+    opening_pass_m: float = setting(_AVOID.opening_pass_m, "Narrowest measured opening flown through; a narrower "
+                                    "one the command leads into is refused and held off where the camera still "
+                                    "sees both its sides. At least the body's diameter plus twice the hard "
+                                    "margin.", "m", gt=0.1, le=5.0)
+    opening_mouth_m: float = setting(_AVOID.opening_mouth_m, "In front of a passable opening, sides this far ahead "
+                                     "of the body count as beside it: the vehicle goes on through rather than "
+                                     "stop in the mouth.", "m", ge=0.0, le=2.0)
+    opening_hold_extra_m: float = setting(_AVOID.opening_hold_extra_m, "A refused opening is approached no nearer "
+                                          "than where the camera's view spans it, plus this.", "m", ge=0.0, le=3.0)
     vertical_margin_m: float = setting(_AVOID.vertical_margin_m, "Vertical clearance above and below the body.",
                                        "m", ge=0.0, le=1.0)
     centre_line_m: float = setting(_AVOID.centre_line_m, "Half-width of the path that must have been seen free.",
@@ -440,6 +453,14 @@ class AvoidanceConfig(Section):
     max_speed_z_mps: float = setting(_AVOID.max_speed_z_mps, "Hard limit on the vertical output.", "m/s",
                                      gt=0.0, le=3.0)
     max_accel_mps2: float = setting(_AVOID.max_accel_mps2, "Rate limit of the output.", "m/s^2", gt=0.0, le=20.0)
+
+    @model_validator(mode="after")
+    def _opening_fits_the_body(self) -> AvoidanceConfig:
+        body = 2.0 * (self.body_radius_m + self.hard_margin_m)
+        if self.opening_pass_m < body:
+            raise ValueError(f"opening_pass_m ({self.opening_pass_m:g} m) is narrower than the body with its hard "
+                             f"margin on both sides ({body:g} m)")
+        return self
 
     def to_settings(self) -> AvoidanceSettings:
         return replace(AvoidanceSettings(), **dict(self))

@@ -165,6 +165,40 @@ def surface_edges(depth_mm, surf, out):
 
 
 @kernel
+def frame_openings(frame, height, width, cam_x, cam_y, z_lo, z_hi, max_range_step, out):
+    """Openings along the image rows of a surface frame with its ends marked (surface_edges): a surface
+    that ends toward +u (an opening's left side in the image), then, with no other end marked between,
+    one that ends toward -u (its right side), not adjacent, both with z in [z_lo, z_hi] and their
+    horizontal ranges from the camera at (cam_x, cam_y) within `max_range_step` of each other (the two
+    sides of one wall's gap, not a near pillar's side and a far wall's end). One row of `out` per such
+    pair, in image order: centre x, centre y, width (the ends' horizontal distance), and the unit vector
+    from the left end to the right one (the wall's direction across the opening). Returns how many (at
+    most out.shape[0])."""
+    count = 0
+    for v in range(height):
+        left = -1
+        for u in range(width):
+            p = v * width + u
+            mark = frame[6, p]
+            if mark > 0.5:
+                left = p if z_lo <= frame[2, p] <= z_hi else -1
+            elif mark < -0.5:
+                if left >= 0 and p > left + 1 and z_lo <= frame[2, p] <= z_hi and count < out.shape[0]:
+                    r_left = math.hypot(frame[0, left] - cam_x, frame[1, left] - cam_y)
+                    r_right = math.hypot(frame[0, p] - cam_x, frame[1, p] - cam_y)
+                    ax, ay = frame[0, p] - frame[0, left], frame[1, p] - frame[1, left]
+                    width_m = math.hypot(ax, ay)
+                    if abs(r_left - r_right) <= max_range_step and width_m > 0.0:
+                        out[count, 0] = 0.5 * (frame[0, left] + frame[0, p])
+                        out[count, 1] = 0.5 * (frame[1, left] + frame[1, p])
+                        out[count, 2] = width_m
+                        out[count, 3], out[count, 4] = ax / width_m, ay / width_m
+                        count += 1
+                left = -1
+    return count
+
+
+@kernel
 def _project(R_kc_T, t_k, fx, fy, cx, cy, px, py, pz):
     """(in front, u, v): the keyframe camera's pixel nearest the grid-frame point (px, py, pz)."""
     dx, dy, dz = px - t_k[0], py - t_k[1], pz - t_k[2]

@@ -98,7 +98,7 @@ class AvoidanceSettings:
     """Kept between the body and the (inflated) obstacles when planning."""
     hard_margin_m: float = 0.06
     """A vehicle already closer than the margin may still move as long as it keeps this."""
-    squeeze_mps: float = 0.3
+    squeeze_mps: float = 0.5
     """Speed through a passage narrower than the planning clearance (body + clearance_margin_m)."""
     squeeze_margin_m: float = 0.1
     """A passage is flown (at squeeze_mps) only where the body keeps this on both sides; narrower, the
@@ -106,6 +106,26 @@ class AvoidanceSettings:
     beyond the hard margin, less than the map's bins resolve) vehicles stopped, "no way", and the
     estimate's drift carried the edges beside them onto the body; stopped at the door's planning
     margin, the body stood half inside it, beside edges the camera no longer saw."""
+    opening_gate: bool = True
+    """The width of the opening ahead, as the depth frame measures it (ObstacleMap.openings, 1-2 cm),
+    decides whether it is flown through; the map's bins (a door's edges blurred by up to a bin each)
+    only keep the body off its sides. Without registration no opening is measured: the bins alone decide."""
+    opening_pass_m: float = 1.05
+    """An opening at least this wide is flown through (and the rule that goes on through a passage
+    applies from opening_mouth_m before it); a narrower one is refused: no squeezing toward it, and the
+    vehicle is held where the camera still sees both its sides (opening_hold_extra_m). 1.05: the 1.1 m
+    doors are flown, the 1.0 m ones (0.15 m each side, what the map's drift takes in a blind second
+    or two) refused."""
+    opening_mouth_m: float = 0.5
+    """In front of a passable opening, columns this far ahead of the body count as beside it (_on_through):
+    in the door's mouth the vehicle goes on through rather than stop where it no longer sees the edges."""
+    opening_hold_extra_m: float = 0.3
+    """A refused opening is approached no nearer than where the camera's view spans it, plus this."""
+    opening_ahead_m: float = 3.0
+    """Openings this near and within opening_cone_deg of the command are the one ahead ..."""
+    opening_cone_deg: float = 60.0
+    opening_near_m: float = 1.0
+    """... and one this near in any direction (the vehicle in its mouth, turned by the look)."""
     flank_from_deg: float = 120.0
     """Moving this far or further from the heading (backward), the whole body's width must be known
     free, not only the centre line: the flanks then sweep space behind the camera."""
@@ -289,6 +309,15 @@ class Avoidance:
         self._known_half_m = max(s.body_half_height_m - 0.5 * region.d_z_m, 0.25 * region.d_z_m)
         self._r_hard = s.body_radius_m + s.hard_margin_m
         self._r_squeeze = s.body_radius_m + max(s.squeeze_margin_m, s.hard_margin_m)
+        if s.opening_pass_m < 2.0 * self._r_hard:
+            raise ValueError(f"opening_pass_m ({s.opening_pass_m:g} m) is narrower than the body with its hard "
+                             f"margin on both sides ({2.0 * self._r_hard:g} m)")
+        # Where the camera's view spans an opening w wide: w / 2 / tan(half the field of view) before it.
+        self._span_per_width = 0.5 / math.tan(half_fov)
+        self._mouth_m = 0.0
+        """Set per step by _opening_gate: how far ahead _on_through counts columns as beside the body."""
+        self._hold: tuple[float, float, float] | None = None
+        """Set per step by _opening_gate: a refused opening's centre (H) and the room left toward it."""
         # The body's front stops a bin short of space not seen free: the map marks the body's own
         # footprint free, and a front allowed up to unknown space would ratchet into it bin by bin.
         self._r_front = s.body_radius_m + region.d_rho_m
@@ -540,10 +569,11 @@ class Avoidance:
         heading = math.atan2(command[1], command[0]) if speed > 0.0 else 0.0
         vz = np.clip(command[2] + self._climbs, -s.max_speed_z_mps, s.max_speed_z_mps)
         count = self._summarise(vz, ground_distance_m)
+        r_squeeze = self._opening_gate(heading)
         # A climb is done within speed * (horizon + latency) along the path (a slower candidate
         # finishes sooner): what the body reaches later is in the way only at the end height.
         self._climb_run[:] = np.where(vz == 0.0, 0.0, speed * (s.horizon_s + s.latency_s))
-        ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard, self._r_squeeze,
+        ak.sweep(self._columns, count, self._dir_cos, self._dir_sin, self._r_plan, self._r_hard, r_squeeze,
                  s.centre_line_m, s.body_radius_m, self._flank_cos, self._r_front, self._r_body_columns,
                  self._standoff, self._view_cos, self._max_run, self._climb_run, self._standoff + s.climb_unseen_m,
                  self._l_free, self._l_end, self._l_known, self._l_squeeze)
@@ -573,6 +603,8 @@ class Avoidance:
         # Through a passage narrower than the planning clearance (one the body passes with the squeeze
         # margin): at squeeze_mps, slowing down to it before entering.
         cap = np.minimum(cap, np.maximum(stopping_speed(self._l_squeeze, s.latency_s, s.brake_mps2), s.squeeze_mps))
+        if self._hold is not None:
+            cap = self._held_off(cap)
         speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)
         feasible = (speeds > 1e-3) & allowed_dir[:, None, None] & vertical_clear[None, None, :]
         if math.hypot(self._previous_output[0], self._previous_output[1]) < s.start_speed_mps:
@@ -634,6 +666,47 @@ class Avoidance:
         info.update(offset=0.0, scale=0.0, climb=climb, free=0.0, known=0.0)
         return np.array([0.0, 0.0, float(stop_vz[best_stop])]), info
 
+    def _opening_gate(self, heading: float) -> float:
+        """The squeeze radius for this step, after the nearest opening in the way: a passable one
+        (opening_pass_m) within opening_ahead_m and opening_cone_deg of the command, or within
+        opening_near_m, lets the rule that goes on through apply from its mouth; a refused one the
+        command leads into (not one it passes by, a side door along a corridor) makes nothing squeezed
+        (the squeeze radius is the planning radius) and holds the motion toward it off (self._hold)."""
+        s = self.settings
+        self._mouth_m, self._hold = 0.0, None
+        if not s.opening_gate:
+            return self._r_squeeze
+        nearest, nearest_m = None, math.inf
+        cone = math.radians(s.opening_cone_deg)
+        for opening in self.map.openings_h():
+            distance = math.hypot(opening.x_m, opening.y_m)
+            if opening.width_m >= s.opening_pass_m:
+                in_the_way = distance < s.opening_near_m or (
+                    opening.x_m > 0.0 and distance < s.opening_ahead_m
+                    and abs(wrap(math.atan2(opening.y_m, opening.x_m) - heading)) < cone)
+            else:
+                in_the_way = opening.crossed_by(heading, s.body_radius_m, s.opening_ahead_m)
+            if in_the_way and distance < nearest_m:
+                nearest, nearest_m = opening, distance
+        if nearest is None:
+            return self._r_squeeze
+        if nearest.width_m >= s.opening_pass_m:
+            self._mouth_m = s.opening_mouth_m
+            return self._r_squeeze
+        room = nearest_m - (self._span_per_width * nearest.width_m + s.opening_hold_extra_m)
+        self._hold = (nearest.x_m, nearest.y_m, room)
+        return self._r_plan
+
+    def _held_off(self, cap: np.ndarray) -> np.ndarray:
+        """Speed caps (n_dir, n_slices) with each direction's motion toward the refused opening limited so
+        the vehicle can stop where the camera still spans it; sideways and away are not limited."""
+        s = self.settings
+        x, y, room = self._hold
+        toward = (self._dir_cos * x + self._dir_sin * y) / max(math.hypot(x, y), 1e-9)
+        limit = float(stopping_speed(np.array(max(room, 0.0)), s.latency_s, s.brake_mps2))
+        held = np.minimum(cap, (limit / np.maximum(toward, 1e-3))[:, None])
+        return np.where((toward > 0.0)[:, None], held, cap)
+
     def _on_through(self, count: int, speed: float, heading: float,
                     vz: float) -> tuple[np.ndarray, dict[str, float]] | None:
         """Inside a passage (occupied columns beside the body on both sides of the way it was moving), no
@@ -655,7 +728,8 @@ class Avoidance:
         c, sn = math.cos(psi), math.sin(psi)
         x, y, half = self._occupied_here(count)
         a, lateral = x * c + y * sn, -x * sn + y * c
-        beside = (np.abs(a) <= s.body_radius_m + half) & (np.abs(lateral) - half < self._r_plan)
+        beside = ((a >= -(s.body_radius_m + half)) & (a <= s.body_radius_m + half + self._mouth_m)
+                  & (np.abs(lateral) - half < self._r_plan))
         plus, minus = beside & (lateral > 0.0), beside & (lateral < 0.0)
         if not (plus.any() and minus.any()):
             return None

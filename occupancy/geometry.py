@@ -21,7 +21,7 @@ class Region:
 
     rho_max_m: float = 3.0
     d_rho_m: float = 0.1
-    n_psi: int = 60
+    n_psi: int = 120
     z_min_m: float = -1.5
     z_max_m: float = 1.5
     d_z_m: float = 0.1

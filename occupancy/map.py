@@ -10,6 +10,7 @@ import numpy as np
 
 from occupancy import _kernels as k
 from occupancy.geometry import DepthCamera, Region
+from occupancy.openings import OpeningH, OpeningMemory, OpeningSettings
 from occupancy.registration import Registration, RegistrationSettings
 
 
@@ -91,6 +92,8 @@ class BofSettings:
     registration: RegistrationSettings = RegistrationSettings()
     """Registration of each frame onto a keyframe, taking the velocity estimate's drift out of the map
     (occupancy/registration.py)."""
+    openings: OpeningSettings = OpeningSettings()
+    """The doors and gaps the registered frames measure (occupancy/openings.py; none without registration)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -153,6 +156,8 @@ class ObstacleMap:
         self._heading = 0.0
         self._spread_var = 0.0
         self.recentres = 0
+        self.openings = OpeningMemory(settings.openings)
+        """Doors and gaps the depth frames measured (grid frame; occupancy/openings.py)."""
         self._ground_origin_m: float | None = None
         self._frame_dt_s = 1.0 / 30.0
         self._erosion_s = 0.0
@@ -169,6 +174,7 @@ class ObstacleMap:
         self.pose[:] = (0.0, 0.0, 0.0, 1.0, 0.0)
         self._heading = 0.0
         self._spread_var = 0.0
+        self.openings.clear()
         if self.registration is not None:
             self.registration.reset()
 
@@ -208,6 +214,8 @@ class ObstacleMap:
             if shift != (0.0, 0.0):
                 self._move_in_grid(shift)
                 t_g = t_g + (shift[0], shift[1], 0.0)
+            band = self.settings.openings.band_m
+            self.openings.renew(self.registration.openings(self.pose[2] - band, self.pose[2] + band))
         k.measure(depth_mm, self._ray_x, self._ray_y, R_gc, t_g, self._geo, meas, self.hits, self._block_min,
                   self._block_valid, self._scratch, self._bin_of_pixel)
         detections, free = k.bof_update(self.prob, self.known, self.hits, self._block_min, self._block_valid,
@@ -271,6 +279,7 @@ class ObstacleMap:
         self._heading += yaw_rate_radps * dt_s
         self.pose[3], self.pose[4] = math.cos(self._heading), math.sin(self._heading)
         self._spread_var += (velocity_sigma_mps * dt_s) ** 2
+        self.openings.age(dt_s, float(self.pose[0]), float(self.pose[1]))
         survival = s.survival_per_s ** dt_s
         birth = 1.0 - (1.0 - s.birth_per_s) ** dt_s
         k.decay(self.prob, survival, birth, s.eps, self.pose, self._blind_rho, self.ring_rho,
@@ -302,6 +311,7 @@ class ObstacleMap:
         dz = round(height / self.region.d_z_m) * self.region.d_z_m
         if self.registration is not None:
             self.registration.recentre(self._heading, np.array([dx, dy, dz]))
+        self.openings.recentre(dx, dy, self._heading)
         k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading,
                   spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, s.prior, s.eps, self.ring_rho,
                   self.sector_cos, self.sector_sin, self.layer_z, s.recentre_nearest)
@@ -317,6 +327,16 @@ class ObstacleMap:
         self._heading = 0.0
         self._spread_var = 0.0
         self.recentres += 1
+
+    def openings_h(self) -> list[OpeningH]:
+        """The remembered openings around the vehicle, in H."""
+        c, sn = float(self.pose[3]), float(self.pose[4])  # H's axes in the grid
+        out = []
+        for o in self.openings:
+            dx, dy = o.x_m - float(self.pose[0]), o.y_m - float(self.pose[1])
+            out.append(OpeningH(c * dx + sn * dy, -sn * dx + c * dy, o.width_m, c * o.axis_x + sn * o.axis_y,
+                                -sn * o.axis_x + c * o.axis_y))
+        return out
 
     def collision_probability(self) -> float:
         """Paper (20) over S_R (around the vehicle, wherever it is in the grid)."""

@@ -432,6 +432,28 @@ def surface_edges(depth_mm, p, valid, baseline, edge, jump, far, range_min, rang
     return out
 
 
+def frame_openings(points, edges, cam_xy, z_lo, z_hi, max_range_step):
+    """(k, 5) of centre x, centre y, width, axis x, axis y: the kernel's openings (consecutive ends +1 then -1 along a
+    row, not adjacent, both in the height band, at similar ranges), row by row, vectorised per row."""
+    found = []
+    for v in range(edges.shape[0]):
+        us = np.flatnonzero(edges[v])
+        if us.size < 2:
+            continue
+        left, right = us[:-1], us[1:]
+        pair = (edges[v, left] > 0) & (edges[v, right] < 0) & (right > left + 1)
+        a, b = points[v, left[pair]], points[v, right[pair]]
+        band = (a[:, 2] >= z_lo) & (a[:, 2] <= z_hi) & (b[:, 2] >= z_lo) & (b[:, 2] <= z_hi)
+        ranges_a = np.hypot(a[:, 0] - cam_xy[0], a[:, 1] - cam_xy[1])
+        ranges_b = np.hypot(b[:, 0] - cam_xy[0], b[:, 1] - cam_xy[1])
+        width = np.hypot(a[:, 0] - b[:, 0], a[:, 1] - b[:, 1])
+        keep = band & (np.abs(ranges_a - ranges_b) <= max_range_step) & (width > 0.0)
+        a, b, width = a[keep], b[keep], width[keep]
+        found.append(np.column_stack([0.5 * (a[:, 0] + b[:, 0]), 0.5 * (a[:, 1] + b[:, 1]), width,
+                                      (b[:, 0] - a[:, 0]) / width, (b[:, 1] - a[:, 1]) / width]))
+    return np.concatenate(found) if found else np.zeros((0, 5))
+
+
 def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, min_ratio,
              gates, edges=None, key_edges=None, min_edges=np.inf, search=0):
     """(shift (2,), plane pairs, edge pairs, overlap): the kernel's iterations, vectorised."""

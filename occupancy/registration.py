@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
+from typing import NamedTuple
 
 import numpy as np
 
@@ -63,6 +64,14 @@ class RegistrationSettings:
     """This many edge pairs fix the weaker direction (a wall's end: the shift along the wall)."""
     edge_search_px: int = 4
     """An edge point pairs with the keyframe's nearest edge of its side within this many pixels of its row."""
+    opening_range_step_m: float = 0.5
+    """An opening's two sides (openings) lie at horizontal ranges from the camera within this of each
+    other: one wall's gap (0.28 m apart for a 1.1 m door seen 15 degrees off its axis), not a near
+    pillar's side and the end of a wall far behind it."""
+    opening_min_rows: int = 3
+    """An opening is measured from at least this many image rows ..."""
+    opening_cluster_m: float = 0.2
+    """... whose centres lie within this of each other (the same opening)."""
 
 
 @dataclass(frozen=True, slots=True)
@@ -87,6 +96,37 @@ def needs_keyframe(settings: RegistrationSettings, key_surface: int, key_edges: 
             or edges >= 2 * key_edges + s.min_edges)
 
 
+class MeasuredOpening(NamedTuple):
+    x_m: float
+    y_m: float
+    """Centre (grid frame)."""
+    width_m: float
+    axis_x: float
+    axis_y: float
+    """Unit vector along the wall across the opening (from its left side in the image to its right)."""
+
+
+def cluster_openings(rows: np.ndarray, radius_m: float, min_rows: int) -> list[MeasuredOpening]:
+    """Openings from per-row measurements (centre x, centre y, width, axis x, axis y): the row with the
+    most others' centres within radius_m, the median of those, removed; again while at least min_rows
+    remain close. Two doors in view are two openings; a row that paired two gaps' sides stands alone."""
+    found = []
+    remaining = np.asarray(rows, dtype=np.float64)
+    while len(remaining) >= min_rows:
+        near = np.hypot(remaining[:, None, 0] - remaining[None, :, 0],
+                        remaining[:, None, 1] - remaining[None, :, 1]) < radius_m
+        counts = near.sum(axis=1)
+        best = int(np.argmax(counts))
+        if counts[best] < min_rows:
+            break
+        x, y, width, ax, ay = np.median(remaining[near[best]], axis=0)
+        norm = math.hypot(ax, ay)
+        if norm > 0.0:
+            found.append(MeasuredOpening(float(x), float(y), float(width), float(ax / norm), float(ay / norm)))
+        remaining = remaining[~near[best]]
+    return found
+
+
 class Registration:
     """Registers pooled depth frames onto a keyframe; the map applies the shifts it returns."""
 
@@ -107,6 +147,12 @@ class Registration:
                               settings.edge_search_px], dtype=np.float64)
         assert len(self._reg) == rk.REGISTER_SIZE
         self._result = np.zeros(rk.RESULT_SIZE)
+        self._latest = self._current
+        """The frame last registered (its buffer: the keyframe once it became one): openings() reads it."""
+        self._latest_camera = np.zeros(3)
+        self._shape = (grid_camera.height, grid_camera.width)
+        self._has_latest = False
+        self._opening_rows = np.zeros((8 * grid_camera.height, 5))
         self.keyframes = 0
         self.corrected_m = 0.0
         """Sum of the corrections' lengths since the start (how much drift registration took out)."""
@@ -141,11 +187,14 @@ class Registration:
                 rk.shift_frame(self._current, shift[0], shift[1])
                 self.corrected_m += length * scale
         new_keyframe = False
+        self._latest, self._shape, self._has_latest = self._current, (height, width), level_rows
+        self._latest_camera = np.asarray(t_g, dtype=np.float64) + (shift[0], shift[1], 0.0)
         if needs_keyframe(s, self._key_surface, self._key_edges, overlap, pairs, edges):
             rk.surface_normals(height, width, surf, self._current)
             surface = self._surface_points(width, height)
             if surface >= s.min_information:
                 self._keyframe, self._current = self._current, self._keyframe
+                self._latest = self._keyframe
                 self._key_R_T = np.ascontiguousarray(np.asarray(R_gc, dtype=np.float64).T)
                 self._key_t = np.asarray(t_g, dtype=np.float64) + (shift[0], shift[1], 0.0)
                 self._key_surface = surface
@@ -153,6 +202,21 @@ class Registration:
                 self.keyframes += 1
                 new_keyframe = True
         return Registered(shift, pairs, overlap, new_keyframe)
+
+    def openings(self, z_lo: float, z_hi: float) -> list[MeasuredOpening]:
+        """The openings the last registered frame shows between z_lo and z_hi (grid frame, H z-down),
+        each measured along its image rows between the ends of the surfaces either side
+        (rk.frame_openings: 1-2 cm at 2.5 m, where the map's bins blur a door's edges by a bin), the
+        median over the rows of one opening. None where the rows did not lie level (no ends were
+        searched) or before the first frame."""
+        if not self._has_latest:
+            return []
+        s = self.settings
+        height, width = self._shape
+        cam = self._latest_camera
+        n = rk.frame_openings(self._latest, height, width, float(cam[0]), float(cam[1]), z_lo, z_hi,
+                              s.opening_range_step_m, self._opening_rows)
+        return cluster_openings(self._opening_rows[:n], s.opening_cluster_m, s.opening_min_rows)
 
     def _surface_points(self, width: int, height: int) -> int:
         """Sampled points of the current frame with a normal: what a keyframe made of it pairs with itself."""

@@ -198,8 +198,8 @@ def test_memory_closer_than_the_camera_can_see_does_not_fade_in_any_direction():
     assert obstacle_map.prob[far] < 0.3  # drift would carry it off
 
 
-def test_state_stays_well_under_one_megabyte():
+def test_state_stays_well_under_two_megabytes():
     obstacle_map = ObstacleMap()
-    assert obstacle_map.prob.nbytes <= 256 * 1024  # the obstacle state itself: 54,000 float32
-    assert obstacle_map.nbytes < 1024 * 1024  # with the double buffer and the per-bin scratch
+    assert obstacle_map.prob.nbytes <= 512 * 1024  # the obstacle state itself: 108,000 float32
+    assert obstacle_map.nbytes < 2 * 1024 * 1024  # with knowledge, the double buffer and the per-bin scratch
     assert obstacle_map.frame_scratch_nbytes < 512 * 1024

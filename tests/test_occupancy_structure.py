@@ -364,7 +364,7 @@ def test_a_passage_too_narrow_at_every_height_is_not_climbed_at_in_place() -> No
     obstacle_map = ObstacleMap(region)
     c = region.centres_h()
     lateral = np.abs(c[..., 1])
-    pillars = (lateral > 0.5) & (lateral < 0.62) & (np.abs(c[..., 0] - 0.2) < 0.3) & (np.abs(c[..., 2]) < 1.4)
+    pillars = (lateral > 0.44) & (lateral < 0.62) & (np.abs(c[..., 0] - 0.2) < 0.3) & (np.abs(c[..., 2]) < 1.4)
     obstacle_map.prob[pillars] = 0.95
     obstacle_map.known[~pillars] = 1.0
     avoidance = Avoidance(obstacle_map)
