@@ -311,7 +311,7 @@ class ObstacleMap:
         dz = round(height / self.region.d_z_m) * self.region.d_z_m
         if self.registration is not None:
             self.registration.recentre(self._heading, np.array([dx, dy, dz]))
-        self.openings.recentre(dx, dy, self._heading)
+        self.openings.recentre(float(dx), float(dy), self._heading)
         k.predict(self.prob, self._next, self._geo, dx, dy, dz, self._heading,
                   spread if spread >= s.min_spread_m else 0.0, 1.0, 0.0, s.prior, s.eps, self.ring_rho,
                   self.sector_cos, self.sector_sin, self.layer_z, s.recentre_nearest)
