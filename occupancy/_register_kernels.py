@@ -199,6 +199,45 @@ def frame_openings(frame, height, width, cam_x, cam_y, z_lo, z_hi, max_range_ste
 
 
 @kernel
+def cluster_openings(rows, n, radius, min_rows, out):
+    """Openings from frame_openings' first n rows: the row with the most others' centres (within
+    `radius`, itself included) among those not yet taken, the median of each field over those, which are
+    then taken; again while at least `min_rows` are that close. One row of `out` per opening (the axis as
+    the median's, not normalised); returns how many."""
+    taken = np.zeros(n, dtype=np.bool_)
+    r2 = radius * radius
+    found = 0
+    members = np.empty((n, 5))
+    while found < out.shape[0]:
+        best, best_count = -1, 0
+        for i in range(n):
+            if taken[i]:
+                continue
+            close = 0
+            for j in range(n):
+                if not taken[j]:
+                    dx, dy = rows[i, 0] - rows[j, 0], rows[i, 1] - rows[j, 1]
+                    if dx * dx + dy * dy < r2:
+                        close += 1
+            if close > best_count:
+                best, best_count = i, close
+        if best_count < min_rows:
+            break
+        k = 0
+        for j in range(n):
+            if not taken[j]:
+                dx, dy = rows[best, 0] - rows[j, 0], rows[best, 1] - rows[j, 1]
+                if dx * dx + dy * dy < r2:
+                    members[k] = rows[j]
+                    taken[j] = True
+                    k += 1
+        for f in range(5):
+            out[found, f] = np.median(members[:k, f])
+        found += 1
+    return found
+
+
+@kernel
 def _project(R_kc_T, t_k, fx, fy, cx, cy, px, py, pz):
     """(in front, u, v): the keyframe camera's pixel nearest the grid-frame point (px, py, pz)."""
     dx, dy, dz = px - t_k[0], py - t_k[1], pz - t_k[2]

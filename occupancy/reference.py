@@ -454,6 +454,22 @@ def frame_openings(points, edges, cam_xy, z_lo, z_hi, max_range_step):
     return np.concatenate(found) if found else np.zeros((0, 5))
 
 
+def cluster_openings(rows, radius, min_rows):
+    """(k, 5): the kernel's greedy clustering of frame_openings' rows (medians, axes not normalised)."""
+    found = []
+    remaining = np.asarray(rows, dtype=np.float64)
+    while len(remaining) >= min_rows:
+        near = np.hypot(remaining[:, None, 0] - remaining[None, :, 0],
+                        remaining[:, None, 1] - remaining[None, :, 1]) < radius
+        counts = near.sum(axis=1)
+        best = int(np.argmax(counts))
+        if counts[best] < min_rows:
+            break
+        found.append(np.median(remaining[near[best]], axis=0))
+        remaining = remaining[~near[best]]
+    return np.array(found).reshape(-1, 5)
+
+
 def register(points, valid, key_points, key_normals, R_kc, t_k, fx, fy, cx, cy, stride, min_information, min_ratio,
              gates, edges=None, key_edges=None, min_edges=np.inf, search=0):
     """(shift (2,), plane pairs, edge pairs, overlap): the kernel's iterations, vectorised."""

@@ -96,6 +96,10 @@ def needs_keyframe(settings: RegistrationSettings, key_surface: int, key_edges: 
             or edges >= 2 * key_edges + s.min_edges)
 
 
+MAX_OPENINGS = 8
+"""At most this many openings are measured in one frame."""
+
+
 class MeasuredOpening(NamedTuple):
     x_m: float
     y_m: float
@@ -104,27 +108,6 @@ class MeasuredOpening(NamedTuple):
     axis_x: float
     axis_y: float
     """Unit vector along the wall across the opening (from its left side in the image to its right)."""
-
-
-def cluster_openings(rows: np.ndarray, radius_m: float, min_rows: int) -> list[MeasuredOpening]:
-    """Openings from per-row measurements (centre x, centre y, width, axis x, axis y): the row with the
-    most others' centres within radius_m, the median of those, removed; again while at least min_rows
-    remain close. Two doors in view are two openings; a row that paired two gaps' sides stands alone."""
-    found = []
-    remaining = np.asarray(rows, dtype=np.float64)
-    while len(remaining) >= min_rows:
-        near = np.hypot(remaining[:, None, 0] - remaining[None, :, 0],
-                        remaining[:, None, 1] - remaining[None, :, 1]) < radius_m
-        counts = near.sum(axis=1)
-        best = int(np.argmax(counts))
-        if counts[best] < min_rows:
-            break
-        x, y, width, ax, ay = np.median(remaining[near[best]], axis=0)
-        norm = math.hypot(ax, ay)
-        if norm > 0.0:
-            found.append(MeasuredOpening(float(x), float(y), float(width), float(ax / norm), float(ay / norm)))
-        remaining = remaining[~near[best]]
-    return found
 
 
 class Registration:
@@ -152,7 +135,9 @@ class Registration:
         self._latest_camera = np.zeros(3)
         self._shape = (grid_camera.height, grid_camera.width)
         self._has_latest = False
-        self._opening_rows = np.zeros((8 * grid_camera.height, 5))
+        self._opening_rows = np.zeros((4 * grid_camera.height, 5))
+        """frame_openings' rows: up to four openings per image row (a door, gaps between pillars)."""
+        self._openings_found = np.zeros((MAX_OPENINGS, 5))
         self.keyframes = 0
         self.corrected_m = 0.0
         """Sum of the corrections' lengths since the start (how much drift registration took out)."""
@@ -216,7 +201,15 @@ class Registration:
         cam = self._latest_camera
         n = rk.frame_openings(self._latest, height, width, float(cam[0]), float(cam[1]), z_lo, z_hi,
                               s.opening_range_step_m, self._opening_rows)
-        return cluster_openings(self._opening_rows[:n], s.opening_cluster_m, s.opening_min_rows)
+        found = rk.cluster_openings(self._opening_rows, n, s.opening_cluster_m, s.opening_min_rows,
+                                    self._openings_found)
+        openings = []
+        for x, y, width_m, ax, ay in self._openings_found[:found]:
+            norm = math.hypot(ax, ay)
+            if norm > 0.0:
+                openings.append(MeasuredOpening(float(x), float(y), float(width_m), float(ax / norm),
+                                                float(ay / norm)))
+        return openings
 
     def _surface_points(self, width: int, height: int) -> int:
         """Sampled points of the current frame with a normal: what a keyframe made of it pairs with itself."""

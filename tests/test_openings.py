@@ -16,7 +16,6 @@ from occupancy.avoidance import Avoidance, AvoidanceSettings, OperatorCommand
 from occupancy.geometry import DepthCamera, Region
 from occupancy.map import BofSettings, ObstacleMap
 from occupancy.openings import OpeningH, OpeningMemory, OpeningSettings
-from occupancy.registration import cluster_openings
 from sim.depth_camera import Box, DepthRenderer, World
 from tests.test_registration import GRID, _frame, _surface
 
@@ -126,16 +125,24 @@ def test_an_opening_above_or_below_the_body_is_not_one_at_its_height():
     assert measured(World(tuple(low))) == []
 
 
-def test_cluster_openings_keeps_each_opening_and_drops_strays():
+def test_cluster_openings_keeps_each_opening_and_drops_strays_like_numpy():
     rng = np.random.default_rng(1)
     a = np.column_stack([2.0 + rng.normal(0, 0.01, 20), rng.normal(0, 0.01, 20), 1.1 + rng.normal(0, 0.01, 20),
                          np.zeros(20), np.ones(20)])
     b = a[:6] + (0.0, 1.5, -0.2, 0.0, 0.0)
     stray = np.array([[1.0, -1.0, 2.5, 0.0, 1.0]])
-    found = cluster_openings(np.vstack([a, stray, b]), 0.2, 3)
-    assert len(found) == 2
-    assert found[0].width_m == pytest.approx(1.1, abs=0.01) and found[1].width_m == pytest.approx(0.9, abs=0.01)
-    assert cluster_openings(a[:2], 0.2, 3) == []
+    rows = np.vstack([a, stray, b])
+    out = np.zeros((8, 5))
+    found = rk.cluster_openings(rows, len(rows), 0.2, 3, out)
+    np.testing.assert_allclose(out[:found], reference.cluster_openings(rows, 0.2, 3))
+    assert found == 2
+    assert out[0, 2] == pytest.approx(1.1, abs=0.01) and out[1, 2] == pytest.approx(0.9, abs=0.01)
+    assert rk.cluster_openings(a, 2, 0.2, 3, out) == 0
+    for seed in range(5):  # random rows: many small clusters, as in a cluttered view
+        rows = np.random.default_rng(seed).uniform(-1.0, 1.0, (120, 5))
+        found = rk.cluster_openings(rows, len(rows), 0.3, 3, out)
+        expected = reference.cluster_openings(rows, 0.3, 3)[:8]
+        np.testing.assert_allclose(out[:found], expected)
 
 
 def test_the_memory_renews_the_nearest_and_forgets_old_and_far_openings():
