@@ -47,6 +47,7 @@ from occupancy import _avoid_kernels as ak
 from occupancy import _kernels as k
 from occupancy.look import Look, LookSettings, wrap
 from occupancy.map import ObstacleMap
+from occupancy.openings import OpeningH
 
 Vector3 = tuple[float, float, float]
 _LOOK = LookSettings()
@@ -246,6 +247,10 @@ class AvoidanceResult:
     """Why the camera is turned: "lead" (toward the direction of motion, not seen free), "search" (side
     to side, for a way), "found" (where a search saw the way) or "" (the operator's heading). See
     occupancy/look.py."""
+    opening_m: float = math.nan
+    """The width of the opening in the way as the depth frames measured it (nan: none; _opening_gate)."""
+    opening_refused: bool = False
+    """That opening is narrower than opening_pass_m: the vehicle is held off it."""
 
 
 def stop_distance(speed_mps: float, latency_s: float, brake_mps2: float) -> float:
@@ -316,6 +321,8 @@ class Avoidance:
         self._span_per_width = 0.5 / math.tan(half_fov)
         self._mouth_m = 0.0
         """Set per step by _opening_gate: how far ahead _on_through counts columns as beside the body."""
+        self._in_the_way: OpeningH | None = None
+        """Set per step by _opening_gate: the opening in the way (passable or not), or None."""
         self._hold: tuple[float, float, float] | None = None
         """Set per step by _opening_gate: a refused opening's centre (H) and the room left toward it."""
         # The body's front stops a bin short of space not seen free: the map marks the body's own
@@ -673,7 +680,7 @@ class Avoidance:
         command leads into (not one it passes by, a side door along a corridor) makes nothing squeezed
         (the squeeze radius is the planning radius) and holds the motion toward it off (self._hold)."""
         s = self.settings
-        self._mouth_m, self._hold = 0.0, None
+        self._mouth_m, self._hold, self._in_the_way = 0.0, None, None
         if not s.opening_gate:
             return self._r_squeeze
         nearest, nearest_m = None, math.inf
@@ -690,6 +697,7 @@ class Avoidance:
                 nearest, nearest_m = opening, distance
         if nearest is None:
             return self._r_squeeze
+        self._in_the_way = nearest
         if nearest.width_m >= s.opening_pass_m:
             self._mouth_m = s.opening_mouth_m
             return self._r_squeeze
@@ -779,6 +787,7 @@ class Avoidance:
         info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0,
                 "unknown_ahead": 0.0}
         self._search = None
+        self._in_the_way, self._hold = None, None
         if math.hypot(wanted[0], wanted[1]) > s.min_command_mps or abs(wanted[2]) > s.min_command_mps:
             passive, info = self._passive(wanted, ground_distance_m)
             if self.look.turning_to_lead():
@@ -822,7 +831,13 @@ class Avoidance:
                                (float(active[0]), float(active[1])), info["offset"], info["scale"], info["climb"],
                                info["way"], bool(info["blocked"]), info["free"], info["known"],
                                int(self._l_free.size * len(self._scales) + len(self._climbs)),
-                               self.look.offset_rad, self.look.kind)
+                               self.look.offset_rad, self.look.kind, *self._opening_report())
+
+    def _opening_report(self) -> tuple[float, bool]:
+        opening = self._in_the_way
+        if opening is None:
+            return math.nan, False
+        return opening.width_m, self._hold is not None
 
 
 def warm_up() -> None:

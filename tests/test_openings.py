@@ -223,6 +223,8 @@ def test_a_door_measured_too_narrow_is_held_off_where_its_sides_stay_in_view():
     obstacle_map.openings.renew([(2.0, 0.0, 1.0, 0.0, 1.0)])
     path = fly(obstacle_map, settings)
     assert path[:, 0].max() < 2.0 - hold_distance(1.0) + 0.05
+    result = Avoidance(obstacle_map, settings).step(OperatorCommand((0.5, 0.0, 0.0), 0.0), 1 / 30, 1.0)
+    assert result.opening_refused and result.opening_m == 1.0  # what the operator's display shows
     assert path[-1, 0] > 2.0 - hold_distance(1.0) - 0.3  # it came on as far as that, then waited
     # measured wide enough, the same bins are flown through
     obstacle_map = wall_with_door(2.0, 0.6)
