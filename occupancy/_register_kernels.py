@@ -165,7 +165,7 @@ def surface_edges(depth_mm, surf, out):
 
 
 @kernel
-def frame_openings(frame, height, width, cam_x, cam_y, z_lo, z_hi, max_range_step, out):
+def frame_openings(frame, height, width, row_stride, cam_x, cam_y, z_lo, z_hi, max_range_step, out):
     """Openings along the image rows of a surface frame with its ends marked (surface_edges): a surface
     that ends toward +u (an opening's left side in the image), then, with no other end marked between,
     one that ends toward -u (its right side), not adjacent, both with z in [z_lo, z_hi] and their
@@ -173,9 +173,9 @@ def frame_openings(frame, height, width, cam_x, cam_y, z_lo, z_hi, max_range_ste
     sides of one wall's gap, not a near pillar's side and a far wall's end). One row of `out` per such
     pair, in image order: centre x, centre y, width (the ends' horizontal distance), and the unit vector
     from the left end to the right one (the wall's direction across the opening). Returns how many (at
-    most out.shape[0])."""
+    most out.shape[0]). Every row_stride-th row."""
     count = 0
-    for v in range(height):
+    for v in range(0, height, row_stride):
         left = -1
         for u in range(width):
             p = v * width + u
@@ -203,34 +203,36 @@ def cluster_openings(rows, n, radius, min_rows, out):
     """Openings from frame_openings' first n rows: the row with the most others' centres (within
     `radius`, itself included) among those not yet taken, the median of each field over those, which are
     then taken; again while at least `min_rows` are that close. One row of `out` per opening (the axis as
-    the median's, not normalised); returns how many."""
+    the median's, not normalised); returns how many. O(n^2) in all: the counts are kept, not recounted."""
     taken = np.zeros(n, dtype=np.bool_)
+    close = np.zeros(n, dtype=np.int64)
     r2 = radius * radius
+    for i in range(n):
+        for j in range(n):
+            dx, dy = rows[i, 0] - rows[j, 0], rows[i, 1] - rows[j, 1]
+            if dx * dx + dy * dy < r2:
+                close[i] += 1
     found = 0
     members = np.empty((n, 5))
     while found < out.shape[0]:
         best, best_count = -1, 0
         for i in range(n):
-            if taken[i]:
-                continue
-            close = 0
-            for j in range(n):
-                if not taken[j]:
-                    dx, dy = rows[i, 0] - rows[j, 0], rows[i, 1] - rows[j, 1]
-                    if dx * dx + dy * dy < r2:
-                        close += 1
-            if close > best_count:
-                best, best_count = i, close
+            if not taken[i] and close[i] > best_count:
+                best, best_count = i, close[i]
         if best_count < min_rows:
             break
         k = 0
         for j in range(n):
-            if not taken[j]:
-                dx, dy = rows[best, 0] - rows[j, 0], rows[best, 1] - rows[j, 1]
-                if dx * dx + dy * dy < r2:
-                    members[k] = rows[j]
-                    taken[j] = True
-                    k += 1
+            dx, dy = rows[best, 0] - rows[j, 0], rows[best, 1] - rows[j, 1]
+            if not taken[j] and dx * dx + dy * dy < r2:
+                members[k] = rows[j]
+                taken[j] = True
+                k += 1
+        for m in range(k):  # what is taken no longer counts toward the others
+            for i in range(n):
+                dx, dy = members[m, 0] - rows[i, 0], members[m, 1] - rows[i, 1]
+                if not taken[i] and dx * dx + dy * dy < r2:
+                    close[i] -= 1
         for f in range(5):
             out[found, f] = np.median(members[:k, f])
         found += 1

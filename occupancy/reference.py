@@ -432,11 +432,11 @@ def surface_edges(depth_mm, p, valid, baseline, edge, jump, far, range_min, rang
     return out
 
 
-def frame_openings(points, edges, cam_xy, z_lo, z_hi, max_range_step):
+def frame_openings(points, edges, cam_xy, z_lo, z_hi, max_range_step, row_stride=1):
     """(k, 5) of centre x, centre y, width, axis x, axis y: the kernel's openings (consecutive ends +1 then -1 along a
     row, not adjacent, both in the height band, at similar ranges), row by row, vectorised per row."""
     found = []
-    for v in range(edges.shape[0]):
+    for v in range(0, edges.shape[0], row_stride):
         us = np.flatnonzero(edges[v])
         if us.size < 2:
             continue

@@ -135,8 +135,8 @@ class Registration:
         self._latest_camera = np.zeros(3)
         self._shape = (grid_camera.height, grid_camera.width)
         self._has_latest = False
-        self._opening_rows = np.zeros((4 * grid_camera.height, 5))
-        """frame_openings' rows: up to four openings per image row (a door, gaps between pillars)."""
+        self._opening_rows = np.zeros((4 * grid_camera.height // settings.stride_px + 4, 5))
+        """frame_openings' rows: up to four openings per image row searched (a door, gaps between pillars)."""
         self._openings_found = np.zeros((MAX_OPENINGS, 5))
         self.keyframes = 0
         self.corrected_m = 0.0
@@ -199,7 +199,7 @@ class Registration:
         s = self.settings
         height, width = self._shape
         cam = self._latest_camera
-        n = rk.frame_openings(self._latest, height, width, float(cam[0]), float(cam[1]), z_lo, z_hi,
+        n = rk.frame_openings(self._latest, height, width, s.stride_px, float(cam[0]), float(cam[1]), z_lo, z_hi,
                               s.opening_range_step_m, self._opening_rows)
         found = rk.cluster_openings(self._opening_rows, n, s.opening_cluster_m, s.opening_min_rows,
                                     self._openings_found)

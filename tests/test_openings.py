@@ -56,13 +56,15 @@ def test_frame_openings_kernel_matches_numpy(width):
     R_gc, t_g = CAMERA.pose_h(0.0, 0.0)
     frame = _surface(depth, R_gc, t_g)
     out = np.zeros((8 * GRID.height, 5))
-    n = rk.frame_openings(frame, GRID.height, GRID.width, float(t_g[0]), float(t_g[1]), -0.3, 0.3, 0.5, out)
     h, w = depth.shape
     points = frame[:3].T.reshape(h, w, 3).astype(np.float64)
-    expected = reference.frame_openings(points, frame[6].reshape(h, w), t_g[:2], -0.3, 0.3, 0.5)
-    assert n == len(expected) and n >= 10  # rows of the door at the body's height
-    np.testing.assert_allclose(out[:n], expected, atol=1e-5)
-    assert np.median(expected[:, 2]) == pytest.approx(width, abs=0.03)
+    for stride in (1, 2):
+        n = rk.frame_openings(frame, GRID.height, GRID.width, stride, float(t_g[0]), float(t_g[1]), -0.3, 0.3, 0.5,
+                              out)
+        expected = reference.frame_openings(points, frame[6].reshape(h, w), t_g[:2], -0.3, 0.3, 0.5, stride)
+        assert n == len(expected) and n >= 10  # rows of the door at the body's height
+        np.testing.assert_allclose(out[:n], expected, atol=1e-5)
+        assert np.median(expected[:, 2]) == pytest.approx(width, abs=0.03)
 
 
 def in_view(distance_m: float, lateral_m: float, yaw_rad: float, width_m: float) -> bool:
@@ -139,7 +141,7 @@ def test_cluster_openings_keeps_each_opening_and_drops_strays_like_numpy():
     assert out[0, 2] == pytest.approx(1.1, abs=0.01) and out[1, 2] == pytest.approx(0.9, abs=0.01)
     assert rk.cluster_openings(a, 2, 0.2, 3, out) == 0
     for seed in range(5):  # random rows: many small clusters, as in a cluttered view
-        rows = np.random.default_rng(seed).uniform(-1.0, 1.0, (120, 5))
+        rows = np.random.default_rng(seed).uniform(-1.0, 1.0, (240, 5))
         found = rk.cluster_openings(rows, len(rows), 0.3, 3, out)
         expected = reference.cluster_openings(rows, 0.3, 3)[:8]
         np.testing.assert_allclose(out[:found], expected)
