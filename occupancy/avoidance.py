@@ -122,6 +122,15 @@ class AvoidanceSettings:
     in the door's mouth the vehicle goes on through rather than stop where it no longer sees the edges."""
     opening_hold_extra_m: float = 0.3
     """A refused opening is approached no nearer than where the camera's view spans it, plus this."""
+    opening_edges_measured: bool = True
+    """In front of and inside a passable opening measured within opening_fresh_s, occupancy at the current
+    height that the map's bins blurred into it (within opening_blur_m inside each side, opening_depth_m
+    of its wall) is taken out and its measured sides put in: the door is flown as wide as it is, not
+    the 0.83-0.89 m the bins remember of a 1.1 m one (at which the body did not fit at its hard margin
+    and stopped in the mouth)."""
+    opening_blur_m: float = 0.2
+    opening_depth_m: float = 0.25
+    opening_fresh_s: float = 3.0
     opening_ahead_m: float = 3.0
     """Openings this near and within opening_cone_deg of the command are the one ahead ..."""
     opening_cone_deg: float = 60.0
@@ -264,6 +273,11 @@ def stopping_speed(distance_m: np.ndarray, latency_s: float, brake_mps2: float) 
     return brake_mps2 * (np.sqrt(latency_s * latency_s + 2.0 * d / brake_mps2) - latency_s)
 
 
+_END_DEPTHS_M = (-0.1, 0.0, 0.1)
+"""A measured opening's side is put in at its measured end and this far either way across its wall
+(the end is a jamb's front or its back corner, whichever the camera saw)."""
+
+
 def _wrap(angle: np.ndarray) -> np.ndarray:
     """Angles into [-pi, pi)."""
     return np.asarray((angle + math.pi) % (2.0 * math.pi) - math.pi)
@@ -287,7 +301,7 @@ class Avoidance:
             raise ValueError("at most 30 climb offsets (one bit each in a column summary)")
         self._slices = np.empty((n_slices, 10))
         self._climb_run = np.zeros(n_slices)
-        self._columns = np.empty((region.n_rho * region.n_psi, ak.COLUMN_SIZE))
+        self._columns = np.empty((region.n_rho * region.n_psi + 2 * len(_END_DEPTHS_M), ak.COLUMN_SIZE))
         self._ring_half = 0.5 * np.hypot(region.d_rho_m, obstacle_map.ring_rho * region.d_psi_rad)
         self._l_free = np.empty((s.n_directions, n_slices))
         self._l_end = np.empty((s.n_directions, n_slices))
@@ -323,6 +337,8 @@ class Avoidance:
         """Set per step by _opening_gate: how far ahead _on_through counts columns as beside the body."""
         self._in_the_way: OpeningH | None = None
         """Set per step by _opening_gate: the opening in the way (passable or not), or None."""
+        self._passable: OpeningH | None = None
+        """Set per step by _opening_gate: the passable opening in the way, or None."""
         self._hold: tuple[float, float, float] | None = None
         """Set per step by _opening_gate: a refused opening's centre (H) and the room left toward it."""
         # The body's front stops a bin short of space not seen free: the map marks the body's own
@@ -577,6 +593,10 @@ class Avoidance:
         vz = np.clip(command[2] + self._climbs, -s.max_speed_z_mps, s.max_speed_z_mps)
         count = self._summarise(vz, ground_distance_m)
         r_squeeze = self._opening_gate(heading)
+        if (self._passable is not None and s.opening_edges_measured and self._passable.age_s <= s.opening_fresh_s
+                and abs(float(vz[0])) * s.horizon_s <= self.map.settings.openings.band_m - s.body_half_height_m
+                - s.vertical_margin_m):
+            count = self._edges_measured(count, self._passable)
         # A climb is done within speed * (horizon + latency) along the path (a slower candidate
         # finishes sooner): what the body reaches later is in the way only at the end height.
         self._climb_run[:] = np.where(vz == 0.0, 0.0, speed * (s.horizon_s + s.latency_s))
@@ -680,7 +700,7 @@ class Avoidance:
         command leads into (not one it passes by, a side door along a corridor) makes nothing squeezed
         (the squeeze radius is the planning radius) and holds the motion toward it off (self._hold)."""
         s = self.settings
-        self._mouth_m, self._hold, self._in_the_way = 0.0, None, None
+        self._mouth_m, self._hold, self._in_the_way, self._passable = 0.0, None, None, None
         if not s.opening_gate:
             return self._r_squeeze
         nearest, nearest_m = None, math.inf
@@ -699,11 +719,34 @@ class Avoidance:
             return self._r_squeeze
         self._in_the_way = nearest
         if nearest.width_m >= s.opening_pass_m:
-            self._mouth_m = s.opening_mouth_m
+            self._mouth_m, self._passable = s.opening_mouth_m, nearest
             return self._r_squeeze
         room = nearest_m - (self._span_per_width * nearest.width_m + s.opening_hold_extra_m)
         self._hold = (nearest.x_m, nearest.y_m, room)
         return self._r_plan
+
+    def _edges_measured(self, count: int, opening: OpeningH) -> int:
+        """The columns with the opening's measured sides in place of the bins blurred into it (at the
+        current height, slice 0, which the measurement's height band covers): occupied bits of slice 0
+        cleared within opening_blur_m inside each side, near its wall; the sides themselves added as
+        columns without extent, at the end measured and along the wall's depth. Returns the new count."""
+        s, cols = self.settings, self._columns
+        dx, dy = cols[:count, ak.C_X] - opening.x_m, cols[:count, ak.C_Y] - opening.y_m
+        along = np.abs(dx * opening.axis_x + dy * opening.axis_y)
+        across = np.abs(-dx * opening.axis_y + dy * opening.axis_x)
+        half = 0.5 * opening.width_m
+        blurred = (across < s.opening_depth_m) & (along < half) & (along >= half - s.opening_blur_m)
+        for field in (ak.C_OCC, ak.C_OCC_END):
+            bits = cols[:count, field].astype(np.int64)
+            cols[:count, field] = np.where(blurred, bits & ~1, bits)
+        for side in (-1.0, 1.0):
+            ex, ey = opening.x_m + side * half * opening.axis_x, opening.y_m + side * half * opening.axis_y
+            for depth in _END_DEPTHS_M:
+                cols[count] = 0.0
+                cols[count, ak.C_X], cols[count, ak.C_Y] = ex - depth * opening.axis_y, ey + depth * opening.axis_x
+                cols[count, ak.C_OCC] = cols[count, ak.C_OCC_END] = 1.0
+                count += 1
+        return count
 
     def _held_off(self, cap: np.ndarray) -> np.ndarray:
         """Speed caps (n_dir, n_slices) with each direction's motion toward the refused opening limited so

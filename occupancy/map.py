@@ -335,7 +335,7 @@ class ObstacleMap:
         for o in self.openings:
             dx, dy = o.x_m - float(self.pose[0]), o.y_m - float(self.pose[1])
             out.append(OpeningH(c * dx + sn * dy, -sn * dx + c * dy, o.width_m, c * o.axis_x + sn * o.axis_y,
-                                -sn * o.axis_x + c * o.axis_y))
+                                -sn * o.axis_x + c * o.axis_y, o.age_s))
         return out
 
     def collision_probability(self) -> float:

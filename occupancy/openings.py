@@ -52,6 +52,8 @@ class OpeningH(NamedTuple):
     width_m: float
     axis_x: float
     axis_y: float
+    age_s: float = 0.0
+    """Since last measured."""
 
     def crossed_by(self, heading_rad: float, half_extra_m: float, within_m: float) -> bool:
         """Whether a straight line from the vehicle along heading_rad passes through the opening (its

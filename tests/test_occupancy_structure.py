@@ -124,8 +124,8 @@ def test_column_summary_gathers_every_column_of_a_dense_map_like_numpy(seed: int
     pose = random_pose(rng)
     avoidance = Avoidance(m)
     ring_half = avoidance._ring_half
-    out = avoidance._columns  # one row per column of S: nothing can be left out
-    assert len(out) == region.n_rho * region.n_psi
+    out = avoidance._columns  # one row per column of S (and a measured door's sides): nothing can be left out
+    assert len(out) >= region.n_rho * region.n_psi
     floor_z = 0.6
     count = ak.column_summary(prob, known, pose, 3.5, SLICES, floor_z, -math.inf, 0.25, 0.3, m.ring_rho, ring_half,
                               m.sector_cos, m.sector_sin, m.layer_z, out)
@@ -399,7 +399,7 @@ def test_the_column_buffer_holds_every_column_of_s() -> None:
         obstacle_map.prob[:] = 0.9  # everything occupied: every column qualifies
         avoidance = Avoidance(obstacle_map)
         count = avoidance._summarise(np.zeros(len(AvoidanceSettings().climb_offsets_mps)), math.inf)
-        assert count <= len(avoidance._columns) == region.n_rho * region.n_psi
+        assert count == region.n_rho * region.n_psi <= len(avoidance._columns)
 
 
 @pytest.mark.parametrize("seed", range(4))

@@ -200,11 +200,17 @@ def wall_with_door(door_x_m: float, half_width_m: float, region: Region = Region
     return obstacle_map
 
 
-def fly(obstacle_map: ObstacleMap, settings: AvoidanceSettings, command=(0.5, 0.0, 0.0), seconds=8.0) -> np.ndarray:
-    """The vehicle's path (odometry x, y) flying the map's own output (a perfect estimate)."""
+def fly(obstacle_map: ObstacleMap, settings: AvoidanceSettings, command=(0.5, 0.0, 0.0), seconds=8.0,
+        seen=None) -> np.ndarray:
+    """The vehicle's path (odometry x, y) flying the map's own output (a perfect estimate, no turns).
+    `seen`: an opening (start frame) measured again each frame while the vehicle is over a metre from it
+    (as the camera would, until its view no longer spans a door)."""
     avoidance = Avoidance(obstacle_map, settings)
     path = []
     for _ in range(round(seconds * 30)):
+        if seen is not None and seen[0] - obstacle_map.odometry[0] > 1.0:
+            offset = obstacle_map.pose[:2] - obstacle_map.odometry[:2]  # the grid's axes stay H's: no yaw
+            obstacle_map.openings.renew([(seen[0] + offset[0], seen[1] + offset[1], *seen[2:])])
         obstacle_map.mark_footprint_free()
         out = avoidance.step(OperatorCommand(command, 0.0), 1 / 30, 1.0).velocity_h_mps
         obstacle_map.predict(out, 0.0, 1 / 30)
@@ -255,3 +261,30 @@ def test_an_opening_the_body_cannot_pass_at_the_hard_margin_is_refused_in_the_se
     with pytest.raises(ValueError, match="opening_pass_m"):
         Avoidance(ObstacleMap(), AvoidanceSettings(opening_pass_m=0.8))
 
+
+
+def test_a_door_the_bins_blur_shut_is_flown_as_wide_as_it_was_measured():
+    # A 1.1 m door the bins remember 0.84 m wide (each side 0.13 m in: the body does not fit at its hard
+    # margin), measured 1.1 m in the depth frame: flown through. Not measured (or the rule off): stopped.
+    settings = AvoidanceSettings()
+
+    def through(measured_m: float | None, rule: bool = True) -> bool:
+        obstacle_map = wall_with_door(2.0, 0.42)
+        seen = None if measured_m is None else (2.0, 0.0, measured_m, 0.0, 1.0)
+        return fly(obstacle_map, replace(settings, opening_edges_measured=rule), seen=seen)[:, 0].max() > 2.6
+
+    assert through(1.1)
+    assert not through(None) and not through(1.1, rule=False)
+
+
+def test_what_stands_in_a_measured_door_s_middle_is_not_taken_out():
+    # Something in the middle of a door measured 1.2 m wide (a person who stepped in after it was
+    # measured): the bins there are no blur of its sides, and the vehicle stops before it.
+    region = Region()
+    obstacle_map = wall_with_door(2.0, 0.6, region)
+    c = region.centres_h()
+    post = (np.hypot(c[..., 0] - 2.0, c[..., 1]) < 0.15) & (np.abs(c[..., 2]) < 1.4)
+    obstacle_map.prob[post] = 0.95
+    obstacle_map.known[post] = 0.0
+    path = fly(obstacle_map, AvoidanceSettings(), seen=(2.0, 0.0, 1.2, 0.0, 1.0))
+    assert path[:, 0].max() < 2.0 - 0.15 - 0.35
