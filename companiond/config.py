@@ -389,6 +389,11 @@ class AvoidanceConfig(Section):
     opening_mouth_m: float = setting(_AVOID.opening_mouth_m, "In front of a passable opening, sides this far ahead "
                                      "of the body count as beside it: the vehicle goes on through rather than "
                                      "stop in the mouth.", "m", ge=0.0, le=2.0)
+    opening_edges_measured: bool = setting(_AVOID.opening_edges_measured, "In front of and inside a passable "
+                                           "opening measured in the last few seconds, the bins blurred into it "
+                                           "near its sides (at the current height) give way to its measured sides: "
+                                           "a 1.1 m door is flown as 1.1 m, not the 0.83-0.89 m the bins remember.",
+                                           "-")
     opening_hold_extra_m: float = setting(_AVOID.opening_hold_extra_m, "A refused opening is approached no nearer "
                                           "than where the camera's view spans it, plus this.", "m", ge=0.0, le=3.0)
     vertical_margin_m: float = setting(_AVOID.vertical_margin_m, "Vertical clearance above and below the body.",
