@@ -631,7 +631,7 @@ class Avoidance:
         # margin): at squeeze_mps, slowing down to it before entering.
         cap = np.minimum(cap, np.maximum(stopping_speed(self._l_squeeze, s.latency_s, s.brake_mps2), s.squeeze_mps))
         if self._hold is not None:
-            cap = self._held_off(cap)
+            cap = self._held_off(cap, self._hold)
         speeds = np.minimum(speed * self._scales[None, :, None], cap[:, None, :])  # (n_dir, n_scales, n_slices)
         feasible = (speeds > 1e-3) & allowed_dir[:, None, None] & vertical_clear[None, None, :]
         if math.hypot(self._previous_output[0], self._previous_output[1]) < s.start_speed_mps:
@@ -748,11 +748,12 @@ class Avoidance:
                 count += 1
         return count
 
-    def _held_off(self, cap: np.ndarray) -> np.ndarray:
-        """Speed caps (n_dir, n_slices) with each direction's motion toward the refused opening limited so
-        the vehicle can stop where the camera still spans it; sideways and away are not limited."""
+    def _held_off(self, cap: np.ndarray, hold: tuple[float, float, float]) -> np.ndarray:
+        """Speed caps (n_dir, n_slices) with each direction's motion toward the refused opening (its centre
+        in H and the room left toward it: `hold`) limited so the vehicle can stop where the camera still
+        spans it; sideways and away are not limited."""
         s = self.settings
-        x, y, room = self._hold
+        x, y, room = hold
         toward = (self._dir_cos * x + self._dir_sin * y) / max(math.hypot(x, y), 1e-9)
         limit = float(stopping_speed(np.array(max(room, 0.0)), s.latency_s, s.brake_mps2))
         held = np.minimum(cap, (limit / np.maximum(toward, 1e-3))[:, None])
