@@ -65,7 +65,7 @@ class RegistrationSettings:
     edge_search_px: int = 4
     """An edge point pairs with the keyframe's nearest edge of its side within this many pixels of its row."""
     opening_range_step_m: float = 0.5
-    """An opening's two sides (openings) lie at horizontal ranges from the camera within this of each
+    """An opening's two sides lie at horizontal ranges from the camera within this of each
     other: one wall's gap (0.28 m apart for a 1.1 m door seen 15 degrees off its axis), not a near
     pillar's side and the end of a wall far behind it."""
     opening_min_rows: int = 3
