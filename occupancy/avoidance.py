@@ -151,7 +151,10 @@ class AvoidanceSettings:
     """Stop this much beyond the camera's blind range from an obstacle in view."""
     floor_margin_m: float = 0.15
     """Bins within this of the floor (from the estimated ground distance) are the floor, not obstacles."""
-    goal_distance_m: float = 2.5
+    goal_distance_m: float = 3.5
+    """The way planner's goal, along the operator's direction (beyond the plan's 3 m raster: the target
+    is the reachable cell nearest it). 2.5 until session 16: with the finer sectors the plan's target
+    lay straight on at a cross wall as often as through the gap beside it (the 1.5 m zig-zag 1.53x)."""
     open_run_m: float = 2.0
     """The operator's direction is followed as it is while it is free of obstacles this far; closer,
     the way planner decides (toward a passage seen early, not at the wall)."""
