@@ -34,7 +34,7 @@ from pydantic_core import PydanticCustomError
 from companiond.control import ControlSettings
 from drivers.fc.messages import PARAM_BOUNDS, Param
 from filters.estimator import EstimatorSettings
-from occupancy.avoidance import AvoidanceSettings
+from occupancy.avoidance import AvoidanceSettings, check_opening_pass
 from occupancy.geometry import DepthCamera, Region
 from occupancy.map import BofSettings
 from occupancy.registration import RegistrationSettings
@@ -461,10 +461,7 @@ class AvoidanceConfig(Section):
 
     @model_validator(mode="after")
     def _opening_fits_the_body(self) -> AvoidanceConfig:
-        body = 2.0 * (self.body_radius_m + self.hard_margin_m)
-        if self.opening_pass_m < body:
-            raise ValueError(f"opening_pass_m ({self.opening_pass_m:g} m) is narrower than the body with its hard "
-                             f"margin on both sides ({body:g} m)")
+        check_opening_pass(self.opening_pass_m, self.body_radius_m, self.hard_margin_m)
         return self
 
     def to_settings(self) -> AvoidanceSettings:

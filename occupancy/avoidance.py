@@ -276,6 +276,15 @@ def stopping_speed(distance_m: np.ndarray, latency_s: float, brake_mps2: float) 
     return brake_mps2 * (np.sqrt(latency_s * latency_s + 2.0 * d / brake_mps2) - latency_s)
 
 
+def check_opening_pass(opening_pass_m: float, body_radius_m: float, hard_margin_m: float) -> None:
+    """ValueError where the narrowest opening flown would not let the body through at its hard margin
+    (the settings and the configuration file both ask this)."""
+    body = 2.0 * (body_radius_m + hard_margin_m)
+    if opening_pass_m < body:
+        raise ValueError(f"opening_pass_m ({opening_pass_m:g} m) is narrower than the body with its hard margin on "
+                         f"both sides ({body:g} m)")
+
+
 _END_DEPTHS_M = (-0.1, 0.0, 0.1)
 """A measured opening's side is put in at its measured end and this far either way across its wall
 (the end is a jamb's front or its back corner, whichever the camera saw)."""
@@ -331,9 +340,7 @@ class Avoidance:
         self._known_half_m = max(s.body_half_height_m - 0.5 * region.d_z_m, 0.25 * region.d_z_m)
         self._r_hard = s.body_radius_m + s.hard_margin_m
         self._r_squeeze = s.body_radius_m + max(s.squeeze_margin_m, s.hard_margin_m)
-        if s.opening_pass_m < 2.0 * self._r_hard:
-            raise ValueError(f"opening_pass_m ({s.opening_pass_m:g} m) is narrower than the body with its hard "
-                             f"margin on both sides ({2.0 * self._r_hard:g} m)")
+        check_opening_pass(s.opening_pass_m, s.body_radius_m, s.hard_margin_m)
         # Where the camera's view spans an opening w wide: w / 2 / tan(half the field of view) before it.
         self._span_per_width = 0.5 / math.tan(half_fov)
         self._mouth_m = 0.0
@@ -703,7 +710,6 @@ class Avoidance:
         command leads into (not one it passes by, a side door along a corridor) makes nothing squeezed
         (the squeeze radius is the planning radius) and holds the motion toward it off (self._hold)."""
         s = self.settings
-        self._mouth_m, self._hold, self._in_the_way, self._passable = 0.0, None, None, None
         if not s.opening_gate:
             return self._r_squeeze
         nearest, nearest_m = None, math.inf
@@ -834,7 +840,8 @@ class Avoidance:
         info = {"offset": 0.0, "scale": 0.0, "climb": 0.0, "way": 0.0, "blocked": 0.0, "free": 0.0, "known": 0.0,
                 "unknown_ahead": 0.0}
         self._search = None
-        self._in_the_way, self._hold = None, None
+        # This step's opening state (_opening_gate sets it where there is a command to judge).
+        self._mouth_m, self._hold, self._in_the_way, self._passable = 0.0, None, None, None
         if math.hypot(wanted[0], wanted[1]) > s.min_command_mps or abs(wanted[2]) > s.min_command_mps:
             passive, info = self._passive(wanted, ground_distance_m)
             if self.look.turning_to_lead():
