@@ -58,6 +58,8 @@ def setting(default: Any, description: str, unit: str, *, ge: float | None = Non
 _ScaleElement = Annotated[float, Field(ge=0.9, le=1.1)]
 _OffsetGElement = Annotated[float, Field(ge=-0.2, le=0.2)]
 _RateElement = Annotated[float, Field(ge=-0.5, le=0.5)]
+_VelocityElement = Annotated[float, Field(ge=-2.0, le=2.0)]
+Vector3Mps = tuple[_VelocityElement, _VelocityElement, _VelocityElement]
 _PositionElement = Annotated[float, Field(ge=-1.0, le=1.0)]
 _GainElement = Annotated[float, Field(gt=0.0, le=50.0)]
 Scale3 = tuple[_ScaleElement, _ScaleElement, _ScaleElement]
@@ -215,8 +217,22 @@ _AVOID = AvoidanceSettings()
 
 
 class CameraConfig(Section):
-    """The depth camera (Asus Xtion, OpenNI2): intrinsics, mounting in Q and usable range."""
+    """The depth camera (Asus Xtion, OpenNI2): where it is, its mode, intrinsics, mounting in Q and usable range."""
 
+    backend: Literal["openni2", "emulated", "disabled"] = setting(
+        "openni2", 'Where the depth frames come from: "openni2" (the Xtion, or OpenNI2\'s Dummy device by '
+        '`uri`), "emulated" (the simulator\'s camera, started with the other emulated devices), "disabled" '
+        "(no camera: the obstacle memory only ages, and the avoidance flies on what it remembers).", "-")
+    uri: str = setting("", 'OpenNI2 device URI; empty: the first device found; "Dummy": OpenNI2\'s hardware-free '
+                       "test device (320x240 at 30 Hz).", "-")
+    fps: Literal[30, 60] = setting(30, "Depth frame rate (60 only at 320x240).", "Hz")
+    colour: bool = setting(True, "Stream colour too, for the operator's video.", "-")
+    registration: bool = setting(False, "Register depth to colour in the device (30 Hz only; not every device "
+                                 "supports it: the camera then fails to open, with the reason).", "-")
+    stale_timeout_s: float = setting(1.0, "No depth frame this long: the camera counts as lost and is reopened "
+                                     "(the map keeps propagating meanwhile).", "s", ge=0.1, le=10.0)
+    openni2_dir: str = setting("", "Directory holding libOpenNI2.so and OpenNI2/Drivers; empty: Debian's "
+                               "libopenni2-0 (/usr/lib/<multiarch>).", "path")
     width: Literal[320, 640] = setting(_CAM.width, "Depth image width (QVGA or VGA).", "px")
     height: Literal[240, 480] = setting(_CAM.height, "Depth image height.", "px")
     fx: float = setting(_CAM.fx, "Focal length along x.", "px", gt=10.0, le=5000.0)
@@ -237,6 +253,10 @@ class CameraConfig(Section):
             raise ValueError(f"{self.width}x{self.height} is not a 4:3 Xtion mode (320x240 or 640x480)")
         if self.range_min_m >= self.range_max_m:
             raise ValueError("range_min_m must be below range_max_m")
+        if self.fps == 60 and self.width != 320:
+            raise ValueError("fps = 60 needs width = 320 (the Xtion's VGA runs at 30 Hz)")
+        if self.registration and self.fps != 30:
+            raise ValueError("registration works at fps = 30 only")
         return self
 
     def to_camera(self) -> DepthCamera:
@@ -471,6 +491,18 @@ class AvoidanceConfig(Section):
 _CONTROL = ControlSettings()
 
 
+class PerceptionConfig(Section):
+    """The live loop: each depth frame updates the obstacle map and re-runs the avoidance (docs/architecture.md)."""
+
+    hold_period_s: float = setting(
+        0.1, "Without a depth frame this long, the map is still propagated and the avoidance re-run on what it "
+        "remembers (camera lost or disabled), at this period.", "s", ge=0.01, le=1.0)
+    command_velocity_mps: Vector3Mps = setting(
+        (0.0, 0.0, 0.0), "The operator's command until the ground link exists: a constant velocity in the "
+        "operator's frame (x forward, y right, z down). Zero: hold, with the active repulsion only.", "m/s")
+    command_yaw_rate_radps: float = setting(0.0, "The operator's yaw rate, likewise.", "rad/s", ge=-2.0, le=2.0)
+
+
 class ControlConfig(Section):
     """The near-hovering velocity controller and the attitude command loop (companiond/control.py)."""
 
@@ -504,6 +536,8 @@ class EmulatorConfig(Section):
         "rad", "Which flow messages the emulated PX4Flow sends (OPTICAL_FLOW_RAD, OPTICAL_FLOW or both).", "-")
     start_timeout_s: float = setting(20.0, "How long to wait for the emulator to publish its ptys.", "s",
                                      ge=0.5, le=120.0)
+    scene: str = setting("", "Scenario file (docs/scenarios.md) whose obstacles the emulated camera sees; empty: "
+                         "four walls 4 m around the start.", "path")
 
 
 class FcConfig(Section):
@@ -761,5 +795,6 @@ class Config(Section):
     camera: CameraConfig = Field(default_factory=CameraConfig, description="Depth camera.")
     occupancy: OccupancyConfig = Field(default_factory=OccupancyConfig, description="Obstacle state.")
     avoidance: AvoidanceConfig = Field(default_factory=AvoidanceConfig, description="Avoidance.")
+    perception: PerceptionConfig = Field(default_factory=PerceptionConfig, description="The perception loop.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Velocity control.")
     emulator: EmulatorConfig = Field(default_factory=EmulatorConfig, description="Emulated devices.")

@@ -5,9 +5,9 @@ thread (before any device is open), start the emulator for emulated backends, op
 handshake, wait for the first IMU sample, write the configured FC parameters and read them back,
 then READY=1. A SIGTERM/SIGINT during start-up ends it at once: whatever was opened is closed, exit 0.
 
-Running: critical tasks (fc-link, emulator, control, watchdog) fail the process; restartable ones
-(px4flow, status) run under the supervisor. Stop: stop taking commands and reporting, STOPPING=1,
-command the FC to its safe state (LAND: on the ground it disarms at once, in the air it descends on
+Running: critical tasks (fc-link, emulator, control, perception, watchdog) fail the process;
+restartable ones (px4flow, camera, status) run under the supervisor. Stop: stop taking commands and
+reporting, STOPPING=1, command the FC to its safe state (LAND: on the ground it disarms at once, in the air it descends on
 its own) and wait for its status to say disarmed, then close.
 """
 
@@ -31,11 +31,15 @@ from companiond.emulated import EmulatedDevices, EmulatorError
 from companiond.estimation import EstimationService
 from companiond.instance import InstanceBusy, InstanceLock, RuntimeDirError
 from companiond.kernels import warm_up_kernels
+from companiond.perception import PerceptionInput, PerceptionLoop, PerceptionOutput
 from companiond.sdnotify import Notifier
 from companiond.supervisor import RestartPolicy, Supervisor
 from drivers.fc.link import FcLink, FcLinkError, FcLinkSettings, FcPortBusy
 from drivers.fc.messages import ArmAction, Status
 from drivers.px4flow.link import Px4FlowLink, Px4FlowLinkSettings
+from drivers.xtion.emulated_camera import EmulatedCamera, EmulatedCameraSettings
+from drivers.xtion.source import DepthSource
+from occupancy.avoidance import OperatorCommand
 
 log = logging.getLogger(__name__)
 
@@ -117,9 +121,25 @@ class Daemon:
         self.estimation = EstimationService(config.estimator.to_settings(config.fc.imu_rate_hz),
                                             imu_state.state_file(config.daemon.state_dir))
         self.reference = VelocityReference()
-        """The reference velocity the command loop flies (zero: hold, until operator input exists)."""
+        """The reference velocity the command loop flies: the avoidance's output (zero: hold)."""
+        perception = config.perception
+        self.operator_command = OperatorCommand(perception.command_velocity_mps, perception.command_yaw_rate_radps)
+        """The operator's command the avoidance bends (from config until the ground link exists)."""
+        self.camera: DepthSource | None = None
+        self.perception = PerceptionLoop(config, self.clock, self.estimation.state, lambda: self.operator_command,
+                                         self._set_reference, self._on_perception_input, self._on_perception_output)
         self._stop = asyncio.Event()
         self._stop_reason = ""
+
+    def _set_reference(self, reference: VelocityReference) -> None:
+        if self.accepting_commands:  # once stopping, the reference stays at hold
+            self.reference = reference
+
+    def _on_perception_input(self, step: PerceptionInput) -> None:
+        """Recorded before the step runs (the flight log keeps the order the loop saw)."""
+
+    def _on_perception_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
+        """Recorded when the step's reference is in force."""
 
     def request_stop(self, reason: str) -> None:
         if not self._stop.is_set():
@@ -140,8 +160,17 @@ class Daemon:
         sent = 0 if self.commands is None else self.commands.stats.sent
         return (f"fc={fc} imu={imu.rate_hz:.1f}Hz gaps={imu.gaps} lost={rx['frames_lost']} "
                 f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} cmd={sent} "
-                f"{self.estimation.summary(self.clock.monotonic_s())} "
-                f"tasks: {self.supervisor.summary() or '-'}")
+                f"{self.estimation.summary(self.clock.monotonic_s())} {self._camera_summary()} "
+                f"{self.perception.summary()} tasks: {self.supervisor.summary() or '-'}")
+
+    def _camera_summary(self) -> str:
+        if self.config.camera.backend == "disabled":
+            return "camera=disabled"
+        if self.camera is None:
+            return "camera=down"
+        stats = self.camera.stats()
+        return (f"camera=up depth={stats.depth_frames} dropped={stats.depth_dropped} gaps={stats.depth_gaps} "
+                f"rejected={stats.rejected}")
 
     def _imu_fresh(self) -> bool:
         latest = self.link.latest_imu if self.link else None
@@ -178,6 +207,30 @@ class Daemon:
             self.px4flow = link
             link.add_listener(self.estimation.on_flow)
             await link.run()
+
+    def _camera_source(self, path: str) -> DepthSource:
+        camera = self.config.camera
+        if camera.backend == "emulated":
+            return EmulatedCamera(EmulatedCameraSettings(path, camera.width, camera.height, camera.colour,
+                                                         camera.stale_timeout_s), self.clock)
+        from drivers.xtion.openni2_camera import OpenNI2Camera, OpenNI2Settings  # loads OpenNI2 only when used
+
+        return OpenNI2Camera(OpenNI2Settings(uri=camera.uri, width=camera.width, height=camera.height, fps=camera.fps,
+                                             colour=camera.colour, registration=camera.registration,
+                                             stale_timeout_s=camera.stale_timeout_s,
+                                             openni2_dir=camera.openni2_dir), self.clock)
+
+    async def _run_camera(self, path: str) -> None:
+        """One life of the camera: open, hand its frames to the perception loop, watch; raises on loss."""
+        source = self._camera_source(path)
+        async with source:
+            self.camera = source
+            self.perception.frames = source.depth
+            try:
+                await source.run()
+            finally:
+                self.perception.frames = None
+                self.camera = None
 
     async def _watchdog(self, interval_s: float, critical: list[asyncio.Task[None]]) -> None:
         """WATCHDOG=1 only while running (not stopping), every critical task alive and the IMU flowing."""
@@ -291,6 +344,7 @@ class Daemon:
         finally:
             for sig in (signal.SIGTERM, signal.SIGINT):
                 loop.remove_signal_handler(sig)
+            self.perception.close()
         if self.link is not None:
             report.fc_stats = self.link.stats()
             status = self.link.latest_status
@@ -314,7 +368,8 @@ class Daemon:
         try:
             async with asyncio.TaskGroup() as group:
                 critical = [_named(group, "fc-link", link.run()),
-                            _named(group, "control", self.commands.run())]
+                            _named(group, "control", self.commands.run()),
+                            _named(group, "perception", self.perception.run())]
                 if emulator.needed:
                     critical.append(_named(group, "emulator", emulator.run()))
                 reporting = [_named(group, "status", self.supervisor.supervise("status", self._report_status))]
@@ -322,6 +377,10 @@ class Daemon:
                 if config.px4flow.backend != "disabled":
                     others.append(_named(group, "px4flow", self.supervisor.supervise(
                         "px4flow", lambda: self._run_px4flow(flow_port))))
+                if config.camera.backend != "disabled":
+                    camera_path = emulator.ports.get("camera", config.camera.uri)
+                    others.append(_named(group, "camera", self.supervisor.supervise(
+                        "camera", lambda: self._run_camera(camera_path))))
                 if duration_s is not None:  # counted from READY, not from start-up (a cold compile takes seconds)
                     others.append(_named(group, "duration", self._stop_after(duration_s)))
                 if self.notifier.watchdog_interval_s is not None:

@@ -1,4 +1,5 @@
-"""The emulated backends: the daemon starts `companiond-sim devices` and connects to its ptys.
+"""The emulated backends: the daemon starts `companiond-sim devices` and connects to its ptys (and
+the camera's unix socket).
 
 One emulator process serves every device whose backend is "emulated", sharing one motion source,
 as the real devices share one vehicle. It is a separate process, as the flight controller is a
@@ -38,6 +39,8 @@ class EmulatedDevices:
             self.ports["fc"] = str(runtime / "fc")
         if config.px4flow.backend == "emulated":
             self.ports["px4flow"] = str(runtime / "px4flow")
+        if config.camera.backend == "emulated":
+            self.ports["camera"] = str(runtime / "camera")
         self._process: asyncio.subprocess.Process | None = None
         self.t0_monotonic_s: float | None = None
         """When the emulator's time line (and a scripted motion) started, on time.monotonic()."""
@@ -59,6 +62,14 @@ class EmulatedDevices:
                 args += ["--command-timeout-ms", str(int(config.fc.params.command_timeout_ms))]
         if "px4flow" in self.ports:
             args += ["--px4flow-link", self.ports["px4flow"]]
+        if "camera" in self.ports:
+            camera = config.camera
+            args += ["--camera-link", self.ports["camera"], "--camera-width", str(camera.width),
+                     "--camera-rate-hz", str(camera.fps)]
+            if not camera.colour:
+                args.append("--no-camera-colour")
+            if emulator.scene:
+                args += ["--scene", emulator.scene]
         return args
 
     async def __aenter__(self) -> EmulatedDevices:
@@ -81,7 +92,8 @@ class EmulatedDevices:
             raise
         self.t0_monotonic_s = ready.get("t0_monotonic_s")
         for name, port in ready["ports"].items():
-            log.info("emulated %s on %s -> %s (motion: %s)", name, port["link"], port["pty"], ready["motion"])
+            log.info("emulated %s on %s -> %s (motion: %s)", name, port["link"], port.get("pty", "unix socket"),
+                     ready["motion"])
         return self
 
     async def __aexit__(self, *exc_info: object) -> None:

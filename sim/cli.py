@@ -2,12 +2,17 @@
 
     companiond-sim devices --fc-link /tmp/companiond/fc --px4flow-link /tmp/companiond/px4flow
     companiond-sim fc --link /tmp/companiond/fc          (the flight controller alone)
+    companiond-sim devices --fc-link ... --camera-link /tmp/companiond/camera [--scene scenarios/x.toml]
 
 All devices of one process share one motion source (`--motion`): `at-rest`, or a scripted
 trajectory replayed from start-up (`hover`, `teleoperated`, or `tumble`: the vehicle turned onto
 each face in turn, for `companiond calibrate accel`). stdout carries one JSON object per
 line: first {"event": "ready", "ports": {...}}, then what the devices do (armed, disarmed,
 failsafe, param_set), and {"event": "stopped", ...} on exit.
+
+The camera (--camera-link) is a unix socket serving depth (and colour) frames of the scene
+(`--scene`, a scenario file of docs/scenarios.md, or four walls 4 m around the start) rendered
+from the same motion (sim/camera_emulator.py; wire format in drivers/xtion/stream_codec.py).
 
 With --control-stdin, stdin carries one JSON command per line, the emulator's fault-injection and
 RC-switch hooks: {"command": "arm"} / {"command": "disarm"} (as the pilot's switch would, bypassing
@@ -26,13 +31,16 @@ import sys
 import time
 
 from drivers.fc.messages import Param
+from occupancy.geometry import DepthCamera
 from sim import trajectory
+from sim.camera_emulator import CameraEmulator, CameraServeStats, serve_camera
 from sim.fc_emulator import FcEmulator, FcEmulatorSettings
 from sim.imu_model import ImuErrorModel, ImuErrors
 from sim.motion import AtRest, MotionSource, Playback
 from sim.pty_port import Device, PtyPort, serve
 from sim.px4flow_emulator import Px4FlowEmulator, Px4FlowEmulatorSettings
 from sim.px4flow_model import Px4FlowModel
+from sim.scene import SceneError
 
 MOTIONS = ("at-rest", "hover", "teleoperated", "tumble")
 
@@ -104,17 +112,28 @@ async def _run(args: argparse.Namespace) -> int:
                                    Px4FlowEmulatorSettings(args.px4flow_rate_hz, messages=args.px4flow_messages))
             ports["px4flow"] = PtyPort(args.px4flow_link)
             served.append((flow, ports["px4flow"], 1.0 / args.px4flow_rate_hz))
-        if not served:
-            print("companiond-sim: no device to serve (give --fc-link and/or --px4flow-link)", file=sys.stderr)
+        try:
+            camera = _camera(args, motion) if args.camera_link else None
+        except (OSError, ValueError, SceneError) as exc:
+            print(f"companiond-sim: camera: {exc}", file=sys.stderr)
+            return 78
+        camera_stats = CameraServeStats()
+        if not served and camera is None:
+            print("companiond-sim: no device to serve (give --fc-link, --px4flow-link and/or --camera-link)",
+                  file=sys.stderr)
             return 2
         t0 = time.monotonic()  # system-wide CLOCK_MONOTONIC: another process can place itself on this timeline
         _emit({"event": "ready", "motion": args.motion, "t0_monotonic_s": t0,
-               "ports": {name: {"pty": port.path, "link": str(port.link_path)} for name, port in ports.items()}})
+               "ports": {name: {"pty": port.path, "link": str(port.link_path)} for name, port in ports.items()}
+               | ({"camera": {"link": args.camera_link}} if camera else {})})
         if args.duration_s is not None:
             loop.call_later(args.duration_s, stop.set)
         async with asyncio.TaskGroup() as group:
             for device, port, period in served:
                 group.create_task(serve(device, port, stop, period, t0=t0), name=f"serve-{port.path}")
+            if camera is not None:
+                group.create_task(serve_camera(camera, args.camera_link, stop, args.camera_rate_hz, time.monotonic,
+                                               t0, camera_stats), name="serve-camera")
             if args.control_stdin:
                 control = group.create_task(_read_control(fc, stop), name="control-stdin")
                 await stop.wait()
@@ -123,11 +142,28 @@ async def _run(args: argparse.Namespace) -> int:
         if fc is not None:
             report.update(armed=fc.armed, rx=fc.rx_stats.as_dict(), attitude_ignored=fc.attitude_ignored)
         report["tx_bytes_dropped"] = {name: port.bytes_dropped for name, port in ports.items()}
+        if camera is not None:
+            report["camera"] = {"sent": camera_stats.sent, "dropped": camera_stats.dropped,
+                                "clients": camera_stats.clients}
         _emit(report)
     finally:
         for port in ports.values():
             port.close()
     return 0
+
+
+def _camera(args: argparse.Namespace, motion: MotionSource) -> CameraEmulator:
+    """The emulated Xtion over the scene file's obstacles present from the start (or the default room)."""
+    from sim.scene import load_scene, ned_from_scene, scene_obstacles, world_epochs, yaw_ned_from_scene
+
+    camera = DepthCamera.xtion(args.camera_width)
+    if not args.scene:
+        return CameraEmulator(motion, camera, seed=args.seed + 2, colour=args.camera_colour)
+    scene = load_scene(args.scene)
+    start = ned_from_scene(scene.start.position_m)
+    return CameraEmulator(motion, camera, world_epochs(scene_obstacles(scene))[0][1], seed=args.seed + 2,
+                          colour=args.camera_colour, start_ned_m=(float(start[0]), float(start[1]), 0.0),
+                          start_yaw_rad=yaw_ned_from_scene(scene.start.yaw_rad))
 
 
 def _common(parser: argparse.ArgumentParser) -> None:
@@ -152,10 +188,16 @@ def main(argv: list[str] | None = None) -> int:
     devices = sub.add_parser("devices", help="emulated FC and/or PX4Flow sharing one motion source")
     devices.add_argument("--fc-link", help="symlink to create for the FC's pty (the daemon's fc.port)")
     devices.add_argument("--px4flow-link", help="symlink for the PX4Flow's pty (px4flow.port)")
+    devices.add_argument("--camera-link", help="unix socket to serve the depth camera on (camera.port)")
+    devices.add_argument("--camera-width", type=int, choices=(320, 640), default=320, help="QVGA or VGA")
+    devices.add_argument("--camera-rate-hz", type=float, default=30.0)
+    devices.add_argument("--no-camera-colour", dest="camera_colour", action="store_false",
+                         help="depth only (no colour frames)")
+    devices.add_argument("--scene", help="scenario file whose obstacles the camera sees (default: a 8 m room)")
     _common(devices)
     fc = sub.add_parser("fc", help="the emulated flight controller alone")
     fc.add_argument("--link", dest="fc_link", help="symlink to create for the pty (the daemon's fc.port)")
-    fc.set_defaults(px4flow_link=None)
+    fc.set_defaults(px4flow_link=None, camera_link=None)
     _common(fc)
     args = parser.parse_args(argv)
     try:
