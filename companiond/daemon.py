@@ -7,8 +7,8 @@ then READY=1. A SIGTERM/SIGINT during start-up ends it at once: whatever was ope
 
 Running: critical tasks (fc-link, emulator, control, perception, watchdog) fail the process;
 restartable ones (px4flow, camera, status) run under the supervisor. Stop: stop taking commands and
-reporting, STOPPING=1, command the FC to its safe state (LAND: on the ground it disarms at once, in the air it descends on
-its own) and wait for its status to say disarmed, then close.
+reporting, STOPPING=1, command the FC to its safe state (LAND: on the ground it disarms at once, in
+the air it descends on its own) and wait for its status to say disarmed, then close.
 """
 
 from __future__ import annotations
