@@ -503,6 +503,39 @@ class PerceptionConfig(Section):
     command_yaw_rate_radps: float = setting(0.0, "The operator's yaw rate, likewise.", "rad/s", ge=-2.0, le=2.0)
 
 
+class FlightLogConfig(Section):
+    """The flight log (MCAP, docs/flight-log.md): raw inputs, configuration, outputs, health and events."""
+
+    enabled: bool = setting(True, "Write a flight log of every run.", "-")
+    directory: str = setting(
+        "", "Directory of the log files: empty uses $LOGS_DIRECTORY (systemd's LogsDirectory=, "
+        "/var/log/companiond); with neither, no log is written (said at start).", "path")
+    depth_every: int = setting(
+        1, "Record every n-th depth frame the map used (lossless); 1 records all, which `companiond replay` "
+        "needs to replay the map and the avoidance bit for bit; 0 records none.", "-", ge=0, le=1000)
+    max_file_mib: int = setting(256, "A file is finished and the next one begun at this size.", "MiB",
+                                ge=1, le=65536)
+    max_total_mib: int = setting(4096, "The oldest log files are deleted to keep all of them under this (0: "
+                                 "never delete).", "MiB", ge=0, le=1048576)
+    flush_period_s: float = setting(0.5, "The file is flushed at least this often: a kill -9 loses at most "
+                                    "about this much.", "s", ge=0.05, le=10.0)
+    compression: Literal["zstd", "none"] = setting("zstd", "Chunk compression (lossless).", "-")
+
+    @field_validator("directory")
+    @classmethod
+    def _directory_static(cls, value: str) -> str:
+        problem = runtime_dir_static_problem(value) if value else None
+        if problem is not None:
+            raise ValueError(problem)
+        return value
+
+    @model_validator(mode="after")
+    def _total_holds_a_file(self) -> FlightLogConfig:
+        if self.max_total_mib and self.max_total_mib < self.max_file_mib:
+            raise ValueError(f"max_total_mib ({self.max_total_mib}) is below max_file_mib ({self.max_file_mib})")
+        return self
+
+
 class ControlConfig(Section):
     """The near-hovering velocity controller and the attitude command loop (companiond/control.py)."""
 
@@ -797,4 +830,5 @@ class Config(Section):
     avoidance: AvoidanceConfig = Field(default_factory=AvoidanceConfig, description="Avoidance.")
     perception: PerceptionConfig = Field(default_factory=PerceptionConfig, description="The perception loop.")
     control: ControlConfig = Field(default_factory=ControlConfig, description="Velocity control.")
+    flight_log: FlightLogConfig = Field(default_factory=FlightLogConfig, description="The flight log.")
     emulator: EmulatorConfig = Field(default_factory=EmulatorConfig, description="Emulated devices.")

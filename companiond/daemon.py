@@ -26,12 +26,15 @@ from typing import Any, TypeVar
 from companiond import imu_state
 from companiond.clock import Clock, SystemClock, within
 from companiond.config import EX_CONFIG, Config
+from companiond.config_files import to_toml
 from companiond.control import CommandLoop, VelocityReference
 from companiond.emulated import EmulatedDevices, EmulatorError
 from companiond.estimation import EstimationService
+from companiond.flightlog import FlightLogError, FlightLogSettings
 from companiond.instance import InstanceBusy, InstanceLock, RuntimeDirError
 from companiond.kernels import warm_up_kernels
 from companiond.perception import PerceptionInput, PerceptionLoop, PerceptionOutput
+from companiond.recorder import FlightRecorder
 from companiond.sdnotify import Notifier
 from companiond.supervisor import RestartPolicy, Supervisor
 from drivers.fc.link import FcLink, FcLinkError, FcLinkSettings, FcPortBusy
@@ -126,6 +129,7 @@ class Daemon:
         self.operator_command = OperatorCommand(perception.command_velocity_mps, perception.command_yaw_rate_radps)
         """The operator's command the avoidance bends (from config until the ground link exists)."""
         self.camera: DepthSource | None = None
+        self.recorder: FlightRecorder | None = None
         self.perception = PerceptionLoop(config, self.clock, self.estimation.state, lambda: self.operator_command,
                                          self._set_reference, self._on_perception_input, self._on_perception_output)
         self._stop = asyncio.Event()
@@ -137,9 +141,36 @@ class Daemon:
 
     def _on_perception_input(self, step: PerceptionInput) -> None:
         """Recorded before the step runs (the flight log keeps the order the loop saw)."""
+        if self.recorder is not None:
+            self.recorder.on_step_input(step)
 
     def _on_perception_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
         """Recorded when the step's reference is in force."""
+        if self.recorder is not None:
+            self.recorder.on_step_output(step, output)
+
+    def _open_flight_log(self) -> FlightRecorder | None:
+        """The flight recorder, or None (disabled, no directory, or it cannot be created: said, and the
+        daemon flies on without a log)."""
+        flight_log = self.config.flight_log
+        directory = flight_log.directory or os.environ.get("LOGS_DIRECTORY", "").split(":")[0]
+        if not flight_log.enabled or not directory:
+            log.info("flight log off (%s)", "disabled" if not flight_log.enabled else
+                     "no flight_log.directory and no $LOGS_DIRECTORY")
+            return None
+        mib = 1024 * 1024
+        settings = FlightLogSettings(directory, max_file_bytes=flight_log.max_file_mib * mib,
+                                     max_total_bytes=flight_log.max_total_mib * mib or None,
+                                     flush_period_s=flight_log.flush_period_s, compression=flight_log.compression,
+                                     chunk_bytes=min(1024 * 1024, flight_log.max_file_mib * mib))
+        try:
+            recorder = FlightRecorder(settings, self.clock, flight_log.depth_every, to_toml(self.config))
+        except (FlightLogError, OSError) as exc:
+            log.warning("no flight log: %s", exc)
+            return None
+        log.info("flight log: %s", ", ".join(recorder.writer.paths()) or directory)
+        recorder.on_start(self.estimation.restored)
+        return recorder
 
     def request_stop(self, reason: str) -> None:
         if not self._stop.is_set():
@@ -161,7 +192,15 @@ class Daemon:
         return (f"fc={fc} imu={imu.rate_hz:.1f}Hz gaps={imu.gaps} lost={rx['frames_lost']} "
                 f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} cmd={sent} "
                 f"{self.estimation.summary(self.clock.monotonic_s())} {self._camera_summary()} "
-                f"{self.perception.summary()} tasks: {self.supervisor.summary() or '-'}")
+                f"{self.perception.summary()} {self._log_summary()} tasks: {self.supervisor.summary() or '-'}")
+
+    def _log_summary(self) -> str:
+        if self.recorder is None:
+            return "log=off"
+        stats = self.recorder.writer.stats()
+        lost = stats.messages_dropped_queue_full + stats.messages_lost_write_error
+        return f"log={stats.messages_written}w/{lost}lost/{stats.bytes_written / 1e6:.1f}MB" + (
+            f" log-error={stats.last_error!r}" if stats.write_errors else "")
 
     def _camera_summary(self) -> str:
         if self.config.camera.backend == "disabled":
@@ -184,6 +223,8 @@ class Daemon:
             line = self.health_line()
             log.info("%s", line)
             self.notifier.status(line)
+            if self.recorder is not None:
+                self.recorder.on_health(line)
             await self._save_offsets()
 
     async def _save_offsets(self) -> None:
@@ -206,6 +247,8 @@ class Daemon:
         async with Px4FlowLink(settings, self.clock) as link:
             self.px4flow = link
             link.add_listener(self.estimation.on_flow)
+            if self.recorder is not None:  # after the estimator's: recorded in the order it used them
+                link.add_listener(self.recorder.on_flow)
             await link.run()
 
     def _camera_source(self, path: str) -> DepthSource:
@@ -274,11 +317,17 @@ class Daemon:
         # Compile (or load) the kernels before any device is open: a cold numba compile holds the GIL
         # for long stretches, and with the link live that would starve the 500 Hz stream.
         await in_daemon_thread(warm_up_kernels)
+        self.recorder = self._open_flight_log()
+        if self.recorder is not None:
+            stack.enter_context(self.recorder)
         self.emulator = emulator = await stack.enter_async_context(EmulatedDevices(config))
         fc_port = emulator.ports.get("fc", config.fc.port)
         self.link = link = await stack.enter_async_context(FcLink(link_settings(config, fc_port), self.clock))
         link.add_imu_listener(self.estimation.on_imu)
         link.add_status_listener(self.estimation.on_status)
+        if self.recorder is not None:  # after the estimator's: recorded in the order it used them
+            link.add_imu_listener(self.recorder.on_imu)
+            link.add_status_listener(self.recorder.on_status)
         await self._connect(link)
         return link
 

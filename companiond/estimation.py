@@ -33,6 +33,9 @@ class EstimationService:
         self.offsets_file = offsets_file
         self._saved: tuple[tuple[float, ...], tuple[float, ...]] | None = None
         self._saved_at_s = -math.inf
+        self.restored: imu_state.SavedOffsets | None = None
+        """The offsets restored from the state file at start (the flight log records them: a replay
+        starts from them too)."""
         if not settings.accel_calibrated:
             log.warning("accelerometer uncalibrated: no [estimator.calibration] correction is configured; run "
                         "`companiond calibrate accel`, or set fc_calibrated = true if the FC calibrates it")
@@ -47,6 +50,7 @@ class EstimationService:
             log.info("IMU offsets: %s; learning them on the ground", why)
             return
         self.estimator.restore_offsets(saved.gyro_offset_q_radps, saved.accel_offset_q_mps2)
+        self.restored = saved
         age_h = (time.time() - saved.saved_at_unix_s) / 3600.0
         log.info("IMU offsets restored from %s (saved %.1f h ago): gyro %s rad/s, accel %s m/s^2; replaced "
                  "once learned on the ground", self.offsets_file, age_h, _fmt(saved.gyro_offset_q_radps),

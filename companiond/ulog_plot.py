@@ -53,7 +53,7 @@ def draw(log: ReplayInput, run: ReplayRun, width_px: int = WIDTH_PX, height_px: 
 
 def _panel(image: np.ndarray, box: tuple[int, int, int, int], t_range: tuple[float, float], label: str,
            flight: np.ndarray, lines: list[tuple[np.ndarray, np.ndarray, tuple[int, int, int], int]],
-           imu_t_s: np.ndarray, x_labels: bool) -> None:
+           imu_t_s: np.ndarray, x_labels: bool, unit: str = "deg") -> None:
     x0, y0, x1, y1 = box
     t0, t1 = t_range[0], max(t_range[1], t_range[0] + 1e-6)
     values = np.concatenate([v[(t >= t0) & (t <= t1) & np.isfinite(v)] for t, v, _, _ in lines])
@@ -87,7 +87,7 @@ def _panel(image: np.ndarray, box: tuple[int, int, int, int], t_range: tuple[flo
         points = np.column_stack([x_of(t[keep]), y_of(v[keep])]).round().astype(np.int32)
         cv2.polylines(image, [points], False, colour, thickness, cv2.LINE_AA)
     cv2.rectangle(image, (x0, y0), (x1, y1), _BLACK, 1)
-    cv2.putText(image, f"{label} (deg)", (x0, y0 - 8), _FONT, 0.55, _BLACK, 1, cv2.LINE_AA)
+    cv2.putText(image, f"{label} ({unit})", (x0, y0 - 8), _FONT, 0.55, _BLACK, 1, cv2.LINE_AA)
     if x_labels:
         cv2.putText(image, "time since the log's start (s)", ((x0 + x1) // 2 - 120, y1 + 38), _FONT, 0.5,
                     _BLACK, 1, cv2.LINE_AA)

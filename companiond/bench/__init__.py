@@ -19,6 +19,7 @@ GROUPS: dict[str, str] = {
     "estimator": "sim.bench.estimator",
     "occupancy": "sim.bench.occupancy",
     "px4flow": "companiond.bench.px4flow",
+    "perception": "sim.bench.perception",
 }
 
 

@@ -1,0 +1,179 @@
+"""What the daemon writes to the flight log, and in which order (docs/flight-log.md, "Topics").
+
+The raw inputs go in the order the daemon used them: every IMU sample, FC status and PX4Flow
+sample is recorded by a listener registered after the estimator's, in the same callback, and each
+perception step's inputs (the estimate it read, the operator's command, the frame's stamps, and
+the depth image itself every `depth_every` frames) are recorded at the moment they are captured,
+before the event loop can run anything else. `companiond replay` feeds them back in that order
+(the writer's sequence numbers) through the same estimator, map and avoidance and compares every
+recorded output. Around them: the configuration (in every file), the offsets the estimator started
+from, each step's outputs, the health line, and warnings and errors as events.
+
+Everything here runs on the event loop and only enqueues (a few microseconds per message); the
+writer's thread encodes images, compresses and writes (companiond/flightlog/writer.py).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import logging
+import time
+from typing import Any
+
+from companiond.clock import Clock
+from companiond.flightlog import FlightLogSettings, FlightLogWriter
+from companiond.imu_state import SavedOffsets
+from companiond.perception import PerceptionInput, PerceptionOutput
+from drivers.fc.messages import ImuSample, Status
+from drivers.px4flow.codec import FlowSample
+
+log = logging.getLogger(__name__)
+
+T_IMU = "/fc/imu"
+T_STATUS = "/fc/status"
+T_FLOW = "/px4flow/flow"
+T_DEPTH = "/camera/depth"
+T_STEP_INPUT = "/perception/input"
+T_STEP_OUTPUT = "/perception/output"
+T_START = "/estimator/start"
+T_HEALTH = "/health"
+T_EVENTS = "/events"
+
+_TOPICS = {
+    T_IMU: ("companiond.ImuSample", "Every IMU sample of the FC's sensor channel, as decoded."),
+    T_STATUS: ("companiond.Status", "Every FC status frame."),
+    T_FLOW: ("companiond.FlowSample", "Every PX4Flow sample (flow and sonar), as decoded."),
+    T_STEP_INPUT: ("companiond.PerceptionInput", "What a perception step read: the estimate, the command, "
+                   "the frame's stamps (the image itself on /camera/depth when depth_logged)."),
+    T_STEP_OUTPUT: ("companiond.PerceptionOutput", "A perception step's outputs: the reference velocity, "
+                    "the avoidance's result, the map update's counts, the collision probability."),
+    T_START: ("companiond.EstimatorStart", "The IMU offsets the estimator started from (restored or none)."),
+    T_HEALTH: ("companiond.Health", "The health line, every daemon.status_period_s."),
+    T_EVENTS: ("companiond.Event", "Warnings and errors of the daemon's log."),
+}
+
+
+def _schema(title: str, description: str) -> dict[str, Any]:
+    return {"$schema": "https://json-schema.org/draft/2020-12/schema", "title": title, "description": description,
+            "type": "object"}
+
+
+def imu_payload(sample: ImuSample) -> dict[str, Any]:
+    return {"seq": sample.seq, "t_fc_us": sample.t_fc_us, "t_rx_s": sample.t_rx_s,
+            "accel_q_mps2": sample.accel_q_mps2, "gyro_q_radps": sample.gyro_q_radps}
+
+
+def status_payload(status: Status) -> dict[str, Any]:
+    payload = dataclasses.asdict(status)
+    payload["failsafe_flags"] = int(status.failsafe_flags)
+    return payload
+
+
+def flow_payload(sample: FlowSample) -> dict[str, Any]:
+    return dataclasses.asdict(sample)
+
+
+def step_input_payload(step: PerceptionInput, depth_logged: bool) -> dict[str, Any]:
+    frame = step.frame
+    return {"t_s": step.t_s, "dt_s": step.dt_s,
+            "frame": None if frame is None else {"index": frame.index, "t_device_us": frame.t_device_us,
+                                                 "t_rx_s": frame.t_rx_s},
+            "depth_logged": depth_logged, "velocity_h_mps": step.velocity_h_mps,
+            "velocity_sigma_mps": step.velocity_sigma_mps, "yaw_rate_radps": step.yaw_rate_radps,
+            "roll_rad": step.roll_rad, "pitch_rad": step.pitch_rad, "ground_distance_m": step.ground_distance_m,
+            "command": {"velocity_h_mps": step.command.velocity_h_mps,
+                        "yaw_rate_radps": step.command.yaw_rate_radps}}
+
+
+def step_output_payload(output: PerceptionOutput) -> dict[str, Any]:
+    return {"reference": {"velocity_h_mps": output.reference.velocity_h_mps,
+                          "yaw_rate_radps": output.reference.yaw_rate_radps},
+            "result": None if output.result is None else dataclasses.asdict(output.result),
+            "update": None if output.update is None else dataclasses.asdict(output.update),
+            "collision_probability": output.collision_probability, "refused": output.refused}
+
+
+class _EventHandler(logging.Handler):
+    """Warnings and errors of the daemon's loggers, into the log (the handler only enqueues)."""
+
+    def __init__(self, recorder: FlightRecorder):
+        super().__init__(logging.WARNING)
+        self._recorder = recorder
+
+    def emit(self, record: logging.LogRecord) -> None:
+        try:
+            self._recorder.write(T_EVENTS, {"level": record.levelname, "logger": record.name,
+                                            "message": record.getMessage()})
+        except Exception:  # noqa: BLE001 - a log record must never break the code that logged it
+            self.handleError(record)
+
+
+class FlightRecorder:
+    """`with FlightRecorder(...) as recorder:`; the daemon calls its `on_*` methods."""
+
+    def __init__(self, settings: FlightLogSettings, clock: Clock, depth_every: int, config_text: str):
+        if depth_every < 0:
+            raise ValueError(f"depth_every must be >= 0, got {depth_every}")
+        self._clock = clock
+        # Message times on the daemon's monotonic clock, shifted to the epoch once (Foxglove shows dates;
+        # a wall-clock step during the flight does not bend the log's time line).
+        self._offset_ns = time.time_ns() - int(clock.monotonic_s() * 1e9)
+        self.writer = FlightLogWriter(settings, clock_wall_ns=self._now_ns)
+        for topic, (name, description) in _TOPICS.items():
+            self.writer.register_json(topic, name, _schema(name, description))
+        self.writer.attach_config(config_text)
+        self._depth_every = depth_every
+        self._frames_seen = 0
+        self._handler = _EventHandler(self)
+
+    def _now_ns(self) -> int:
+        return self._offset_ns + int(self._clock.monotonic_s() * 1e9)
+
+    def __enter__(self) -> FlightRecorder:
+        logging.getLogger().addHandler(self._handler)
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        self.close()
+
+    def close(self) -> None:
+        logging.getLogger().removeHandler(self._handler)
+        if not self.writer.close():
+            log.warning("flight log: the writer did not finish within its timeout")
+        stats = self.writer.stats()
+        log.info("flight log closed: %d messages written, %d lost, %.1f MB in %d file(s), writer CPU %.2f s",
+                 stats.messages_written, stats.messages_dropped_queue_full + stats.messages_lost_write_error,
+                 stats.bytes_written / 1e6, stats.files_opened, stats.worker_cpu_s)
+
+    def write(self, topic: str, payload: dict[str, Any]) -> None:
+        self.writer.write(topic, self._now_ns(), payload)
+
+    def on_start(self, restored: SavedOffsets | None) -> None:
+        self.write(T_START, {"restored": restored is not None,
+                             "gyro_offset_q_radps": None if restored is None else restored.gyro_offset_q_radps,
+                             "accel_offset_q_mps2": None if restored is None else restored.accel_offset_q_mps2})
+
+    def on_imu(self, sample: ImuSample) -> None:
+        self.write(T_IMU, imu_payload(sample))
+
+    def on_status(self, status: Status) -> None:
+        self.write(T_STATUS, status_payload(status))
+
+    def on_flow(self, sample: FlowSample) -> None:
+        self.write(T_FLOW, flow_payload(sample))
+
+    def on_step_input(self, step: PerceptionInput) -> None:
+        depth_logged = False
+        if step.frame is not None:
+            depth_logged = self._depth_every > 0 and self._frames_seen % self._depth_every == 0
+            self._frames_seen += 1
+            if depth_logged:  # before the input that names it: the replay has it when it needs it
+                self.writer.write_image(T_DEPTH, self._now_ns(), step.frame.depth_mm, "camera",
+                                        step.frame.t_device_us * 1000)
+        self.write(T_STEP_INPUT, step_input_payload(step, depth_logged))
+
+    def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
+        self.write(T_STEP_OUTPUT, step_output_payload(output))
+
+    def on_health(self, line: str) -> None:
+        self.write(T_HEALTH, {"line": line})

@@ -1,0 +1,290 @@
+"""`companiond replay LOG.mcap`: the recorded raw inputs through the same estimator, map and avoidance.
+
+The flight log (companiond/recorder.py) holds every IMU sample, FC status and PX4Flow sample in the
+order the daemon's estimator used them, and for each perception step the inputs it captured (the
+estimate, the operator's command, the frame's stamps and, with flight_log.depth_every = 1, every
+depth image) followed by its outputs. The replay feeds them back in the same order, with the
+recorded timestamps, to a fresh EstimationService and a fresh avoidance built by the same factory
+from the recorded configuration, and compares:
+
+- at every step input, the replayed estimate with the one the daemon captured (velocity, its
+  sigma, yaw rate, roll, pitch, ground distance);
+- at every step output, the replayed reference velocity, the avoidance's whole result, the map
+  update's counts and the collision probability with the recorded ones;
+
+bit for bit (both sides through the log's own JSON encoding, which keeps every float exact), and
+names the first divergence. With `--config`, the inputs run through the changed configuration
+instead (the replayed estimate feeds the replayed map), and the report says how the outputs moved.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from companiond import recorder as topics
+from companiond.config import Config
+from companiond.config_files import parse_config
+from companiond.estimation import EstimationService
+from companiond.flightlog import LogMessage, decode_json, encode_json, read_config, read_messages, run_files
+from companiond.perception import PerceptionInput, PerceptionOutput, build_avoidance, perception_step
+from drivers.fc.messages import FailsafeFlag, ImuSample, Status
+from drivers.px4flow.codec import FlowSample
+from drivers.xtion.frames import DepthFrame
+from occupancy.avoidance import OperatorCommand
+
+_STATE_FIELDS = ("velocity_h_mps", "velocity_sigma_mps", "yaw_rate_radps", "roll_rad", "pitch_rad",
+                 "ground_distance_m")
+
+
+class ReplayError(Exception):
+    """The log cannot be replayed (no configuration in it, an unknown format): the message says why."""
+
+
+@dataclass(frozen=True, slots=True)
+class Divergence:
+    """Where a replayed value first differs from the recorded one."""
+
+    topic: str
+    sequence: int
+    """The writer's sequence number of the recorded message."""
+    step: int
+    """The perception step (0-based) it belongs to."""
+    path: str
+    """The field, dotted (result.velocity_h_mps[0])."""
+    recorded: Any
+    replayed: Any
+
+
+@dataclass
+class ReplayReport:
+    files: list[str]
+    config_source: str
+    """"log" (the recorded configuration) or the --config path."""
+    counts: dict[str, int] = field(default_factory=dict)
+    steps: int = 0
+    steps_with_frames: int = 0
+    estimates_compared: int = 0
+    outputs_compared: int = 0
+    map_replayed: bool = True
+    """False when depth frames were not all recorded (flight_log.depth_every > 1): then only the
+    estimate is compared, and the map and the avoidance are not replayed past the first missing frame."""
+    first_divergence: Divergence | None = None
+    estimate_diverged_steps: int = 0
+    output_diverged_steps: int = 0
+    truncated: bool = False
+    reference_t_s: list[float] = field(default_factory=list)
+    reference_recorded: list[tuple[float, float, float]] = field(default_factory=list)
+    reference_replayed: list[tuple[float, float, float]] = field(default_factory=list)
+
+    @property
+    def identical(self) -> bool:
+        return self.first_divergence is None and self.map_replayed and self.outputs_compared > 0
+
+
+def _bits_equal(a: Any, b: Any) -> bool:
+    if isinstance(a, float) and isinstance(b, float):
+        return a == b and math.copysign(1.0, a) == math.copysign(1.0, b) or (math.isnan(a) and math.isnan(b))
+    return type(a) is type(b) and a == b
+
+
+def first_difference(recorded: Any, replayed: Any, path: str = "") -> tuple[str, Any, Any] | None:
+    """The first field (dotted path) where two decoded JSON values differ, bit for bit; None if none."""
+    if isinstance(recorded, dict) and isinstance(replayed, dict):
+        for key in list(recorded) + [k for k in replayed if k not in recorded]:
+            if key not in recorded or key not in replayed:
+                return (f"{path}.{key}".lstrip("."), recorded.get(key), replayed.get(key))
+            found = first_difference(recorded[key], replayed[key], f"{path}.{key}")
+            if found is not None:
+                return found
+        return None
+    if isinstance(recorded, list) and isinstance(replayed, list):
+        if len(recorded) != len(replayed):
+            return (path.lstrip("."), recorded, replayed)
+        for i, (a, b) in enumerate(zip(recorded, replayed, strict=True)):
+            found = first_difference(a, b, f"{path}[{i}]")
+            if found is not None:
+                return found
+        return None
+    return None if _bits_equal(recorded, replayed) else (path.lstrip("."), recorded, replayed)
+
+
+def _as_logged(payload: dict[str, Any]) -> dict[str, Any]:
+    """A replayed payload as the log would hold it (tuples as lists, the same float text)."""
+    return decode_json(encode_json(payload))
+
+
+def load_logged_config(files: Sequence[str]) -> Config:
+    text = read_config(files[0])
+    if text is None:
+        raise ReplayError(f"{files[0]}: no configuration recorded in the log")
+    try:
+        return parse_config(tomllib.loads(text), f"{files[0]} (recorded configuration)")
+    except (tomllib.TOMLDecodeError, ValueError) as exc:
+        raise ReplayError(f"{files[0]}: the recorded configuration does not load here: {exc}") from None
+
+
+def imu_sample(p: dict[str, Any]) -> ImuSample:
+    return ImuSample(p["seq"], p["t_fc_us"], p["t_rx_s"], tuple(p["accel_q_mps2"]), tuple(p["gyro_q_radps"]))
+
+
+def status_frame(p: dict[str, Any]) -> Status:
+    return Status(**{**p, "failsafe_flags": FailsafeFlag(p["failsafe_flags"])})
+
+
+def flow_sample(p: dict[str, Any]) -> FlowSample:
+    rate = p["rate_q_per_s"]
+    return FlowSample(**{**p, "rate_q_per_s": None if rate is None else tuple(rate)})
+
+
+def _messages(files: Sequence[str], report: ReplayReport) -> Iterator[LogMessage]:
+    for message in read_messages(files):
+        report.counts[message.topic] = report.counts.get(message.topic, 0) + 1
+        yield message
+
+
+class Replay:
+    """One pass over a run's files; `run()` returns the report."""
+
+    def __init__(self, path: str, config: Config | None = None, config_source: str = "log"):
+        self.files = run_files(path) or [path]
+        self.config = config or load_logged_config(self.files)
+        self.report = ReplayReport(self.files, config_source)
+        self.compare = config is None
+        self.estimation = EstimationService(self.config.estimator.to_settings(self.config.fc.imu_rate_hz), None)
+        self.avoidance = build_avoidance(self.config)
+        self._depth: dict[int, np.ndarray] = {}
+        self._pending: tuple[PerceptionInput, PerceptionOutput | None] | None = None
+
+    def _diverged(self, message: LogMessage, found: tuple[str, Any, Any]) -> None:
+        if self.report.first_divergence is None:
+            path, recorded, replayed = found
+            self.report.first_divergence = Divergence(message.topic, message.sequence, self.report.steps - 1, path,
+                                                      recorded, replayed)
+
+    def _step_input(self, message: LogMessage) -> None:
+        p, report = message.payload, self.report
+        report.steps += 1
+        state = self.estimation.state()
+        sigma = state.velocity_sigma_h_mps
+        replayed = {"velocity_h_mps": state.velocity_h_mps, "velocity_sigma_mps": max(sigma[0], sigma[1]),
+                    "yaw_rate_radps": state.yaw_rate_radps, "roll_rad": state.roll_rad, "pitch_rad": state.pitch_rad,
+                    "ground_distance_m": state.ground_distance_m}
+        if self.compare:
+            report.estimates_compared += 1
+            found = first_difference({k: p[k] for k in _STATE_FIELDS}, _as_logged(replayed))
+            if found is not None:
+                report.estimate_diverged_steps += 1
+                self._diverged(message, (f"estimate.{found[0]}", found[1], found[2]))
+        frame = None
+        if p["frame"] is not None:
+            report.steps_with_frames += 1
+            depth = self._depth.pop(p["frame"]["t_device_us"], None) if p["depth_logged"] else None
+            if depth is None:
+                report.map_replayed = False
+            else:
+                frame = DepthFrame(depth, p["frame"]["t_device_us"], p["frame"]["t_rx_s"], p["frame"]["index"])
+        self._depth.clear()
+        command = OperatorCommand(tuple(p["command"]["velocity_h_mps"]), p["command"]["yaw_rate_radps"])
+        # With the recorded configuration the replayed estimate is the recorded one (compared above);
+        # with another, it is what that configuration estimates, and the map flies on it.
+        step = PerceptionInput(p["t_s"], p["dt_s"], frame, state.velocity_h_mps, max(sigma[0], sigma[1]),
+                               state.yaw_rate_radps, state.roll_rad, state.pitch_rad, state.ground_distance_m,
+                               command)
+        output = perception_step(self.avoidance, step) if report.map_replayed else None
+        self._pending = (step, output)
+
+    def _step_output(self, message: LogMessage) -> None:
+        report = self.report
+        if self._pending is None:
+            return  # the log began between a step's input and its output
+        step, output = self._pending
+        self._pending = None
+        if output is None:
+            return
+        replayed = _as_logged(topics.step_output_payload(output))
+        report.reference_t_s.append(step.t_s)
+        report.reference_recorded.append(tuple(message.payload["reference"]["velocity_h_mps"]))
+        report.reference_replayed.append(tuple(replayed["reference"]["velocity_h_mps"]))
+        if self.compare:
+            report.outputs_compared += 1
+            found = first_difference(message.payload, replayed)
+            if found is not None:
+                report.output_diverged_steps += 1
+                self._diverged(message, found)
+
+    def run(self) -> ReplayReport:
+        service = self.estimation
+        for message in _messages(self.files, self.report):
+            topic, p = message.topic, message.payload
+            if topic == topics.T_IMU:
+                service.on_imu(imu_sample(p))
+            elif topic == topics.T_STATUS:
+                service.on_status(status_frame(p))
+            elif topic == topics.T_FLOW:
+                service.on_flow(flow_sample(p))
+            elif topic == topics.T_DEPTH and message.image is not None:
+                stamp = message.image_timestamp_ns
+                if stamp is not None:
+                    self._depth[stamp // 1000] = message.image
+            elif topic == topics.T_STEP_INPUT:
+                self._step_input(message)
+            elif topic == topics.T_STEP_OUTPUT:
+                self._step_output(message)
+            elif topic == topics.T_START and p["restored"]:
+                service.estimator.restore_offsets(tuple(p["gyro_offset_q_radps"]), tuple(p["accel_offset_q_mps2"]))
+        return self.report
+
+
+def format_report(report: ReplayReport) -> str:
+    lines = [f"replay of {len(report.files)} file(s): {', '.join(report.files)}",
+             f"configuration: {report.config_source}",
+             "messages: " + ", ".join(f"{topic} {n}" for topic, n in sorted(report.counts.items())),
+             f"perception steps: {report.steps} ({report.steps_with_frames} with a depth frame)"]
+    if not report.map_replayed:
+        lines.append("map and avoidance: NOT replayed (depth frames were decimated: flight_log.depth_every > 1); "
+                     "the estimate alone is compared")
+    if report.config_source == "log":
+        lines.append(f"compared bit for bit: {report.estimates_compared} estimates, {report.outputs_compared} "
+                     f"step outputs; diverged: {report.estimate_diverged_steps} estimates, "
+                     f"{report.output_diverged_steps} outputs")
+        d = report.first_divergence
+        if d is None:
+            lines.append("IDENTICAL: every replayed output matches the recorded one bit for bit"
+                         if report.identical else "nothing diverged, but the map was not replayed")
+        else:
+            lines.append(f"FIRST DIVERGENCE at step {d.step} ({d.topic}, sequence {d.sequence}): {d.path}: "
+                         f"recorded {d.recorded!r}, replayed {d.replayed!r}")
+    elif report.reference_recorded:
+        recorded, replayed = np.asarray(report.reference_recorded), np.asarray(report.reference_replayed)
+        diff = np.linalg.norm(replayed[:, :2] - recorded[:, :2], axis=1)
+        speed_rec, speed_new = np.linalg.norm(recorded[:, :2], axis=1), np.linalg.norm(replayed[:, :2], axis=1)
+        lines += [f"reference velocity (horizontal) against the recorded flight over {len(diff)} steps:",
+                  f"  differs in {np.count_nonzero(diff > 1e-12)} steps; |difference| mean {diff.mean():.4f} m/s, "
+                  f"p95 {np.percentile(diff, 95):.4f}, max {diff.max():.4f}",
+                  f"  mean speed recorded {speed_rec.mean():.4f} m/s, replayed {speed_new.mean():.4f} m/s"]
+    return "\n".join(lines)
+
+
+def main(path: str, config: Config | None, config_source: str, plot_path: str | None = None) -> int:
+    """Exit 0 when identical (or, with a changed configuration, replayed); 1 on a divergence; 2 when
+    the log cannot be replayed."""
+    try:
+        report = Replay(path, config, config_source).run()
+    except (ReplayError, OSError, ValueError) as exc:
+        print(f"companiond replay: {exc}")
+        return 2
+    print(format_report(report))
+    if plot_path and report.reference_recorded:
+        from companiond.replay_plot import write_reference_plot
+
+        write_reference_plot(plot_path, report)
+        print(f"plot: {plot_path}")
+    if config is None:
+        return 0 if report.identical else 1
+    return 0
