@@ -4,7 +4,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed-$(shell cat pyproject.toml | cksum | cut -d' ' -f1)
 
-.PHONY: demo lint test bench scenarios check-config docs clean
+.PHONY: demo lint test openni2-runtime bench scenarios check-config docs clean
 
 $(STAMP): pyproject.toml
 	@echo "installing companiond and its dependencies into $(VENV) (first use, or pyproject.toml changed)"
@@ -23,8 +23,20 @@ lint: $(STAMP)
 
 # Two workers, a whole file each: most of the suite waits on real-time emulators, and the tests of one file
 # share their fixtures and ports.
-test: $(STAMP) lint
+test: $(STAMP) lint openni2-runtime
 	$(BIN)/python -m pytest -q -n 2 --dist loadfile
+
+# The OpenNI2 tests (tests/test_xtion_openni2.py) run real OpenNI2 on Debian's libopenni2-0 and its Dummy device.
+# Installed where make may (root, apt-get); otherwise, or if the install fails, those tests skip and say why.
+openni2-runtime:
+	@if ls /usr/lib/*/libOpenNI2.so.0 >/dev/null 2>&1; then :; \
+	elif [ "$$(id -u)" = 0 ] && command -v apt-get >/dev/null 2>&1; then \
+		echo "installing Debian's libopenni2-0 for the OpenNI2 tests"; \
+		(apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libopenni2-0) || \
+			echo "could not install libopenni2-0: the OpenNI2 tests will skip"; \
+	else \
+		echo "libopenni2-0 is not installed (as root: apt-get install libopenni2-0): the OpenNI2 tests will skip"; \
+	fi
 
 bench: $(STAMP)
 	$(BIN)/companiond bench

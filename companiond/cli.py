@@ -5,6 +5,9 @@
     companiond bench [--json] [--only GROUP]
     companiond calibrate accel (--config PATH [--out CSV] | --fit CSV) [--write CONFIG]
     companiond replay-ulog LOG.ulg [--config PATH] [--json] [--plot PNG | --no-plot]
+    companiond replay LOG.mcap [--config PATH] [--plot PNG]
+    companiond log info LOG.mcap|DIR [--run]
+    companiond log export LOG.mcap [--topic T ...] OUT [--run]
 """
 
 from __future__ import annotations
@@ -115,6 +118,25 @@ def _cmd_replay_ulog(args: argparse.Namespace) -> int:
     return replay_main(args.log, config, as_json=args.json, plot_path=plot)
 
 
+def _cmd_replay(args: argparse.Namespace) -> int:
+    config = None
+    if args.config is not None:
+        config = load_or_report(args.config)
+        if config is None:
+            return EX_CONFIG
+    from companiond.replay import main as replay_main
+
+    return replay_main(args.log, config, args.config or "log", plot_path=args.plot)
+
+
+def _cmd_log(args: argparse.Namespace) -> int:
+    from companiond.flightlog import main_export, main_info
+
+    if args.action == "info":
+        return main_info(args.log, sys.stdout, run=args.run, err=sys.stderr)
+    return main_export(args.log, args.topic or [], args.out, run=args.run)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="companiond", description="On-board daemon of a teleoperated quadrotor.")
     sub = parser.add_subparsers(dest="command", required=True)
@@ -169,6 +191,31 @@ def main(argv: Sequence[str] | None = None) -> int:
                       "<log stem>-attitude.png in the current directory)")
     plot.add_argument("--no-plot", action="store_true", help="draw no plot")
     replay_ulog.set_defaults(func=_cmd_replay_ulog)
+
+    replay = sub.add_parser(
+        "replay", help="feed a flight log's raw inputs through the estimator, map and avoidance again",
+        description="Replay a companiond flight log (MCAP; all files of its run) with the recorded timestamps "
+                    "through the same estimator, map and avoidance, and say whether every output matches the "
+                    "recorded one bit for bit (exit 0) or where it first diverges (exit 1). With --config, run "
+                    "the inputs through that configuration instead and report how the outputs change. Exit 2: "
+                    "the log cannot be replayed. See docs/flight-log.md.")
+    replay.add_argument("log", help="a .mcap file of the run (the others of its run are found beside it)")
+    replay.add_argument("--config", help="a changed configuration to replay through (default: the recorded one)")
+    replay.add_argument("--plot", metavar="PNG", help="with --config: draw the recorded and the replayed "
+                        "reference velocity")
+    replay.set_defaults(func=_cmd_replay)
+
+    log_command = sub.add_parser("log", help="a flight log's summary, or its topics as CSV")
+    log_sub = log_command.add_subparsers(dest="action", required=True)
+    info = log_sub.add_parser("info", help="duration, topics, rates, gaps (a directory: its runs)")
+    info.add_argument("log", help=".mcap file or a directory of them")
+    info.add_argument("--run", action="store_true", help="all files of the file's run")
+    export = log_sub.add_parser("export", help="CSV of chosen topics (one file per topic)")
+    export.add_argument("log", help=".mcap file")
+    export.add_argument("out", help="a directory (one CSV per topic), a .csv file (one topic) or - (stdout)")
+    export.add_argument("--topic", action="append", help="a topic to export (repeatable; default: all)")
+    export.add_argument("--run", action="store_true", help="all files of the file's run")
+    log_command.set_defaults(func=_cmd_log)
 
     args = parser.parse_args(argv)
     if args.command == "run":

@@ -31,7 +31,7 @@ from companiond import recorder as topics
 from companiond.config import Config
 from companiond.config_files import parse_config
 from companiond.estimation import EstimationService
-from companiond.flightlog import LogMessage, decode_json, encode_json, read_config, read_messages, run_files
+from companiond.flightlog import LogMessage, LogReader, decode_json, encode_json, read_config, run_files
 from companiond.perception import PerceptionInput, PerceptionOutput, build_avoidance, perception_step
 from drivers.fc.messages import FailsafeFlag, ImuSample, Status
 from drivers.px4flow.codec import FlowSample
@@ -143,9 +143,14 @@ def flow_sample(p: dict[str, Any]) -> FlowSample:
 
 
 def _messages(files: Sequence[str], report: ReplayReport) -> Iterator[LogMessage]:
-    for message in read_messages(files):
-        report.counts[message.topic] = report.counts.get(message.topic, 0) + 1
-        yield message
+    """The run's messages in file order (= the order the daemon enqueued them); a file cut short is
+    read up to its last complete chunk (report.truncated)."""
+    for path in files:
+        with LogReader(path) as reader:
+            for message in reader.messages():
+                report.counts[message.topic] = report.counts.get(message.topic, 0) + 1
+                yield message
+            report.truncated |= bool(reader.truncated)
 
 
 class Replay:
@@ -246,6 +251,8 @@ def format_report(report: ReplayReport) -> str:
              f"configuration: {report.config_source}",
              "messages: " + ", ".join(f"{topic} {n}" for topic, n in sorted(report.counts.items())),
              f"perception steps: {report.steps} ({report.steps_with_frames} with a depth frame)"]
+    if report.truncated:
+        lines.append("the log is cut short (no footer): replayed up to its last complete chunk")
     if not report.map_replayed:
         lines.append("map and avoidance: NOT replayed (depth frames were decimated: flight_log.depth_every > 1); "
                      "the estimate alone is compared")

@@ -1,0 +1,188 @@
+"""A recorded flight replays bit for bit: the daemon, unmodified, flies the emulated FC, PX4Flow and
+camera and writes its flight log; `companiond replay` feeds the log's raw inputs back through the
+same estimator, map and avoidance and must reproduce every recorded output exactly, name the first
+divergence when an input was changed, read a log cut short, and say when the map cannot be replayed."""
+
+from __future__ import annotations
+
+import math
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from companiond import recorder as topics
+from companiond.flightlog import FlightLogSettings, FlightLogWriter, read_config, read_messages, summary
+from companiond.replay import Replay, first_difference
+
+ROOT = Path(__file__).resolve().parent.parent
+pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
+
+
+@pytest.fixture(scope="module")
+def flight(tmp_path_factory) -> tuple[Path, str]:
+    """(the log file, the daemon's stderr) of a 5 s flight through the door scene with a 0.3 m/s command."""
+    tmp = tmp_path_factory.mktemp("flight")
+    config = tmp / "companiond.toml"
+    config.write_text(f"""
+[daemon]
+status_period_s = 0.5
+shutdown_timeout_s = 1.0
+runtime_dir = "{tmp / 'run'}"
+[fc]
+backend = "emulated"
+[px4flow]
+backend = "emulated"
+[camera]
+backend = "emulated"
+[emulator]
+motion = "teleoperated"
+scene = "{ROOT / 'scenarios' / 'door_1_2_0deg.toml'}"
+[perception]
+command_velocity_mps = [0.3, 0.0, 0.0]
+[flight_log]
+directory = "{tmp / 'logs'}"
+flush_period_s = 0.2
+""")
+    daemon = subprocess.run([sys.executable, "-m", "companiond", "run", "--config", str(config), "--duration-s", "5"],
+                            cwd=ROOT, capture_output=True, text=True, timeout=90)
+    assert daemon.returncode == 0, daemon.stderr
+    logs = sorted((tmp / "logs").glob("*.mcap"))
+    assert len(logs) == 1, logs
+    return logs[0], daemon.stderr
+
+
+def _rewrite(source: Path, target_dir: Path, change) -> Path:
+    """A copy of the log through the writer, each message passed through change(message) -> payload | None."""
+    writer = FlightLogWriter(FlightLogSettings(str(target_dir)))
+    names = {topic: name for topic, (name, _) in topics._TOPICS.items()}
+    for topic, name in names.items():
+        writer.register_json(topic, name, {"type": "object"})
+    writer.attach_config(read_config(source) or "")
+    for message in read_messages([str(source)]):
+        payload = change(message)
+        if payload is None:
+            continue
+        if message.image is not None:
+            writer.write_image(message.topic, message.log_time_ns, message.image, "camera",
+                               message.image_timestamp_ns or 0)
+        else:
+            writer.write(message.topic, message.log_time_ns, payload)
+    writer.close()
+    return Path(writer.paths()[0])
+
+
+def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_input(flight):
+    path, stderr = flight
+    log = summary([str(path)])
+    counts = {t.topic: t.message_count for t in log.topics}
+    rates = {t.topic: t.rate_hz or 0.0 for t in log.topics}
+    assert 480 <= rates[topics.T_IMU] <= 520
+    assert 45 <= rates[topics.T_FLOW] <= 55
+    assert 25 <= rates[topics.T_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz
+    assert abs(counts[topics.T_STEP_INPUT] - counts[topics.T_STEP_OUTPUT]) <= 1
+    assert counts[topics.T_DEPTH] >= 100 and counts[topics.T_HEALTH] >= 5
+    assert read_config(path) is not None and 'backend = "emulated"' in read_config(path)
+    assert "camera=up" in stderr and "map: frames=" in stderr and "log=" in stderr
+
+
+def test_a_recorded_flight_replays_bit_for_bit(flight):
+    path, _ = flight
+    report = Replay(str(path)).run()
+    assert report.first_divergence is None, report.first_divergence
+    assert report.identical and report.map_replayed
+    assert report.steps_with_frames >= 100 and report.outputs_compared >= 100
+    assert report.estimates_compared == report.steps
+
+
+def test_the_replay_command_says_identical_and_exits_0(flight):
+    path, _ = flight
+    done = subprocess.run([sys.executable, "-m", "companiond", "replay", str(path)], cwd=ROOT, capture_output=True,
+                          text=True, timeout=120)
+    assert done.returncode == 0, done.stdout + done.stderr
+    assert "IDENTICAL" in done.stdout
+
+
+def test_a_changed_imu_sample_is_named_as_the_first_divergence(flight, tmp_path):
+    path, _ = flight
+    seen = {"imu": 0}
+
+    def nudge(message):
+        if message.topic == topics.T_IMU:
+            seen["imu"] += 1
+            if seen["imu"] == 1500:  # well into the flight: accel x by a micro-g
+                p = dict(message.payload)
+                p["accel_q_mps2"] = [p["accel_q_mps2"][0] + 1e-5, *p["accel_q_mps2"][1:]]
+                return p
+        return message.payload
+
+    report = Replay(str(_rewrite(path, tmp_path, nudge))).run()
+    d = report.first_divergence
+    assert d is not None and d.topic == topics.T_STEP_INPUT and d.path.startswith("estimate.")
+    assert not report.identical
+
+
+def test_a_log_cut_short_replays_up_to_its_last_complete_chunk(flight, tmp_path):
+    path, _ = flight
+    data = path.read_bytes()
+    cut = tmp_path / "companiond-20260101T000000Z-000.mcap"
+    cut.write_bytes(data[: int(len(data) * 0.6)])
+    report = Replay(str(cut)).run()
+    assert report.truncated
+    assert report.first_divergence is None and report.identical
+    assert 20 <= report.steps < Replay(str(path)).run().steps
+
+
+def test_without_every_depth_frame_only_the_estimate_is_compared(flight, tmp_path):
+    path, _ = flight
+    kept = {"depth": 0}
+
+    def decimate(message):
+        if message.topic == topics.T_DEPTH:
+            kept["depth"] += 1
+            return None if kept["depth"] % 2 else message.payload
+        if message.topic == topics.T_STEP_INPUT and message.payload["frame"] is not None:
+            return message.payload  # still names its frame as logged: the image is missing for half
+        return message.payload
+
+    report = Replay(str(_rewrite(path, tmp_path, decimate))).run()
+    assert not report.map_replayed and not report.identical
+    assert report.estimates_compared == report.steps and report.estimate_diverged_steps == 0
+
+
+def test_a_changed_configuration_replays_and_reports_the_change(flight, tmp_path):
+    path, _ = flight
+    from companiond.config_files import load_config
+
+    text = (read_config(path) or "").replace("max_speed_xy_mps = 1.0", "max_speed_xy_mps = 0.1")
+    assert "max_speed_xy_mps = 0.1" in text
+    changed = tmp_path / "changed.toml"
+    changed.write_text(text)
+    report = Replay(str(path), load_config(changed), str(changed)).run()
+    assert report.outputs_compared == 0 and len(report.reference_replayed) >= 100
+    fastest = max(abs(v[0]) + abs(v[1]) for v in report.reference_replayed)
+    assert fastest <= 0.1 * 2 ** 0.5 + 1e-9
+
+
+def test_first_difference_is_bit_exact():
+    assert first_difference({"a": [1.0, 2.0]}, {"a": [1.0, 2.0]}) is None
+    assert first_difference({"a": 0.0}, {"a": -0.0}) == ("a", 0.0, -0.0)
+    assert first_difference({"a": float("nan")}, {"a": float("nan")}) is None
+    assert first_difference({"a": [1.0, 2.0]}, {"a": [1.0, math.nextafter(2.0, 3.0)]})[0] == "a[1]"
+    assert first_difference({"a": 1}, {"a": 1.0}) == ("a", 1, 1.0)
+    assert first_difference({"a": 1}, {"b": 1})[0] == "a"
+
+
+def test_no_log_directory_means_no_log_and_the_daemon_flies_on(tmp_path):
+    env = {k: v for k, v in os.environ.items() if k != "LOGS_DIRECTORY"}
+    from companiond.config import Config
+    from companiond.daemon import Daemon
+
+    os.environ.pop("LOGS_DIRECTORY", None)
+    try:
+        assert Daemon(Config())._open_flight_log() is None
+    finally:
+        os.environ.clear()
+        os.environ.update(env)
