@@ -1,0 +1,75 @@
+"""The daemon's camera task with each backend: the real OpenNI2 code path on its Dummy device, and no
+camera at all. In both the perception loop runs, and the daemon flies on: a camera is restartable."""
+
+from __future__ import annotations
+
+import re
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def _run(tmp_path: Path, camera: str, seconds: float = 4.0) -> str:
+    config = tmp_path / "companiond.toml"
+    config.write_text(f"""
+[daemon]
+status_period_s = 0.5
+shutdown_timeout_s = 1.0
+runtime_dir = "{tmp_path / 'run'}"
+[fc]
+backend = "emulated"
+[px4flow]
+backend = "emulated"
+[camera]
+{camera}
+[flight_log]
+enabled = false
+""")
+    done = subprocess.run([sys.executable, "-m", "companiond", "run", "--config", str(config), "--duration-s",
+                           str(seconds)], cwd=ROOT, capture_output=True, text=True, timeout=90)
+    assert done.returncode == 0, done.stderr
+    return done.stderr
+
+
+def _last_health(stderr: str) -> str:
+    lines = [line for line in stderr.splitlines() if " map: frames=" in line]
+    assert lines, stderr
+    return lines[-1]
+
+
+def test_the_daemon_maps_from_openni2s_dummy_device(tmp_path):
+    pytest.importorskip("openni", reason="needs the openni bindings")
+    from drivers.xtion.openni2_camera import find_runtime
+    from drivers.xtion.source import CameraError
+
+    try:
+        runtime = find_runtime()
+    except CameraError as exc:
+        pytest.skip(f"no OpenNI2 runtime: {exc}")
+    if not any(runtime.drivers.glob("libDummyDevice.so*")):
+        pytest.skip("no Dummy driver in the OpenNI2 runtime")
+    stderr = _run(tmp_path, 'backend = "openni2"\nuri = "Dummy"\ncolour = true')
+    health = _last_health(stderr)
+    frames = int(re.search(r"map: frames=(\d+)", health).group(1))
+    depth = int(re.search(r"camera=up depth=(\d+)", health).group(1))
+    assert depth >= 60 and frames >= 60, health  # 30 Hz for the seconds after READY
+    assert "rejected=0" in health and "camera=running/0r" in health
+
+
+def test_without_a_camera_the_map_still_steps_and_the_daemon_flies_on(tmp_path):
+    stderr = _run(tmp_path, 'backend = "disabled"', seconds=2.0)
+    health = _last_health(stderr)
+    assert "camera=disabled" in health and "map: frames=0" in health
+    holds = int(re.search(r"holds=(\d+)", health).group(1))
+    assert holds >= 10  # every hold_period_s (0.1 s)
+
+
+def test_a_camera_that_cannot_open_is_retried_and_does_not_stop_the_daemon(tmp_path):
+    stderr = _run(tmp_path, 'backend = "openni2"\nuri = "no-such-device"\nopenni2_dir = "/nonexistent"', seconds=2.0)
+    health = _last_health(stderr)
+    assert "camera=down" in health and re.search(r"camera=backoff/\d+r", health), health
+    assert "task camera failed" in stderr
