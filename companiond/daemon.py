@@ -16,6 +16,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import os
 import signal
 import threading
@@ -53,6 +54,8 @@ EXIT_BUSY = 75
 touched; systemd may retry later (the other instance may have gone by then)."""
 
 T = TypeVar("T")
+REFERENCE_STALE_S = 0.5
+"""A reference older than this is not flown (hold instead): see Daemon._fresh_reference."""
 
 
 @dataclass
@@ -125,6 +128,9 @@ class Daemon:
                                             imu_state.state_file(config.daemon.state_dir))
         self.reference = VelocityReference()
         """The reference velocity the command loop flies: the avoidance's output (zero: hold)."""
+        self._reference_at_s = -math.inf
+        self.stale_references = 0
+        """Commands computed while the reference was older than REFERENCE_STALE_S (flown as hold)."""
         perception = config.perception
         self.operator_command = OperatorCommand(perception.command_velocity_mps, perception.command_yaw_rate_radps)
         """The operator's command the avoidance bends (from config until the ground link exists)."""
@@ -138,6 +144,16 @@ class Daemon:
     def _set_reference(self, reference: VelocityReference) -> None:
         if self.accepting_commands:  # once stopping, the reference stays at hold
             self.reference = reference
+            self._reference_at_s = self.clock.monotonic_s()
+
+    def _fresh_reference(self) -> VelocityReference:
+        """The avoidance's reference while it is fresh; hold once the perception loop has not renewed it
+        for REFERENCE_STALE_S (it steps at least every hold_period_s: older means it is stuck, and an old
+        reference may lead where the map has since seen an obstacle)."""
+        if self.clock.monotonic_s() - self._reference_at_s <= REFERENCE_STALE_S:
+            return self.reference
+        self.stale_references += 1
+        return VelocityReference()
 
     def _on_perception_input(self, step: PerceptionInput) -> None:
         """Recorded before the step runs (the flight log keeps the order the loop saw)."""
@@ -189,8 +205,9 @@ class Daemon:
         battery = "?" if status is None else f"{status.battery_v:.2f}V"
         failsafe = "" if status is None or not status.failsafe_flags else f" failsafe={status.failsafe_flags!r}"
         sent = 0 if self.commands is None else self.commands.stats.sent
+        stale = f" stale-ref={self.stale_references}" if self.stale_references else ""
         return (f"fc={fc} imu={imu.rate_hz:.1f}Hz gaps={imu.gaps} lost={rx['frames_lost']} "
-                f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} cmd={sent} "
+                f"crc={rx['crc_errors']} armed={armed} battery={battery}{failsafe} cmd={sent}{stale} "
                 f"{self.estimation.summary(self.clock.monotonic_s())} {self._camera_summary()} "
                 f"{self.perception.summary()} {self._log_summary()} tasks: {self.supervisor.summary() or '-'}")
 
@@ -409,7 +426,7 @@ class Daemon:
         assert emulator is not None
         flow_port = emulator.ports.get("px4flow", config.px4flow.port)
         self.commands = CommandLoop(config.control.to_settings(), link, self.clock, self.estimation.state,
-                                    lambda: self.reference)
+                                    self._fresh_reference)
         self.accepting_commands = True
         self.notifier.ready(self.health_line())
         log.info("ready: %s", self.health_line())

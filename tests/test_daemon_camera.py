@@ -73,3 +73,32 @@ def test_a_camera_that_cannot_open_is_retried_and_does_not_stop_the_daemon(tmp_p
     health = _last_health(stderr)
     assert "camera=down" in health and re.search(r"camera=backoff/\d+r", health), health
     assert "task camera failed" in stderr
+
+
+def test_a_reference_the_perception_loop_stopped_renewing_is_not_flown():
+    import asyncio
+
+    from companiond.clock import FakeClock
+    from companiond.config import Config
+    from companiond.control import VelocityReference
+    from companiond.daemon import REFERENCE_STALE_S, Daemon
+
+    async def scenario() -> None:
+        clock = FakeClock(100.0)
+        daemon = Daemon(Config(), clock)
+        try:
+            daemon.accepting_commands = True
+            forward = VelocityReference((0.4, 0.0, 0.0), 0.0)
+            daemon._set_reference(forward)
+            assert daemon._fresh_reference() == forward
+            await clock.advance(REFERENCE_STALE_S + 0.01)
+            assert daemon._fresh_reference() == VelocityReference() and daemon.stale_references == 1
+            daemon._set_reference(forward)
+            assert daemon._fresh_reference() == forward
+            daemon.accepting_commands = False  # stopping: the reference is no longer replaced
+            daemon._set_reference(VelocityReference((1.0, 0.0, 0.0), 0.0))
+            assert daemon.reference == forward
+        finally:
+            daemon.perception.close()
+
+    asyncio.run(scenario())
