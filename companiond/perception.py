@@ -83,10 +83,12 @@ class PerceptionInput:
     @staticmethod
     def capture(t_s: float, dt_s: float, frame: DepthFrame | None, state: VehicleState,
                 command: OperatorCommand) -> PerceptionInput:
-        sigma = state.velocity_sigma_h_mps
-        return PerceptionInput(t_s, min(max(dt_s, 0.0), MAX_STEP_S), frame, state.velocity_h_mps,
-                               max(sigma[0], sigma[1]), state.yaw_rate_radps, state.roll_rad, state.pitch_rad,
-                               state.ground_distance_m, command)
+        sigma_x, sigma_y = state.velocity_sigma_h_mps[0], state.velocity_sigma_h_mps[1]
+        # NaN stays NaN (max() would drop it by argument order, min/max clamps would keep it): problem() sees it
+        sigma = math.nan if math.isnan(sigma_x) or math.isnan(sigma_y) else max(sigma_x, sigma_y)
+        dt = min(max(dt_s, 0.0), MAX_STEP_S) if not math.isnan(dt_s) else math.nan
+        return PerceptionInput(t_s, dt, frame, state.velocity_h_mps, sigma, state.yaw_rate_radps, state.roll_rad,
+                               state.pitch_rad, state.ground_distance_m, command)
 
     def problem(self) -> str:
         """Why the step cannot be taken ("" when it can): a non-finite estimate or command."""
@@ -94,6 +96,8 @@ class PerceptionInput:
                   *self.command.velocity_h_mps, self.command.yaw_rate_radps)
         if not all(math.isfinite(v) for v in values):
             return "non-finite estimate or command"
+        if not (math.isfinite(self.dt_s) and self.dt_s >= 0.0):
+            return f"step length {self.dt_s!r} s (a non-finite clock reading)"
         if math.isnan(self.ground_distance_m):
             return "ground distance is NaN"
         return ""
@@ -178,6 +182,11 @@ class PerceptionLoop:
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
 
+    def set_recorder(self, on_input: Callable[[PerceptionInput], None] | None,
+                     on_output: Callable[[PerceptionInput, PerceptionOutput], None] | None) -> None:
+        """Replace the step callbacks (between steps: the loop reads them once per step)."""
+        self._on_input, self._on_output = on_input, on_output
+
     def _usable(self, frame: DepthFrame) -> bool:
         c, depth = self._camera, frame.depth_mm
         if depth.shape == (c.height, c.width) and depth.dtype == np.uint16:
@@ -237,7 +246,7 @@ class PerceptionLoop:
 
     def summary(self) -> str:
         stats, latency = self.stats, self.latency_ms()
-        p99 = f"{np.percentile(latency, 99):.1f}ms" if len(latency) else "-"
+        lat = (f"{np.percentile(latency, 50):.1f}/{np.percentile(latency, 99):.1f}ms" if len(latency) else "-")
         collision = "?" if self.last_output is None else f"{self.last_output.collision_probability:.2f}"
         return (f"map: frames={stats.frames} holds={stats.holds} refused={stats.refused + stats.rejected_frames} "
-                f"p99={p99} pc={collision}")
+                f"latency(p50/p99)={lat} pc={collision}")

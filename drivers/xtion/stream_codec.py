@@ -52,6 +52,8 @@ def encode_frame(kind: int, index: int, t_device_us: int, pixels: np.ndarray) ->
     dtype, ndim = expected
     if pixels.dtype != dtype or pixels.ndim != ndim or (kind == KIND_COLOUR and pixels.shape[2] != 3):
         raise ValueError(f"kind {kind} needs a {ndim}-D {np.dtype(dtype)} array, got {pixels.dtype} {pixels.shape}")
+    if not 0 <= t_device_us < 1 << 64:
+        raise ValueError(f"the device timestamp must fit an unsigned 64-bit field, got {t_device_us}")
     height, width = pixels.shape[:2]
     if not (0 < width <= MAX_WIDTH and 0 < height <= MAX_HEIGHT):
         raise ValueError(f"frame size {width}x{height} is beyond {MAX_WIDTH}x{MAX_HEIGHT}")
@@ -68,7 +70,10 @@ class DecoderStats:
 
 
 class FrameDecoder:
-    """`receive_data(bytes)`, then `next_frame()` until it returns None (needs more data)."""
+    """`receive_data(bytes)`, then `next_frame()` until it returns None (needs more data).
+
+    The buffer stays within one VGA colour frame plus what one receive_data added, as long as the
+    caller drains it (next_frame until None) after each receive_data, as EmulatedCamera does."""
 
     def __init__(self) -> None:
         self._buffer = bytearray()
