@@ -125,6 +125,7 @@ class FlightRecorder:
         self._depth_every = depth_every
         self._frames_seen = 0
         self._handler = _EventHandler(self)
+        self._process_cpu0_s = time.process_time()
 
     def _now_ns(self) -> int:
         return self._offset_ns + int(self._clock.monotonic_s() * 1e9)
@@ -141,9 +142,12 @@ class FlightRecorder:
         if not self.writer.close():
             log.warning("flight log: the writer did not finish within its timeout")
         stats = self.writer.stats()
-        log.info("flight log closed: %d messages written, %d lost, %.1f MB in %d file(s), writer CPU %.2f s",
+        process_cpu_s = time.process_time() - self._process_cpu0_s
+        log.info("flight log closed: %d messages written, %d lost, %.1f MB in %d file(s); writer thread CPU "
+                 "%.2f s = %.1f %% of the daemon's %.2f s since the log opened",
                  stats.messages_written, stats.messages_dropped_queue_full + stats.messages_lost_write_error,
-                 stats.bytes_written / 1e6, stats.files_opened, stats.worker_cpu_s)
+                 stats.bytes_written / 1e6, stats.files_opened, stats.worker_cpu_s,
+                 100.0 * stats.worker_cpu_s / max(process_cpu_s, 1e-9), process_cpu_s)
 
     def write(self, topic: str, payload: dict[str, Any]) -> None:
         self.writer.write(topic, self._now_ns(), payload)

@@ -128,6 +128,7 @@ def format_report(report: RunReport, daemon: Daemon) -> str:
              f"{health.range_accepted} / {health.range_rejected} / {health.range_invalid}, diverged {health.diverged}"]
     if daemon.px4flow is not None:
         lines.append("px4flow: " + ", ".join(f"{k} {v}" for k, v in daemon.px4flow.stats().items() if v))
+    lines.append(f"perception: {daemon.perception.summary()}")
     for group, counters in report.fc_stats.items():
         shown = ", ".join(f"{k} {v:.1f}" if isinstance(v, float) else f"{k} {v}" for k, v in counters.items())
         lines.append(f"fc {group}: {shown}")
@@ -144,6 +145,19 @@ async def _main(config: Config, duration_s: float, motion: str) -> tuple[RunRepo
     finally:
         watcher.cancel()
     return report, daemon, observer
+
+
+def replay_log(path: str) -> None:
+    """The flight log the daemon just wrote, replayed through the same estimator, map and avoidance."""
+    from companiond.replay import Replay
+
+    progress(f"phase 2/3, done; replaying its flight log {path}")
+    started = time.monotonic()
+    report = Replay(path).run()
+    verdict = ("IDENTICAL, bit for bit" if report.identical else
+               f"diverged: {report.first_divergence}" if report.first_divergence else "map not replayed")
+    print(f"flight log replay: {report.steps} perception steps ({report.steps_with_frames} with a depth frame), "
+          f"{report.counts.get('/fc/imu', 0)} IMU samples: {verdict} ({time.monotonic() - started:.1f} s)")
 
 
 def estimation_plot(observer: Observer) -> str:
@@ -203,6 +217,8 @@ def main(argv: list[str] | None = None) -> int:
     print()
     print(observer.report())
     print(format_report(report, daemon))
+    if daemon.recorder is not None and daemon.recorder.writer.paths():
+        replay_log(daemon.recorder.writer.paths()[0])
     output = Path(args.output)
     output.mkdir(parents=True, exist_ok=True)
     if any(tr is not None for _, _, tr, _ in observer.rows):

@@ -12,6 +12,12 @@ commanding 0.5 m/s ahead, the map moved with the frames' own motion.
 - `imu_lateness_ms_p99_with_depth`: how late the 2 ms IMU timer runs while frames are processed
   (its callback would be delayed alike); `imu_lateness_ms_p99_idle` the same without frames, the
   baseline of the same run, and `imu_lateness_added_ms_p99` their difference (target <= 1 ms).
+- `log_cpu_share`: then the flight recorder is added, recording what the daemon records at full
+  rates (every IMU sample, flow at 50 Hz and status at 10 Hz, every step's inputs and outputs and
+  every QVGA depth frame, flight_log.depth_every = 1) into a temporary directory: its CPU (the
+  callers' enqueueing on the loop, timed, plus the writer thread's own CPU time) over the whole
+  process's CPU in that phase. `log_mb_per_hour` is the file's growth rate;
+  `imu_lateness_ms_p99_with_depth_and_log` the IMU's lateness meanwhile.
 """
 
 from __future__ import annotations
@@ -19,17 +25,23 @@ from __future__ import annotations
 import asyncio
 import socket
 import struct
+import tempfile
 import threading
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from companiond.clock import SystemClock
 from companiond.config import Config
+from companiond.config_files import to_toml
 from companiond.control import VelocityReference
 from companiond.estimation import EstimationService
+from companiond.flightlog import FlightLogSettings
 from companiond.perception import PerceptionLoop
-from drivers.fc.messages import ImuSample
+from companiond.recorder import FlightRecorder
+from drivers.fc.messages import FailsafeFlag, ImuSample, Status
+from drivers.px4flow.codec import FlowSample
 from drivers.xtion.frames import DepthFrame, read_only
 from drivers.xtion.latest import LatestSlot
 from filters.estimator import VehicleState
@@ -40,11 +52,13 @@ from occupancy.map import warm_up as warm_up_map
 from sim.bench.occupancy import ROOM
 from sim.depth_camera import DepthRenderer
 
-TARGETS = {"depth_to_reference_ms_p99": ("<=", 5.0), "imu_lateness_added_ms_p99": ("<=", 1.0)}
+TARGETS = {"depth_to_reference_ms_p99": ("<=", 5.0), "imu_lateness_added_ms_p99": ("<=", 1.0),
+           "log_cpu_share": ("<=", 0.10)}
 RATE_HZ = 30.0
 IMU_PERIOD_S = 0.002
 IDLE_S = 3.0
 WITH_DEPTH_S = 8.0
+WITH_LOG_S = 6.0
 
 
 SPEED_MPS = 0.5
@@ -76,6 +90,7 @@ class _Imu:
 
     def __init__(self, loop: asyncio.AbstractEventLoop, estimation: EstimationService):
         self._loop, self._estimation = loop, estimation
+        self.listeners: list[Callable[[ImuSample], None]] = []
         self.lateness_ms: list[float] = []
         self._seq = 0
         self._rx, self._tx = socket.socketpair()
@@ -100,8 +115,10 @@ class _Imu:
         for (sent,) in struct.iter_unpack("<d", data[: len(data) // 8 * 8]):
             self.lateness_ms.append((now - sent) * 1e3)
             self._seq += 1
-            self._estimation.on_imu(ImuSample(self._seq & 0xFFFF, self._seq * 2000, now, (0.0, 0.0, -9.80665),
-                                              (0.0, 0.0, 0.0)))
+            sample = ImuSample(self._seq & 0xFFFF, self._seq * 2000, now, (0.0, 0.0, -9.80665), (0.0, 0.0, 0.0))
+            self._estimation.on_imu(sample)
+            for listener in self.listeners:
+                listener(sample)
 
     def cancel(self) -> None:
         self._stop.set()
@@ -147,6 +164,7 @@ async def _measure(frames: list[np.ndarray]) -> dict[str, float]:
     busy = np.array(imu.lateness_ms)
     steps = perception.stats.frames - frames_before
     latency = perception.latency_ms()[-min(steps, len(perception.latency_ms())):]
+    logged = await _with_log(perception, imu, config)
     stop.set()
     task.cancel()
     imu.cancel()
@@ -161,7 +179,61 @@ async def _measure(frames: list[np.ndarray]) -> dict[str, float]:
         "imu_lateness_ms_p99_idle": float(np.percentile(idle, 99)),
         "imu_lateness_ms_p99_with_depth": float(np.percentile(busy, 99)),
         "imu_lateness_added_ms_p99": float(np.percentile(busy, 99) - np.percentile(idle, 99)),
+        **logged,
     }
+
+
+class _Spent:
+    """Wall time spent in the wrapped calls (on the loop: the recorder's cost to its callers)."""
+
+    def __init__(self) -> None:
+        self.seconds = 0.0
+
+    def timed(self, function: Callable[..., None]) -> Callable[..., None]:
+        def call(*args: object) -> None:
+            started = time.perf_counter()
+            function(*args)
+            self.seconds += time.perf_counter() - started
+        return call
+
+
+async def _low_rate_inputs(recorder: FlightRecorder, spent: _Spent) -> None:
+    """The PX4Flow at 50 Hz and the FC's status at 10 Hz, as the daemon records them."""
+    on_flow, on_status = spent.timed(recorder.on_flow), spent.timed(recorder.on_status)
+    n = 0
+    while True:
+        await asyncio.sleep(0.02)
+        n += 1
+        now = time.monotonic()
+        on_flow(FlowSample(n * 20000, now, "optical_flow_rad", (0.01, -0.02), 200, 0.02, 1.0, n * 20000, n % 5 == 0))
+        if n % 5 == 0:
+            on_status(Status(n, now, n * 20000, 12.3, True, FailsafeFlag(0), 0, n, 0, 10))
+
+
+async def _with_log(perception: PerceptionLoop, imu: _Imu, config: Config) -> dict[str, float]:
+    spent = _Spent()
+    with tempfile.TemporaryDirectory(prefix="companiond-bench-log-") as directory:
+        recorder = FlightRecorder(FlightLogSettings(directory), SystemClock(), 1, to_toml(config))
+        with recorder:
+            imu.listeners.append(spent.timed(recorder.on_imu))
+            perception.set_recorder(spent.timed(recorder.on_step_input), spent.timed(recorder.on_step_output))
+            low_rate = asyncio.create_task(_low_rate_inputs(recorder, spent))
+            await asyncio.sleep(0.5)
+            imu.lateness_ms = []
+            cpu0, writer0, spent0 = time.process_time(), recorder.writer.stats().worker_cpu_s, spent.seconds
+            bytes0 = recorder.writer.stats().bytes_written + recorder.writer.stats().queue_bytes
+            await asyncio.sleep(WITH_LOG_S)
+            cpu, stats = time.process_time() - cpu0, recorder.writer.stats()
+            lateness = np.array(imu.lateness_ms)
+            low_rate.cancel()
+            perception.set_recorder(None, None)
+            imu.listeners.clear()
+            grown = stats.bytes_written + stats.queue_bytes - bytes0
+        log_cpu = (stats.worker_cpu_s - writer0) + (spent.seconds - spent0)
+    writer_cpu = stats.worker_cpu_s - writer0
+    return {"log_cpu_share": log_cpu / cpu, "log_writer_cpu_share_of_a_core": writer_cpu / WITH_LOG_S,
+            "log_mb_per_hour": grown / WITH_LOG_S * 3600 / 1e6,
+            "imu_lateness_ms_p99_with_depth_and_log": float(np.percentile(lateness, 99))}
 
 
 def run() -> dict[str, float]:
