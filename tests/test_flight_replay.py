@@ -186,3 +186,44 @@ def test_no_log_directory_means_no_log_and_the_daemon_flies_on(tmp_path):
     finally:
         os.environ.clear()
         os.environ.update(env)
+
+
+def test_a_daemon_killed_with_sigkill_leaves_a_log_that_replays_to_its_last_second(tmp_path):
+    import signal
+    import time
+
+    config = tmp_path / "companiond.toml"
+    config.write_text(f"""
+[daemon]
+runtime_dir = "{tmp_path / 'run'}"
+[fc]
+backend = "emulated"
+[px4flow]
+backend = "emulated"
+[camera]
+backend = "emulated"
+[flight_log]
+directory = "{tmp_path / 'logs'}"
+flush_period_s = 0.5
+""")
+    daemon = subprocess.Popen([sys.executable, "-m", "companiond", "run", "--config", str(config)], cwd=ROOT,
+                              stderr=subprocess.PIPE, text=True)
+    try:
+        deadline = time.monotonic() + 60
+        for line in daemon.stderr:  # type: ignore[union-attr]
+            if "ready:" in line or time.monotonic() > deadline:
+                break
+        time.sleep(3.0)
+        killed_at_ns = time.time_ns()
+        daemon.send_signal(signal.SIGKILL)
+        daemon.wait(timeout=10)
+    finally:
+        if daemon.poll() is None:
+            daemon.kill()
+    logs = sorted((tmp_path / "logs").glob("*.mcap"))
+    assert len(logs) == 1
+    report = Replay(str(logs[0])).run()
+    assert report.truncated and report.identical, report.first_divergence
+    last_ns = max(m.log_time_ns for m in read_messages([str(logs[0])], [topics.T_IMU]))
+    assert (killed_at_ns - last_ns) / 1e9 < 1.0  # at most the last second lost
+    assert report.steps_with_frames >= 40
