@@ -519,7 +519,11 @@ class FlightLogConfig(Section):
                                  "never delete).", "MiB", ge=0, le=1048576)
     flush_period_s: float = setting(0.5, "The file is flushed at least this often: a kill -9 loses at most "
                                     "about this much.", "s", ge=0.05, le=10.0)
-    compression: Literal["zstd", "none"] = setting("zstd", "Chunk compression (lossless).", "-")
+    compression: Literal["zstd", "lz4", "none"] = setting(
+        "zstd", "Chunk compression (lossless): zstd at level 1 costs about 0.3 ms of the writer thread per QVGA "
+        "depth frame for 106 kB; lz4 is as fast with 144 kB (docs/flight-log.md).", "-")
+    compression_level: int = setting(1, "zstd level (higher: smaller files, more CPU; 3 is 5x the CPU of 1 for "
+                                     "18 % less).", "-", ge=1, le=22)
 
     @field_validator("directory")
     @classmethod

@@ -178,6 +178,7 @@ class Daemon:
         settings = FlightLogSettings(directory, max_file_bytes=flight_log.max_file_mib * mib,
                                      max_total_bytes=flight_log.max_total_mib * mib or None,
                                      flush_period_s=flight_log.flush_period_s, compression=flight_log.compression,
+                                     compression_level=flight_log.compression_level,
                                      chunk_bytes=min(1024 * 1024, flight_log.max_file_mib * mib))
         try:
             recorder = FlightRecorder(settings, self.clock, flight_log.depth_every, to_toml(self.config))

@@ -164,17 +164,287 @@ def test_round_trip_json_and_images_through_files(tmp_path: Path) -> None:
                                      "width": 320, "height": 240, "encoding": "16UC1", "step": 640}
     assert depth_message.image_timestamp_ns == 12_345_678_901 and depth_message.schema_name == "foxglove.RawImage"
     assert messages[2].payload["encoding"] == "rgb8" and messages[2].payload["step"] == 64 * 3
-    # what Foxglove sees: the RawImage JSON schema with base64 data, strict JSON messages
+    # what Foxglove sees: protobuf RawImage channels (a FileDescriptorSet schema), strict JSON messages
     with open(path, "rb") as handle:
-        reader = make_reader(handle)
+        reader = make_reader(handle, validate_crcs=True)
         schemas = {s.name: s for s in reader.get_summary().schemas.values()}  # type: ignore[union-attr]
-        raw_image = json.loads(schemas["foxglove.RawImage"].data)
-        assert schemas["foxglove.RawImage"].encoding == "jsonschema"
-        assert raw_image["properties"]["data"]["contentEncoding"] == "base64"
-        assert set(raw_image["properties"]) == {"timestamp", "frame_id", "width", "height", "encoding", "step", "data"}
-        for _, channel, message in reader.iter_messages():
-            assert channel.message_encoding == "json"
-            _strict_json(message.data)
+        assert schemas["foxglove.RawImage"].encoding == "protobuf"
+        assert schemas["foxglove.RawImage"].data == fmt.RAW_IMAGE_DESCRIPTOR
+        assert schemas["companiond.State"].encoding == "jsonschema"
+        stamps = [12_345_678_901, 5, 6, 7, 8]
+        images = iter(zip((depth, rgb, expected_writable, big_endian, strided), stamps, strict=True))
+        for schema, channel, message in reader.iter_messages():
+            if channel.topic == "/state":
+                assert channel.message_encoding == "json"
+                _strict_json(message.data)
+            else:
+                assert channel.message_encoding == "protobuf" and schema is not None
+                assert schema.name == "foxglove.RawImage"
+                image, stamp = next(images)
+                frame_id = "camera_rgb" if channel.topic == "/rgb" else "camera_depth"
+                assert message.data == fmt.encode_raw_image(image, frame_id, stamp)
+
+
+# ---------------------------------------------------------------------------------------------- images: protobuf
+
+
+def _image_cases() -> list[tuple[np.ndarray, str, int]]:
+    rng = np.random.default_rng(21)
+    return [(rng.integers(0, 65536, (240, 320), dtype=np.uint16), "camera_depth", 12_345_678_901),
+            (rng.integers(0, 256, (5, 7, 3), dtype=np.uint8), "camera_rgb", 5),
+            (rng.integers(0, 65536, (3, 4)).astype(">u2"), "", 0),  # big-endian in: little-endian out
+            (np.full((1, 1), 65535, np.uint16), "é\u2603", 2**64 - 1),
+            (np.zeros((2, 3), np.uint16), "c", 999_999_999)]
+
+
+def test_raw_image_round_trip_and_layout() -> None:
+    for image, frame_id, stamp in _image_cases():
+        data = fmt.encode_raw_image(image, frame_id, stamp)
+        header, pixels = fmt.decode_raw_image(data)
+        components = 3 if image.ndim == 3 else 1
+        assert header == {"timestamp": {"sec": stamp // 10**9, "nsec": stamp % 10**9}, "frame_id": frame_id,
+                          "width": image.shape[1], "height": image.shape[0],
+                          "encoding": "rgb8" if components == 3 else "16UC1",
+                          "step": image.shape[1] * components * image.dtype.itemsize}
+        assert pixels is not None and np.array_equal(pixels, image) and not pixels.flags.writeable
+        assert pixels.dtype == (np.dtype("u1") if components == 3 else np.dtype("<u2"))
+        assert fmt.decode_raw_image(data, pixels=False) == (header, None)
+    depth = _image_cases()[0][0]
+    data = fmt.encode_raw_image(depth, "camera_depth", 12_345_678_901)
+    head = data[:-len("camera_depth") - 2]
+    assert head.endswith(depth.tobytes()) and len(data) - depth.nbytes == 50  # framing, the raw pixels, frame_id
+    assert fmt.decode_raw_image(data)[1].base is not None  # type: ignore[union-attr]  # a view, not a copy
+
+
+def test_raw_image_decoder_follows_protobuf_rules() -> None:
+    image = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    data = fmt.encode_raw_image(image, "a", 7)
+    # concatenated messages merge: scalars last-wins, the timestamp message merges field by field
+    later = fmt.encode_raw_image(np.full((2, 2), 9, np.uint16), "b", 3 * 10**9)
+    header, pixels = fmt.decode_raw_image(data + later)
+    assert header["frame_id"] == "b" and header["timestamp"] == {"sec": 3, "nsec": 7} and header["width"] == 2
+    assert pixels is not None and np.array_equal(pixels, np.full((2, 2), 9))
+    # unknown fields of every wire type are skipped
+    unknown = b"\x40\x96\x01" + b"\x49" + bytes(8) + b"\x52\x02hi" + b"\x5d" + bytes(4)
+    header, pixels = fmt.decode_raw_image(unknown + data)
+    assert pixels is not None and np.array_equal(pixels, image)
+    # padded rows (another writer's step) are honoured
+    padded = np.zeros((3, 6), np.uint16)
+    padded[:, :4] = image
+    custom = bytearray(fmt.encode_raw_image(padded, "a", 7))
+    width_at = custom.index(b"\x15") + 1
+    custom[width_at:width_at + 4] = struct.pack("<I", 4)
+    header, pixels = fmt.decode_raw_image(bytes(custom))
+    assert header["step"] == 12 and pixels is not None and np.array_equal(pixels, image)
+    # negative int64 seconds and int32 nanos (10-byte varints)
+    stamp = b"\x08" + b"\xff" * 9 + b"\x01" + b"\x10" + b"\xfe" + b"\xff" * 8 + b"\x01"
+    header, _ = fmt.decode_raw_image(data + b"\x0a" + bytes([len(stamp)]) + stamp)
+    assert header["timestamp"] == {"sec": -1, "nsec": -2}
+    for bad in (data[:-4], data[:10], b"\x0f", b"\x15\x01", b"\x10\x01" + data,  # truncated, wire type 7,
+                b"\xff" * 11, b"\x22\x01\xff"):  # width as varint, an over-long varint, non-UTF-8 encoding
+        with pytest.raises(ValueError):
+            fmt.decode_raw_image(bad)
+    with pytest.raises(ValueError, match="unsupported RawImage encoding"):
+        fmt.decode_raw_image(bytes(custom).replace(b"16UC1", b"32FC1"))
+    assert fmt.decode_raw_image(b"", pixels=False) == ({"timestamp": {"sec": 0, "nsec": 0}, "frame_id": "",
+                                                        "width": 0, "height": 0, "encoding": "", "step": 0}, None)
+
+
+@settings(max_examples=200, deadline=None)
+@given(st.binary(max_size=64))
+def test_raw_image_decoder_survives_garbage(data: bytes) -> None:
+    image = np.arange(6, dtype=np.uint16).reshape(2, 3)
+    valid = fmt.encode_raw_image(image, "c", 1)
+    for candidate in (data, valid[:len(data)], data + valid, valid + data):
+        try:
+            fmt.decode_raw_image(candidate)
+        except ValueError:
+            pass
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.integers(1, 9), st.integers(1, 9), st.booleans(), st.text(max_size=8), st.integers(0, 2**64 - 1),
+       st.integers(0, 2**32 - 1))
+def test_raw_image_round_trip_property(height: int, width: int, rgb: bool, frame_id: str, stamp: int,
+                                       seed: int) -> None:
+    rng = np.random.default_rng(seed)
+    image = (rng.integers(0, 256, (height, width, 3), dtype=np.uint8) if rgb
+             else rng.integers(0, 65536, (height, width), dtype=np.uint16))
+    header, pixels = fmt.decode_raw_image(fmt.encode_raw_image(image, frame_id, stamp))
+    assert pixels is not None and np.array_equal(pixels, image) and header["frame_id"] == frame_id
+    assert header["timestamp"]["sec"] * 10**9 + header["timestamp"]["nsec"] == stamp
+
+
+def test_raw_image_matches_the_protobuf_library() -> None:
+    """Our hand-written protobuf against the real library: the descriptor, our bytes parsed by it, its bytes by us."""
+    raw_image_pb2 = pytest.importorskip("foxglove_schemas_protobuf.RawImage_pb2")
+    from google.protobuf import descriptor_pb2, descriptor_pool, message_factory, timestamp_pb2
+
+    # the embedded FileDescriptorSet describes the same message as the library's RawImage
+    embedded = descriptor_pb2.FileDescriptorSet.FromString(fmt.RAW_IMAGE_DESCRIPTOR)
+    assert [f.name for f in embedded.file] == ["google/protobuf/timestamp.proto", "foxglove/RawImage.proto"]
+    library = descriptor_pb2.FileDescriptorProto()
+    raw_image_pb2.DESCRIPTOR.CopyToProto(library)
+    assert embedded.file[1].message_type[0] == library.message_type[0]
+    fields = {f.name: (f.number, f.type) for f in embedded.file[1].message_type[0].field}
+    fd = descriptor_pb2.FieldDescriptorProto
+    assert fields == {"timestamp": (1, fd.TYPE_MESSAGE), "frame_id": (7, fd.TYPE_STRING),
+                      "width": (2, fd.TYPE_FIXED32), "height": (3, fd.TYPE_FIXED32), "encoding": (4, fd.TYPE_STRING),
+                      "step": (5, fd.TYPE_FIXED32), "data": (6, fd.TYPE_BYTES)}  # no is_bigendian
+    stamp_fields = {f.name: (f.number, f.type) for f in embedded.file[0].message_type[0].field}
+    assert stamp_fields == {"seconds": (1, fd.TYPE_INT64), "nanos": (2, fd.TYPE_INT32)}
+    # a message class built from the embedded descriptor alone (what Foxglove does with the schema)
+    pool = descriptor_pool.DescriptorPool()
+    for file in embedded.file:
+        pool.Add(file)
+    from_schema = message_factory.GetMessageClass(pool.FindMessageTypeByName("foxglove.RawImage"))
+
+    for image, frame_id, stamp in _image_cases():
+        if stamp >= 2**63:
+            stamp = 2**63 - 1  # int64 seconds: the library refuses more; ours are from a clock
+        ours = fmt.encode_raw_image(image, frame_id, stamp)
+        for parse in (raw_image_pb2.RawImage.FromString, from_schema.FromString):
+            parsed = parse(ours)
+            assert (parsed.timestamp.seconds, parsed.timestamp.nanos) == divmod(stamp, 10**9)
+            assert (parsed.frame_id, parsed.width, parsed.height) == (frame_id, image.shape[1], image.shape[0])
+            assert parsed.encoding == ("rgb8" if image.ndim == 3 else "16UC1")
+            assert parsed.step == image.shape[1] * (3 if image.ndim == 3 else 2)
+            assert parsed.data == np.ascontiguousarray(image, dtype="<u2" if image.ndim == 2 else "u1").tobytes()
+        theirs = raw_image_pb2.RawImage(
+            timestamp=timestamp_pb2.Timestamp(seconds=stamp // 10**9, nanos=stamp % 10**9), frame_id=frame_id,
+            width=image.shape[1], height=image.shape[0], encoding="rgb8" if image.ndim == 3 else "16UC1",
+            step=image.shape[1] * (3 if image.ndim == 3 else 2),
+            data=np.ascontiguousarray(image, dtype="<u2" if image.ndim == 2 else "u1").tobytes())
+        serialized = theirs.SerializeToString()
+        assert serialized == ours  # field order and left-out defaults as the library's
+        header, pixels = fmt.decode_raw_image(serialized)
+        assert header["frame_id"] == frame_id and pixels is not None and np.array_equal(pixels, image)
+    # the library's own defaults: no timestamp, no frame_id, padded rows
+    padded = raw_image_pb2.RawImage(width=2, height=2, encoding="16UC1", step=6,
+                                    data=struct.pack("<6H", 1, 2, 0xFFFF, 3, 4, 0xFFFF)).SerializeToString()
+    header, pixels = fmt.decode_raw_image(padded)
+    assert header["timestamp"] == {"sec": 0, "nsec": 0} and header["frame_id"] == ""
+    assert pixels is not None and pixels.tolist() == [[1, 2], [3, 4]]
+
+
+def test_format_1_files_json_base64_images_still_read(tmp_path: Path) -> None:
+    """A file as format 1 wrote it (mcap's Writer, JSON RawImage with base64 data) reads as before."""
+    import base64
+
+    from mcap.writer import Writer
+
+    depth = np.arange(12, dtype=np.uint16).reshape(3, 4)
+    rgb = np.arange(18, dtype=np.uint8).reshape(2, 3, 3)
+    path = tmp_path / "companiond-20240501T120000Z-000.mcap"
+    with open(path, "wb") as handle:
+        writer = Writer(handle)
+        writer.start()
+        image_schema = writer.register_schema("foxglove.RawImage", "jsonschema", b'{"type":"object"}')
+        state_schema = writer.register_schema("State", "jsonschema", b'{"type":"object"}')
+        depth_channel = writer.register_channel("/depth", "json", image_schema)
+        state_channel = writer.register_channel("/state", "json", state_schema)
+        for index, (image, encoding, step) in enumerate(((depth, "16UC1", 8), (rgb, "rgb8", 9))):
+            payload = {"timestamp": {"sec": 1, "nsec": index}, "frame_id": "cam", "width": image.shape[1],
+                       "height": image.shape[0], "encoding": encoding, "step": step,
+                       "data": base64.b64encode(image.tobytes()).decode()}
+            writer.add_message(depth_channel, T0_NS + index, json.dumps(payload).encode(), T0_NS + index, index + 1)
+        writer.add_message(state_channel, T0_NS + 5, encode_json({"nan": math.nan}), T0_NS + 5, 3)
+        writer.finish()
+    messages = list(read_messages(path))
+    assert [m.topic for m in messages] == ["/depth", "/depth", "/state"]
+    assert np.array_equal(messages[0].image, depth) and np.array_equal(messages[1].image, rgb)  # type: ignore[arg-type]
+    assert messages[1].payload == {"timestamp": {"sec": 1, "nsec": 1}, "frame_id": "cam", "width": 3, "height": 2,
+                                   "encoding": "rgb8", "step": 9}
+    assert messages[0].image_timestamp_ns == 1_000_000_000 and math.isnan(messages[2].payload["nan"])
+
+
+# ---------------------------------------------------------------------------------------------- compression
+
+
+def _compression_cases() -> list[tuple[str, int]]:
+    return [("zstd", 1), ("zstd", 3), ("zstd", 19), ("lz4", 1), ("none", 1)]
+
+
+@pytest.mark.parametrize(("compression", "level"), _compression_cases())
+def test_each_compression_reads_back_through_both_readers(tmp_path: Path, compression: str, level: int) -> None:
+    if compression == "lz4":
+        pytest.importorskip("lz4.frame")
+    import zlib
+
+    import zstandard
+
+    rng = np.random.default_rng(13)
+    ramp = np.add.outer(np.arange(96), np.arange(128)) * 10 + 1000
+    frames = [(ramp + rng.integers(0, 40, ramp.shape)).astype(np.uint16) for _ in range(12)]  # 24 kB: streamed
+    frames[3] = frames[3][:20, :30].copy()  # and a small one, joined with its neighbours
+    payloads = [{"i": i, "v": rng.normal(size=4).tolist(), "nan": math.nan} for i in range(300)]
+    written: list[tuple[str, int, bytes]] = []
+    s = _settings(tmp_path, compression=compression, compression_level=level, chunk_bytes=64 * 1024)
+    with FlightLogWriter(s, clock_wall_ns=lambda: T0_NS) as writer:
+        writer.attach_config("c = 1\n")
+        writer.register_json("/state", "State", SCHEMA)
+        for i, payload in enumerate(payloads):
+            writer.write("/state", T0_NS + i * 1000, payload)
+            written.append(("/state", T0_NS + i * 1000, encode_json(payload)))
+            if i % 25 == 0:
+                frame = frames[i // 25]
+                writer.write_image("/depth", T0_NS + i * 1000, frame, "cam", i)
+                written.append(("/depth", T0_NS + i * 1000, fmt.encode_raw_image(frame, "cam", i)))
+    (path,) = writer.paths()
+    data = Path(path).read_bytes()
+    ours = list(read_messages(path))
+    assert [(m.topic, m.log_time_ns) for m in ours] == [(topic, t) for topic, t, _ in written]
+    assert [m.sequence for m in ours] == list(range(1, len(written) + 1))
+    assert all(np.array_equal(m.image, frames[i]) for i, m in enumerate(m for m in ours if m.topic == "/depth"))
+    assert all(_same(m.payload, p) for m, p in zip((m for m in ours if m.topic == "/state"), payloads, strict=True))
+    # mcap's seeking reader (summary, chunk indexes, CRCs validated) and its streaming reader
+    with open(path, "rb") as handle:
+        reader = make_reader(handle, validate_crcs=True)
+        theirs = [(channel.topic, message.log_time, message.data) for _, channel, message in reader.iter_messages()]
+        summary_ = reader.get_summary()
+        assert summary_ is not None and summary_.statistics is not None
+        assert summary_.statistics.message_count == len(written) and summary_.statistics.chunk_count > 3
+        statistics = summary_.statistics
+        assert (statistics.message_start_time, statistics.message_end_time) == (T0_NS, T0_NS + 299_000)
+        assert sorted(summary_.statistics.channel_message_counts.values()) == [12, 300]
+        assert {index.compression for index in summary_.chunk_indexes} == {"" if compression == "none" else compression}
+        assert [a.name for a in reader.iter_attachments()] == ["config.toml"]
+        assert [m.name for m in reader.iter_metadata()] == ["companiond.flight_log"]
+    assert theirs == written
+    streamed = [r for r in StreamReader(io.BytesIO(data), validate_crcs=True, emit_chunks=True).records]
+    chunks = [r for r in streamed if isinstance(r, Chunk)]
+    assert sum(sum(isinstance(r, Message) for r in breakup_chunk(c, validate_crc=True)) for c in chunks) == len(written)
+    if compression == "zstd":  # the level is the one asked for: sizes as zstd gives at it, not at another
+        other = 19 if level != 19 else 1
+        stored = sum(len(chunk.data) for chunk in chunks)
+        records = [zstandard.ZstdDecompressor().decompress(c.data, max_output_size=c.uncompressed_size) for c in chunks]
+        expected, otherwise = (sum(len(zstandard.ZstdCompressor(level=lv).compress(r)) for r in records)
+                               for lv in (level, other))
+        assert abs(stored - expected) < 0.02 * expected < abs(stored - otherwise), (stored, expected, otherwise)
+    # the footer's summary CRC covers the summary and the footer's own first fields
+    summary_start, _summary_offset_start, crc = struct.unpack_from("<QQI", data, len(data) - 8 - 20)
+    assert crc == zlib.crc32(data[summary_start:len(data) - 8 - 4])
+
+
+def test_compression_settings_are_validated(tmp_path: Path) -> None:
+    for bad in (0, 23, True, 1.5):
+        with pytest.raises(ValueError, match="compression_level"):
+            FlightLogSettings(directory="x", compression_level=bad)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="compression must be"):
+        FlightLogSettings(directory="x", compression="gzip")  # type: ignore[arg-type]
+    assert FlightLogSettings(directory="x").compression_level == 1
+
+
+def test_lz4_without_its_package_is_a_local_error(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    pytest.importorskip("lz4.frame")
+    with FlightLogWriter(_settings(tmp_path, compression="lz4"), name_prefix="lz4") as writer:
+        writer.register_json("/a", "A", SCHEMA)
+        writer.write("/a", 1, {"x": 1})
+    monkeypatch.setitem(sys.modules, "lz4.frame", None)  # as if the package were not installed
+    with pytest.raises(FlightLogError, match="needs the lz4 package"):
+        FlightLogWriter(_settings(tmp_path, compression="lz4"))
+    with pytest.raises(ImportError, match="needs the lz4 package"):
+        list(read_messages(writer.paths()))
 
 
 def test_invalid_writes_raise_locally(tmp_path: Path) -> None:
@@ -196,6 +466,8 @@ def test_invalid_writes_raise_locally(tmp_path: Path) -> None:
         for bad in (np.zeros((2, 2), np.float32), np.zeros((2, 2, 4), np.uint8), np.zeros((0, 3), np.uint16)):
             with pytest.raises(ValueError):
                 writer.write_image("/img", 1, bad, "c", 0)
+        with pytest.raises(ValueError, match="UTF-8"):
+            writer.write_image("/img", 1, np.zeros((2, 2), np.uint16), "bad\ud800", 0)
         writer.write_image("/img", 1, np.zeros((2, 2), np.uint16), "c", 0)
         with pytest.raises(ValueError, match="not registered for JSON"):
             writer.write("/img", 1, {})
@@ -321,8 +593,10 @@ def _chunk_ends(data: bytes) -> list[tuple[int, int]]:
     return ends
 
 
-@pytest.mark.parametrize("compression", ["zstd", "none"])
+@pytest.mark.parametrize("compression", ["zstd", "lz4", "none"])
 def test_truncated_at_many_offsets_reads_a_prefix(tmp_path: Path, compression: str) -> None:
+    if compression == "lz4":
+        pytest.importorskip("lz4.frame")
     path, written = _write_reference_log(tmp_path, compression)
     data = Path(path).read_bytes()
     ends = _chunk_ends(data)
@@ -346,8 +620,11 @@ def test_truncated_at_many_offsets_reads_a_prefix(tmp_path: Path, compression: s
         assert len(list(whole.headers())) == len(written) and whole.truncated is False
 
 
-def test_truncated_file_on_disk_and_corruption(tmp_path: Path) -> None:
-    path, written = _write_reference_log(tmp_path, "zstd")
+@pytest.mark.parametrize("compression", ["zstd", "lz4"])
+def test_truncated_file_on_disk_and_corruption(tmp_path: Path, compression: str) -> None:
+    if compression == "lz4":
+        pytest.importorskip("lz4.frame")
+    path, written = _write_reference_log(tmp_path, compression)
     data = Path(path).read_bytes()
     ends = _chunk_ends(data)
     cut_path = tmp_path / "cut.mcap"

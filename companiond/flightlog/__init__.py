@@ -1,4 +1,4 @@
-"""The flight log: MCAP files of JSON messages and raw images, written off the event loop, read back safely.
+"""The flight log: MCAP files of JSON messages and raw images (protobuf), written off the event loop, read back safely.
 
 Why a package of its own: the daemon writes the log (writer.py), the replay and the field tools
 read it (reader.py, info.py), and both sides must agree on one format (schemas.py). The daemon

@@ -45,7 +45,7 @@ class TopicSummary:
     last_time_ns: int
     """Latest log time, nanoseconds."""
     payload_bytes: int
-    """Stored payload bytes (uncompressed JSON)."""
+    """Stored payload bytes (uncompressed: JSON text, protobuf images)."""
 
 
 @dataclass(frozen=True, slots=True)

@@ -12,6 +12,11 @@ complete chunks: a prefix of what was written.
 
 Records are parsed with the MCAP spec's layouts (https://mcap.dev/spec) by a small bounds-checked
 cursor. Message order is file order, which is the writer's enqueue order (see writer.py).
+
+Payloads are decoded by the channel's message encoding: "json" (our JSON channels, and the JSON
+RawImage with base64 data of format-1 files), "protobuf" for foxglove.RawImage channels (format 2,
+decoded by hand: schemas.decode_raw_image). Other channels are skipped and counted. Chunks may be
+zstd, lz4 (needs the lz4 package) or uncompressed.
 """
 
 from __future__ import annotations
@@ -62,8 +67,8 @@ class LogMessage:
     """The writer's run-wide enqueue counter (mod 2**32), 1 for a run's first message: increasing in
     file order; a gap is a message dropped before it reached the file."""
     payload: dict[str, Any]
-    """The decoded JSON payload (non-finite floats restored); for an image, the RawImage fields
-    without `data` (timestamp {sec, nsec}, frame_id, width, height, encoding, step)."""
+    """The decoded JSON payload (non-finite floats restored); for an image (protobuf or JSON), the
+    RawImage fields without `data` (timestamp {sec, nsec}, frame_id, width, height, encoding, step)."""
     image: np.ndarray | None = None
     """For an image topic the pixels, read-only: (h, w) uint16 for 16UC1, (h, w, 3) uint8 for rgb8."""
     schema_name: str = ""
@@ -201,18 +206,29 @@ class _Cursor:
 def _decompress(compression: str, data: memoryview, uncompressed_bytes: int) -> bytes | memoryview:
     if compression == "":
         return data
+    if uncompressed_bytes > _MAX_CHUNK_BYTES:
+        raise _Corrupt(f"chunk claims {uncompressed_bytes} uncompressed bytes")
     if compression == "zstd":
-        if uncompressed_bytes > _MAX_CHUNK_BYTES:
-            raise _Corrupt(f"chunk claims {uncompressed_bytes} uncompressed bytes")
         try:
             return zstandard.ZstdDecompressor().decompress(data, max_output_size=uncompressed_bytes)
         except zstandard.ZstdError as error:
             raise _Corrupt(f"zstd: {error}") from error
+    if compression == "lz4":
+        try:
+            import lz4.frame  # type: ignore[import-untyped]
+        except ImportError as error:  # a local problem, not the file's: say so rather than skip its chunks
+            raise ImportError("this flight log has lz4-compressed chunks: reading it needs the lz4 package "
+                              "(pip install lz4)") from error
+        try:
+            result: bytes = lz4.frame.decompress(data)
+        except RuntimeError as error:  # lz4.frame reports corrupt frames as RuntimeError
+            raise _Corrupt(f"lz4: {error}") from error
+        return result
     raise _Corrupt(f"unsupported chunk compression {compression!r}")
 
 
 class LogReader:
-    """One flight log file (or any MCAP file of JSON channels), read sequentially, truncation-safe.
+    """One flight log file (or any MCAP file of JSON and protobuf RawImage channels), read sequentially.
 
     Each of messages(), headers(), scan() and read_config() is a full pass from the start; after
     a pass has run to its end, `truncated`, `stop_reason`, `valid_bytes` and the counters describe
@@ -247,7 +263,7 @@ class LogReader:
         self.corrupt_chunks = 0
         """Complete chunks the last pass skipped (bad CRC, undecompressible, unparsable)."""
         self.skipped_messages = 0
-        """Messages the last pass skipped (unknown channel, not JSON, undecodable)."""
+        """Messages the last pass skipped (unknown channel, unknown encoding, undecodable)."""
         self.config: str | None = None
         """The last configuration attachment met by the last pass."""
         self.metadata: dict[str, dict[str, str]] = {}
@@ -279,16 +295,19 @@ class LogReader:
         for channel, sequence, log_time_ns, data in self._raw_messages():
             if wanted is not None and channel.topic not in wanted:
                 continue
-            if channel.message_encoding != fmt.MESSAGE_ENCODING_JSON:
-                self.skipped_messages += 1
-                continue
+            image = None
             try:
-                payload = fmt.decode_json(data)
-                image = None
-                if channel.image:
-                    if images:
-                        image = fmt.decode_raw_image(payload)
-                    payload = {key: value for key, value in payload.items() if key != "data"}
+                if channel.message_encoding == fmt.MESSAGE_ENCODING_PROTOBUF and channel.image:
+                    payload, image = fmt.decode_raw_image(data, pixels=images)
+                elif channel.message_encoding == fmt.MESSAGE_ENCODING_JSON:
+                    payload = fmt.decode_json(data)
+                    if channel.image:  # format 1: JSON RawImage, data in base64
+                        if images:
+                            image = fmt.decode_raw_image_json(payload)
+                        payload = {key: value for key, value in payload.items() if key != "data"}
+                else:
+                    self.skipped_messages += 1
+                    continue
             except (ValueError, KeyError, TypeError):
                 self.skipped_messages += 1
                 continue

@@ -11,16 +11,21 @@ here and nowhere else.
 - JSON channels: message encoding "json", schema encoding "jsonschema". The payload is a JSON object
   encoded with `encode_json` and decoded with `decode_json`, which round-trip every Python float
   exactly, the non-finite ones included (see `encode_json`).
-- Images: the well-known `foxglove.RawImage` schema, JSON-encoded with `data` in base64, which
-  Foxglove draws without plug-ins. Depth is "16UC1" (little-endian uint16), colour "rgb8".
+- Images: the well-known `foxglove.RawImage` schema, protobuf-encoded (message encoding "protobuf",
+  schema encoding "protobuf", schema data a FileDescriptorSet), which Foxglove draws without
+  plug-ins. Depth is "16UC1" (little-endian uint16), colour "rgb8". The protobuf wire format is
+  written and read by hand here (a few fixed fields), so neither side needs the protobuf package.
+  Files of format 1 held images as JSON with `data` in base64; `decode_raw_image_json` still reads them.
 """
 
 from __future__ import annotations
 
+import base64
 import binascii
 import json
 import math
 import re
+import struct
 from dataclasses import dataclass
 from datetime import UTC, datetime
 from typing import Any
@@ -28,37 +33,43 @@ from typing import Any
 import numpy as np
 
 MESSAGE_ENCODING_JSON = "json"
-"""MCAP message encoding of every channel we write."""
+"""MCAP message encoding of the JSON channels."""
 SCHEMA_ENCODING_JSON = "jsonschema"
-"""MCAP schema encoding of every schema we write."""
+"""MCAP schema encoding of the JSON channels' schemas."""
+MESSAGE_ENCODING_PROTOBUF = "protobuf"
+"""MCAP message encoding of the image channels."""
+SCHEMA_ENCODING_PROTOBUF = "protobuf"
+"""MCAP schema encoding of the image channels' schema (a serialized google.protobuf.FileDescriptorSet)."""
 
 RAW_IMAGE_SCHEMA_NAME = "foxglove.RawImage"
 """Schema name Foxglove recognises for raw images (its Image panel needs no plug-in for it)."""
 
-RAW_IMAGE_SCHEMA: dict[str, Any] = {
-    "title": RAW_IMAGE_SCHEMA_NAME,
-    "description": "A raw image (companiond flight log: depth 16UC1 little-endian, colour rgb8)",
-    "type": "object",
-    "properties": {
-        "timestamp": {
-            "type": "object",
-            "title": "time",
-            "description": "The camera's timestamp of the image",
-            "properties": {
-                "sec": {"type": "integer", "minimum": 0},
-                "nsec": {"type": "integer", "minimum": 0, "maximum": 999_999_999},
-            },
-        },
-        "frame_id": {"type": "string", "description": "Frame of reference of the image"},
-        "width": {"type": "integer", "minimum": 0, "description": "Image width, pixels"},
-        "height": {"type": "integer", "minimum": 0, "description": "Image height, pixels"},
-        "encoding": {"type": "string", "description": "Pixel encoding: 16UC1 (depth, mm) or rgb8"},
-        "step": {"type": "integer", "minimum": 0, "description": "Bytes per row"},
-        "data": {"type": "string", "contentEncoding": "base64", "description": "Pixels, row-major"},
-    },
-    "required": ["timestamp", "frame_id", "width", "height", "encoding", "step", "data"],
-}
-"""JSON schema of the image channels: the fields of foxglove.RawImage, with `data` base64."""
+# Made once, with the real protobuf library, by this script (protobuf 7.37.1, foxglove-schemas-protobuf
+# 0.4.0, in a throw-away venv: python3 -m venv /tmp/pbvenv && /tmp/pbvenv/bin/pip install protobuf
+# foxglove-schemas-protobuf):
+#     from foxglove_schemas_protobuf import RawImage_pb2
+#     from google.protobuf import descriptor_pb2, timestamp_pb2
+#     fds = descriptor_pb2.FileDescriptorSet()
+#     for fd in (timestamp_pb2.DESCRIPTOR, RawImage_pb2.DESCRIPTOR):  # the dependency first
+#         proto = descriptor_pb2.FileDescriptorProto()
+#         fd.CopyToProto(proto)
+#         fds.file.append(proto)
+#     print(base64.b64encode(fds.SerializeToString(deterministic=True)).decode())
+# 492 bytes, sha256 caf8b5596ce106bbc8dc6561e334b9dbf7da1789e590c6c4eb5f7839487b641d. The test
+# test_raw_image_matches_the_protobuf_library checks it against the library when that is installed.
+RAW_IMAGE_DESCRIPTOR = base64.b64decode(
+    "Cv8BCh9nb29nbGUvcHJvdG9idWYvdGltZXN0YW1wLnByb3RvEg9nb29nbGUucHJvdG9idWYiOwoJVGltZXN0YW1wEhgKB3NlY29u"
+    "ZHMYASABKANSB3NlY29uZHMSFAoFbmFub3MYAiABKAVSBW5hbm9zQoUBChNjb20uZ29vZ2xlLnByb3RvYnVmQg5UaW1lc3RhbXBQ"
+    "cm90b1ABWjJnb29nbGUuZ29sYW5nLm9yZy9wcm90b2J1Zi90eXBlcy9rbm93bi90aW1lc3RhbXBwYvgBAaICA0dQQqoCHkdvb2ds"
+    "ZS5Qcm90b2J1Zi5XZWxsS25vd25UeXBlc2IGcHJvdG8zCucBChdmb3hnbG92ZS9SYXdJbWFnZS5wcm90bxIIZm94Z2xvdmUaH2dv"
+    "b2dsZS9wcm90b2J1Zi90aW1lc3RhbXAucHJvdG8imAEKCFJhd0ltYWdlEi0KCXRpbWVzdGFtcBgBIAEoCzIaLmdvb2dsZS5wcm90"
+    "b2J1Zi5UaW1lc3RhbXASEAoIZnJhbWVfaWQYByABKAkSDQoFd2lkdGgYAiABKAcSDgoGaGVpZ2h0GAMgASgHEhAKCGVuY29kaW5n"
+    "GAQgASgJEgwKBHN0ZXAYBSABKAcSDAoEZGF0YRgGIAEoDGIGcHJvdG8z")
+"""Schema data of the image channels: a FileDescriptorSet of google/protobuf/timestamp.proto and
+foxglove/RawImage.proto (proto3). What it says, and what `encode_raw_image` writes:
+RawImage { Timestamp timestamp = 1; fixed32 width = 2; fixed32 height = 3; string encoding = 4;
+fixed32 step = 5; bytes data = 6; string frame_id = 7; } and Timestamp { int64 seconds = 1;
+int32 nanos = 2; }. RawImage has no is_bigendian field (ROS's Image has): 16UC1 is little-endian."""
 
 ENCODING_DEPTH = "16UC1"
 """RawImage encoding of a depth image: one little-endian uint16 per pixel."""
@@ -77,8 +88,9 @@ CONFIG_MEDIA_TYPE = "application/toml"
 """Media type of the configuration attachment."""
 FILE_METADATA_NAME = "companiond.flight_log"
 """Name of the metadata record at the start of each file (prefix, run stamp, file index, format)."""
-FORMAT_VERSION = "1"
-"""Bumped when anything in this module changes meaning; stored in each file's metadata."""
+FORMAT_VERSION = "2"
+"""Bumped when anything in this module changes meaning; stored in each file's metadata.
+1: images as JSON RawImage with base64 data. 2: images as protobuf RawImage."""
 
 SEQUENCE_MODULUS = 1 << 32
 """MCAP's message sequence is a uint32: the writer's run-wide counter is stored modulo this."""
@@ -252,10 +264,24 @@ def decode_json(data: bytes | memoryview) -> dict[str, Any]:
 
 # ---------------------------------------------------------------------------------------------- images
 
-_B64_PIECE_BYTES = 3 * 16384
-"""Pixels are base64-encoded in pieces of this many bytes (a multiple of 3, so the pieces join into
-one valid base64 text): each piece is one short C call (~50 us for 48 KiB), so the writer thread
-never holds the GIL for a whole VGA frame (~1 ms) in one call."""
+# protobuf keys (field number << 3 | wire type) of RawImage and Timestamp: wire type 0 varint, 2 length-
+# delimited, 5 fixed32
+_WIRE_VARINT, _WIRE_FIXED64, _WIRE_LEN, _WIRE_FIXED32 = 0, 1, 2, 5
+_KEY_TIMESTAMP, _KEY_WIDTH, _KEY_HEIGHT, _KEY_ENCODING = b"\x0a", b"\x15", b"\x1d", b"\x22"
+_KEY_STEP, _KEY_DATA, _KEY_FRAME_ID = b"\x2d", b"\x32", b"\x3a"
+_KEY_SECONDS, _KEY_NANOS = b"\x08", b"\x10"
+_FIXED32 = struct.Struct("<I")
+_ENCODING_BYTES = {name: name.encode() for name in ("16UC1", "rgb8")}
+
+
+def _varint(value: int) -> bytes:
+    """A non-negative int as a protobuf varint (7 bits a byte, low first, high bit = more)."""
+    out = bytearray()
+    while value > 0x7F:
+        out.append((value & 0x7F) | 0x80)
+        value >>= 7
+    out.append(value)
+    return bytes(out)
 
 
 def image_encoding(image: np.ndarray) -> str | None:
@@ -267,51 +293,184 @@ def image_encoding(image: np.ndarray) -> str | None:
     return None
 
 
-def encode_raw_image(image: np.ndarray, frame_id: str, timestamp_ns: int) -> bytes:
-    """A foxglove.RawImage JSON message of `image`, lossless: header fields, then `data` in base64.
+def raw_image_parts(image: np.ndarray, frame_id: str, timestamp_ns: int) -> tuple[bytes, memoryview, bytes]:
+    """A protobuf foxglove.RawImage of `image` in three pieces that join into the message: the header
+    fields, the pixels (a view of the array's own memory when it is contiguous little-endian: no copy),
+    and frame_id.
 
-    The header goes through json (frame_id escaped); the base64 text needs no escaping, so it is
-    joined in as bytes rather than passed through the JSON encoder (which would copy and scan it).
+    The fields are in field-number order and zero/empty ones are left out (the sizes of a non-empty
+    image are never 0), as the protobuf library serializes them, so the joined bytes equal its
+    SerializeToString() of the same message (timestamp set). The writer thread hands the pieces to
+    the chunk as they are: the pixels are read once, by the compressor (or copied once, uncompressed).
+    Raises ValueError for an image that is not (h, w) uint16 or (h, w, 3) uint8, UnicodeEncodeError
+    for a frame_id that is not encodable as UTF-8 (a lone surrogate).
     """
     encoding = image_encoding(image)
     if encoding is None:
         raise ValueError(f"an image is (h, w) uint16 or (h, w, 3) uint8, got {image.shape} {image.dtype}")
     component, components = IMAGE_DTYPES[encoding]
-    pixels = np.ascontiguousarray(image, dtype=component)  # no copy for a contiguous native array
+    pixels = np.ascontiguousarray(image, dtype=component)  # no copy for a contiguous little-endian array
     height, width = image.shape[:2]
-    header = {"timestamp": {"sec": timestamp_ns // 1_000_000_000, "nsec": timestamp_ns % 1_000_000_000},
-              "frame_id": frame_id, "width": width, "height": height, "encoding": encoding,
-              "step": width * components * component.itemsize}
-    flat = pixels.reshape(-1).view(np.uint8).data  # a memoryview: slicing it copies nothing
-    parts = [json.dumps(header, separators=(",", ":"))[:-1].encode(), b',"data":"']
-    parts.extend(binascii.b2a_base64(flat[start:start + _B64_PIECE_BYTES], newline=False)
-                 for start in range(0, len(flat), _B64_PIECE_BYTES))
-    parts.append(b'"}')
-    return b"".join(parts)
+    step = width * components * component.itemsize
+    flat = pixels.reshape(-1).view(np.uint8).data
+    seconds, nanos = divmod(timestamp_ns, 1_000_000_000)
+    stamp = (_KEY_SECONDS + _varint(seconds) if seconds else b"") + (_KEY_NANOS + _varint(nanos) if nanos else b"")
+    name = _ENCODING_BYTES[encoding]
+    head = b"".join((
+        _KEY_TIMESTAMP, _varint(len(stamp)), stamp,
+        _KEY_WIDTH, _FIXED32.pack(width), _KEY_HEIGHT, _FIXED32.pack(height),
+        _KEY_ENCODING, _varint(len(name)), name,
+        _KEY_STEP, _FIXED32.pack(step),
+        _KEY_DATA, _varint(len(flat))))
+    frame = frame_id.encode()
+    tail = _KEY_FRAME_ID + _varint(len(frame)) + frame if frame else b""
+    return head, flat, tail
 
 
-def decode_raw_image(payload: dict[str, Any]) -> np.ndarray:
-    """The pixels of a decoded RawImage payload as a read-only array ((h, w) uint16 or (h, w, 3) uint8).
+def encode_raw_image(image: np.ndarray, frame_id: str, timestamp_ns: int) -> bytes:
+    """A protobuf foxglove.RawImage message of `image`, lossless (`raw_image_parts` joined)."""
+    return b"".join(raw_image_parts(image, frame_id, timestamp_ns))
 
-    Honours `step` (rows padded beyond width), so images from other writers decode too.
-    Raises ValueError for an unknown encoding or data shorter than height * step.
+
+def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:
+    result = shift = 0
+    while True:
+        if pos >= len(view):
+            raise ValueError("RawImage: a varint runs past the end of the message")
+        byte = view[pos]
+        pos += 1
+        result |= (byte & 0x7F) << shift
+        if byte < 0x80:
+            return result, pos
+        shift += 7
+        if shift >= 70:
+            raise ValueError("RawImage: a varint longer than 10 bytes")
+
+
+_Fields = dict[int, list[tuple[int, int, int]]]
+
+
+def _fields(view: memoryview) -> _Fields:
+    """field number -> [(wire type, value or start, end), ...] of a protobuf message, in order: for a
+    scalar the last one counts, occurrences of a message field merge (protobuf's rules); unknown
+    numbers are kept and ignored by the callers."""
+    fields: _Fields = {}
+    pos, size = 0, len(view)
+    while pos < size:
+        key, pos = _read_varint(view, pos)
+        number, wire = key >> 3, key & 7
+        if wire == _WIRE_VARINT:
+            value, pos = _read_varint(view, pos)
+            fields.setdefault(number, []).append((wire, value, pos))
+        elif wire == _WIRE_LEN:
+            length, pos = _read_varint(view, pos)
+            if pos + length > size:
+                raise ValueError(f"RawImage: field {number} of {length} bytes runs past the end of the message")
+            fields.setdefault(number, []).append((wire, pos, pos + length))
+            pos += length
+        elif wire == _WIRE_FIXED32 or wire == _WIRE_FIXED64:
+            width = 4 if wire == _WIRE_FIXED32 else 8
+            if pos + width > size:
+                raise ValueError(f"RawImage: field {number} runs past the end of the message")
+            fields.setdefault(number, []).append((wire, int.from_bytes(view[pos:pos + width], "little"), pos + width))
+            pos += width
+        else:
+            raise ValueError(f"RawImage: unsupported protobuf wire type {wire} (field {number})")
+    return fields
+
+
+def _all(fields: _Fields, number: int, wire: int) -> list[tuple[int, int]]:
+    found = fields.get(number, [])
+    for kind, _, _ in found:
+        if kind != wire:
+            raise ValueError(f"RawImage: field {number} has wire type {kind}, the schema says {wire}")
+    return [(a, b) for _, a, b in found]
+
+
+def _field(fields: _Fields, number: int, wire: int) -> tuple[int, int] | None:
+    found = _all(fields, number, wire)
+    return found[-1] if found else None
+
+
+def _signed(value: int, bits: int) -> int:
+    """A varint read as protobuf's int32/int64 (two's complement, negatives sign-extended to 64 bits)."""
+    value &= (1 << 64) - 1
+    value = value - (1 << 64) if value >= 1 << 63 else value
+    return value if bits == 64 else ((value + (1 << 31)) % (1 << 32)) - (1 << 31)
+
+
+def decode_raw_image(data: bytes | memoryview, *, pixels: bool = True) -> tuple[dict[str, Any], np.ndarray | None]:
+    """(fields, pixels) of a protobuf foxglove.RawImage: the fields as the JSON form had them
+    (timestamp {sec, nsec}, frame_id, width, height, encoding, step; absent ones are proto3's 0 or ""),
+    and the pixels as a read-only array ((h, w) uint16 for 16UC1, (h, w, 3) uint8 for rgb8) that
+    views `data` when the rows are not padded, or None with pixels=False.
+
+    Honours `step` (rows padded beyond width), so images from other writers decode too; unknown
+    fields are skipped. Raises ValueError for a malformed message, or (with pixels) an unknown
+    encoding or data shorter than height * step.
     """
-    encoding = payload.get("encoding")
+    view = memoryview(data).cast("B")
+    fields = _fields(view)
+    seconds = nanos = 0
+    for start, end in _all(fields, 1, _WIRE_LEN):  # a message field given more than once merges
+        inner = _fields(view[start:end])
+        found = _field(inner, 1, _WIRE_VARINT)
+        seconds = _signed(found[0], 64) if found else seconds
+        found = _field(inner, 2, _WIRE_VARINT)
+        nanos = _signed(found[0], 32) if found else nanos
+
+    def text(number: int) -> str:
+        span = _field(fields, number, _WIRE_LEN)
+        if span is None:
+            return ""
+        try:
+            return str(view[span[0]:span[1]], "utf-8")
+        except UnicodeDecodeError as error:
+            raise ValueError(f"RawImage: field {number} is not UTF-8") from error
+
+    def fixed(number: int) -> int:
+        found = _field(fields, number, _WIRE_FIXED32)
+        return found[0] if found else 0
+
+    width, height, step, encoding = fixed(2), fixed(3), fixed(5), text(4)
+    header = {"timestamp": {"sec": seconds, "nsec": nanos}, "frame_id": text(7), "width": width, "height": height,
+              "encoding": encoding, "step": step}
+    if not pixels:
+        return header, None
+    span = _field(fields, 6, _WIRE_LEN)
+    start, end = span if span is not None else (0, 0)
+    return header, _pixels(encoding, width, height, step, view[start:end])
+
+
+def _pixels(encoding: Any, width: int, height: int, step: int, raw: bytes | memoryview) -> np.ndarray:
     if encoding not in IMAGE_DTYPES:
         raise ValueError(f"unsupported RawImage encoding {encoding!r} (this reader knows {sorted(IMAGE_DTYPES)})")
     component, components = IMAGE_DTYPES[encoding]
-    width, height, step = int(payload["width"]), int(payload["height"]), int(payload["step"])
-    raw = binascii.a2b_base64(payload["data"])
     row_bytes = width * components * component.itemsize
-    if step < row_bytes or len(raw) < step * height:
-        raise ValueError(f"RawImage {width}x{height} {encoding}: step {step}, {len(raw)} data bytes")
+    size = len(raw) if isinstance(raw, bytes) else raw.nbytes
+    if step < row_bytes or size < step * height:
+        raise ValueError(f"RawImage {width}x{height} {encoding}: step {step}, {size} data bytes")
     shape = (height, width) if components == 1 else (height, width, components)
     if step == row_bytes:
-        return np.frombuffer(raw, dtype=component, count=height * width * components).reshape(shape)
-    rows = np.frombuffer(raw, dtype=np.uint8, count=height * step).reshape(height, step)[:, :row_bytes]
-    pixels = np.ascontiguousarray(rows).view(component).reshape(shape)
+        pixels = np.frombuffer(raw, dtype=component, count=height * width * components).reshape(shape)
+    else:
+        rows = np.frombuffer(raw, dtype=np.uint8, count=height * step).reshape(height, step)[:, :row_bytes]
+        pixels = np.ascontiguousarray(rows).view(component).reshape(shape)
     pixels.flags.writeable = False
     return pixels
+
+
+def decode_raw_image_json(payload: dict[str, Any]) -> np.ndarray:
+    """The pixels of a JSON RawImage payload with base64 `data` (flight logs of format 1, and other
+    writers' JSON channels) as a read-only array, like `decode_raw_image`.
+
+    Raises ValueError for an unknown encoding, bad base64, or data shorter than height * step.
+    """
+    try:
+        raw = binascii.a2b_base64(payload["data"])
+    except (binascii.Error, TypeError) as error:
+        raise ValueError(f"RawImage data is not base64: {error}") from error
+    return _pixels(payload.get("encoding"), int(payload["width"]), int(payload["height"]), int(payload["step"]), raw)
 
 
 def encode_schema(schema: dict[str, Any]) -> bytes:
@@ -321,8 +480,10 @@ def encode_schema(schema: dict[str, Any]) -> bytes:
 
 __all__ = [
     "CONFIG_ATTACHMENT_NAME", "CONFIG_MEDIA_TYPE", "ENCODING_DEPTH", "ENCODING_RGB", "ESCAPE_CHAR",
-    "FILE_METADATA_NAME", "FORMAT_VERSION", "IMAGE_DTYPES", "LogFileName", "MESSAGE_ENCODING_JSON", "NAN_TEXT",
-    "NEG_INF_TEXT", "POS_INF_TEXT", "RAW_IMAGE_SCHEMA", "RAW_IMAGE_SCHEMA_NAME", "SCHEMA_ENCODING_JSON",
-    "SEQUENCE_MODULUS", "decode_json", "decode_raw_image", "encode_json", "encode_raw_image", "encode_schema",
-    "format_file_name", "format_stamp", "image_encoding", "parse_file_name", "stamp_plus_seconds", "valid_prefix",
+    "FILE_METADATA_NAME", "FORMAT_VERSION", "IMAGE_DTYPES", "LogFileName", "MESSAGE_ENCODING_JSON",
+    "MESSAGE_ENCODING_PROTOBUF", "NAN_TEXT", "NEG_INF_TEXT", "POS_INF_TEXT", "RAW_IMAGE_DESCRIPTOR",
+    "RAW_IMAGE_SCHEMA_NAME", "SCHEMA_ENCODING_JSON", "SCHEMA_ENCODING_PROTOBUF", "SEQUENCE_MODULUS", "decode_json",
+    "decode_raw_image", "decode_raw_image_json", "encode_json", "encode_raw_image", "encode_schema",
+    "format_file_name", "format_stamp", "image_encoding", "parse_file_name", "raw_image_parts",
+    "stamp_plus_seconds", "valid_prefix",
 ]

@@ -4,11 +4,11 @@ Why it is built this way:
 - The 500 Hz control path must never wait for a disk (an SD card stalls for hundreds of ms). Callers
   only take a lock and append to a bounded deque; the first message after a rest wakes the worker,
   which then lets a batch gather for batch_period_s (waking a thread costs the caller 10-90 us,
-  appending ~1 us). Everything that can be deferred (base64 of images, MCAP records, compression,
-  writes) happens in the `flight-log` thread. Small JSON payloads are encoded on the caller's
-  thread: it costs a few microseconds, it snapshots a dict the caller may reuse, and a payload that
-  cannot be stored raises where the bug is. Images are enqueued as the (read-only by contract)
-  array itself: no copy, no encoding.
+  appending ~1 us). Everything that can be deferred (protobuf framing of images, MCAP records,
+  compression, writes) happens in the `flight-log` thread, which takes queued messages in batches.
+  Small JSON payloads are encoded on the caller's thread: it costs a few microseconds, it snapshots
+  a dict the caller may reuse, and a payload that cannot be stored raises where the bug is. Images
+  are enqueued as the (read-only by contract) array itself: no copy, no encoding.
 - Telemetry drops the oldest (DESIGN.md): when the queue is full (in messages or in bytes) the
   oldest queued message is dropped and counted. Every message gets a run-wide sequence number when
   it is enqueued, so a drop is also visible in the file as a gap in `sequence`.
@@ -20,6 +20,8 @@ Why it is built this way:
   for a directory or first file that cannot be created: that is the caller's (configuration's) fault.
 - Every file stands alone: each starts with the configuration as an attachment and its schemas and
   channels are registered inside it, so one rotated file can be replayed without its neighbours.
+- The MCAP records are written by mcap_writer.py, not the mcap package's Writer, whose zstd level is
+  fixed at 3 (see mcap_writer.py for why, and docs/flight-log.md for what each level costs).
 """
 
 from __future__ import annotations
@@ -35,13 +37,12 @@ import time
 from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import IO, Any, BinaryIO, Literal, cast
+from typing import Any, BinaryIO, Literal
 
 import numpy as np
-from mcap.writer import LIBRARY_IDENTIFIER, CompressionType, IndexType
-from mcap.writer import Writer as McapWriter
 
 from companiond.flightlog import schemas as fmt
+from companiond.flightlog.mcap_writer import MESSAGE_RECORD_OVERHEAD, McapWriter, compressor
 
 log = logging.getLogger(__name__)
 
@@ -50,15 +51,13 @@ MIB = 1 << 20
 GIB = 1 << 30
 """One gibibyte."""
 
-_RECORD_OVERHEAD_BYTES = 9 + 22
-"""Bytes a Message record adds to its payload inside a chunk (opcode, length, header fields)."""
-_NO_AUTOMATIC_CHUNKS = 1 << 62
-"""chunk_size given to mcap's Writer: it never closes a chunk by itself; _close_chunk does, so that
-the worker knows at every moment how many bytes are pending (rotation) and since when (flush)."""
-_INDEXES = IndexType.CHUNK | IndexType.ATTACHMENT | IndexType.METADATA
-"""No per-message index records: readers (Foxglove, ours) seek by chunk and do not need them, and
-they would cost the worker ~1 us of GIL-holding Python per message at every chunk close."""
-_LIBRARY = f"companiond.flightlog/{fmt.FORMAT_VERSION}; {LIBRARY_IDENTIFIER}"
+_LIBRARY = f"companiond.flightlog/{fmt.FORMAT_VERSION}"
+"""The Header record's library field."""
+_BATCH_MESSAGES = 256
+_BATCH_BYTES = 1 * MIB
+"""The worker takes up to this many messages (and, past the first, this many payload bytes) from the
+queue per lock hold: the per-message lock, checks and clock reads were most of a small JSON message's
+writer-thread CPU. A batch taken is no longer subject to drop-oldest: the bounds grow by at most this."""
 
 
 class FlightLogError(Exception):
@@ -85,8 +84,12 @@ class FlightLogSettings:
     flush_period_s: float = 0.5
     """The chunk in progress is also closed, and the file flushed to the OS, at least this often
     while messages arrive: a kill -9 loses at most about this much (the OS keeps what was flushed)."""
-    compression: Literal["zstd", "none"] = "zstd"
-    """Chunk compression."""
+    compression: Literal["zstd", "lz4", "none"] = "zstd"
+    """Chunk compression (lossless). zstd at compression_level; lz4 (lz4 frame, fast mode) needs the lz4
+    package and costs a little less CPU than zstd level 1 for a third more bytes (docs/flight-log.md)."""
+    compression_level: int = 1
+    """zstd level, 1 (fastest) to 22. A QVGA depth frame costs the writer thread 0.3-0.55 ms at level 1,
+    0.8-1.2 ms at level 3 (the mcap package's fixed level) for 17 % fewer bytes. Ignored by lz4 and none."""
     queue_messages: int = 4096
     """Bound of the queue between the callers and the writer thread, in messages; when full the
     oldest queued message is dropped and counted."""
@@ -113,8 +116,11 @@ class FlightLogSettings:
                             f"({self.max_file_bytes}) or None")
         if not self.flush_period_s > 0.0:
             problems.append(f"flush_period_s must be > 0, got {self.flush_period_s}")
-        if self.compression not in ("zstd", "none"):
-            problems.append(f"compression must be 'zstd' or 'none', got {self.compression!r}")
+        if self.compression not in ("zstd", "lz4", "none"):
+            problems.append(f"compression must be 'zstd', 'lz4' or 'none', got {self.compression!r}")
+        if isinstance(self.compression_level, bool) or not isinstance(self.compression_level, int) \
+                or not 1 <= self.compression_level <= 22:
+            problems.append(f"compression_level must be an int in [1, 22], got {self.compression_level!r}")
         if self.queue_messages < 1 or self.queue_bytes < 1:
             problems.append("queue_messages and queue_bytes must be >= 1")
         if not self.retry_period_s > 0.0:
@@ -176,37 +182,13 @@ class _FlushWaiter:
     done: threading.Event = field(default_factory=threading.Event)
 
 
-class _CountingStream:
-    """The file as mcap's Writer sees it: counts bytes (the offsets it asks tell() for) and never seeks."""
-
-    __slots__ = ("_raw", "count")
-
-    def __init__(self, raw: BinaryIO) -> None:
-        self._raw = raw
-        self.count = 0
-
-    def write(self, data: bytes | bytearray | memoryview) -> int:
-        self._raw.write(data)
-        size = len(data) if not isinstance(data, memoryview) else data.nbytes
-        self.count += size
-        return size
-
-    def tell(self) -> int:
-        return self.count
-
-    def flush(self) -> None:
-        self._raw.flush()
-
-    def close(self) -> None:
-        self._raw.close()
-
-
 @dataclass(slots=True)
 class _OpenFile:
     path: str
-    stream: _CountingStream
+    stream: BinaryIO
     mcap: McapWriter
-    channel_ids: dict[_Channel, int] = field(default_factory=dict)
+    channel_ids: dict[str, int] = field(default_factory=dict)
+    """By topic (a topic keeps one schema for the run): a str hashes faster than the _Channel dataclass."""
     schema_ids: dict[tuple[str, bytes], int] = field(default_factory=dict)
     messages: int = 0
 
@@ -214,21 +196,6 @@ class _OpenFile:
 def _open_exclusive(path: str) -> BinaryIO:
     """The default opener: a new buffered binary file; never truncates an existing one."""
     return open(path, "xb")
-
-
-def _close_chunk_of(writer: McapWriter) -> None:
-    """Close mcap's chunk in progress (if it holds a message) and write it to the stream.
-
-    mcap >= 1.6 has the public Writer.flush() for this (it also flushes the stream). Older releases
-    only have the private, name-mangled __finalize_chunk, which writes the chunk and its indexes to
-    the stream; this is the one place that knows that.
-    """
-    flush = getattr(writer, "flush", None)
-    if flush is not None:
-        flush()
-    else:  # pragma: no cover - mcap < 1.6
-        private_name = "_Writer__finalize_chunk"
-        getattr(writer, private_name)()
 
 
 class FlightLogWriter:
@@ -262,7 +229,10 @@ class FlightLogWriter:
             self._stamp = self._free_stamp(fmt.format_stamp(self._clock_wall_ns()))
         except OSError as error:
             raise FlightLogError(f"cannot list the flight log directory {self._directory!r}: {error}") from error
-        self._compression = CompressionType.ZSTD if settings.compression == "zstd" else CompressionType.NONE
+        try:
+            compressor(settings.compression, settings.compression_level)  # lz4 without its package: say so now
+        except ImportError as error:
+            raise FlightLogError(str(error)) from error
 
         # shared with the callers, under _lock
         self._lock = threading.Lock()
@@ -354,9 +324,10 @@ class FlightLogWriter:
         """Enqueue one image as a foxglove.RawImage: (h, w) uint16 depth (16UC1) or (h, w, 3) uint8 RGB (rgb8).
 
         The array itself is queued, not a copy: it must not change afterwards (the drivers' frames
-        are read-only). A writeable array is copied first (costs a memcpy on this thread). The base64
-        and JSON are made by the writer thread. `timestamp_ns` is the image's own time (RawImage
-        timestamp, >= 0). The topic is registered with the RawImage schema on first use.
+        are read-only). A writeable array is copied first (costs a memcpy on this thread). The
+        protobuf message is framed by the writer thread around the array's own bytes. `timestamp_ns`
+        is the image's own time (RawImage timestamp, >= 0). The topic is registered with the protobuf
+        RawImage schema on first use.
         """
         if not isinstance(image, np.ndarray):
             raise TypeError(f"write_image takes a numpy array, got {type(image).__name__}")
@@ -368,10 +339,13 @@ class FlightLogWriter:
             raise ValueError(f"log_time_ns and timestamp_ns must be in [0, 2**64), got {log_time_ns}, {timestamp_ns}")
         if not isinstance(frame_id, str):
             raise TypeError(f"frame_id is a str, got {type(frame_id).__name__}")
+        try:
+            frame_id.encode()
+        except UnicodeEncodeError as error:  # the protobuf string is UTF-8: refuse here, not in the writer thread
+            raise ValueError(f"frame_id must be encodable as UTF-8, got {frame_id!r}") from error
         channel = self._channels.get(topic)
         if channel is None:
-            channel = self._register(_Channel(topic, fmt.RAW_IMAGE_SCHEMA_NAME,
-                                              fmt.encode_schema(fmt.RAW_IMAGE_SCHEMA), image=True))
+            channel = self._register(_Channel(topic, fmt.RAW_IMAGE_SCHEMA_NAME, fmt.RAW_IMAGE_DESCRIPTOR, image=True))
         if not channel.image:
             raise ValueError(f"topic {topic!r} is registered for JSON messages, not images")
         if image.flags.writeable:
@@ -412,7 +386,7 @@ class FlightLogWriter:
             messages_enqueued=enqueued, messages_written=self._written,
             messages_dropped_queue_full=dropped_full, messages_dropped_closed=dropped_closed,
             messages_lost_write_error=self._lost, write_errors=self._write_errors,
-            bytes_written=self._closed_bytes + (current.stream.count if current is not None else 0),
+            bytes_written=self._closed_bytes + (current.mcap.bytes_written if current is not None else 0),
             files_opened=self._files_opened, files_deleted=self._files_deleted, queue_messages=queued,
             queue_bytes=queued_bytes, current_file=current.path if current is not None else None,
             last_error=self._last_error, worker_cpu_s=self._worker_cpu_s)
@@ -511,7 +485,7 @@ class FlightLogWriter:
     def _loop(self) -> None:
         batch_s = self._settings.batch_period_s
         while True:
-            item = None
+            batch: list[tuple[int, _Channel, int, Any, int]] = []
             config = None
             ready: list[_FlushWaiter] = []
             closing = False
@@ -543,8 +517,12 @@ class FlightLogWriter:
                                 continue
                             self._draining = True
                             self._collect_until_s = None
-                        item = self._queue.popleft()
-                        self._queued_bytes -= item[4]
+                        queue, taken_bytes = self._queue, 0
+                        while queue and len(batch) < _BATCH_MESSAGES and taken_bytes < _BATCH_BYTES:
+                            item = queue.popleft()
+                            taken_bytes += item[4]
+                            batch.append(item)
+                        self._queued_bytes -= taken_bytes
                         break
                     self._draining = False
                     if self._closed:
@@ -559,8 +537,9 @@ class FlightLogWriter:
             if closing:
                 self._finish_file()
                 return
-            if item is not None:
-                self._write_item(item)
+            if batch:
+                for item in batch:
+                    self._write_item(item)
             elif config is not None:
                 self._write_config(config)
             elif ready:
@@ -584,26 +563,27 @@ class FlightLogWriter:
         if channel.image:
             try:
                 image, frame_id, stamp_ns = data
-                data = fmt.encode_raw_image(image, frame_id, stamp_ns)
+                data = fmt.raw_image_parts(image, frame_id, stamp_ns)  # pieces: the pixels are not copied here
+                size = sum(len(piece) for piece in data) + MESSAGE_RECORD_OVERHEAD
             except Exception as error:  # validated by write_image: a bug, not the file's fault; keep the file
                 self._lost += 1
                 self._record_error(error, f"cannot encode an image of {channel.topic!r}")
                 return
+        else:
+            size = len(data) + MESSAGE_RECORD_OVERHEAD
         try:
-            size = len(data) + _RECORD_OVERHEAD_BYTES
             file = self._file
             assert file is not None
-            if file.messages and file.stream.count + self._pending_bytes + size > self._settings.max_file_bytes:
+            if file.messages and file.mcap.bytes_written + self._pending_bytes + size > self._settings.max_file_bytes:
                 self._rotate()
                 file = self._file
                 if file is None:
                     self._lost += 1
                     return
-            channel_id = file.channel_ids.get(channel)
+            channel_id = file.channel_ids.get(channel.topic)
             if channel_id is None:
                 channel_id = self._add_channel(file, channel)
-            file.mcap.add_message(channel_id=channel_id, log_time=log_time_ns, data=data, publish_time=log_time_ns,
-                                  sequence=sequence % fmt.SEQUENCE_MODULUS)
+            file.mcap.add_message(channel_id, sequence % fmt.SEQUENCE_MODULUS, log_time_ns, log_time_ns, data)
             file.messages += 1
             self._pending_messages += 1
             self._pending_bytes += size
@@ -618,12 +598,12 @@ class FlightLogWriter:
         key = (channel.schema_name, channel.schema_data)
         schema_id = file.schema_ids.get(key)
         if schema_id is None:
-            schema_id = file.mcap.register_schema(name=channel.schema_name, encoding=fmt.SCHEMA_ENCODING_JSON,
-                                                  data=channel.schema_data)
+            encoding = fmt.SCHEMA_ENCODING_PROTOBUF if channel.image else fmt.SCHEMA_ENCODING_JSON
+            schema_id = file.mcap.register_schema(channel.schema_name, encoding, channel.schema_data)
             file.schema_ids[key] = schema_id
-        channel_id: int = file.mcap.register_channel(topic=channel.topic, message_encoding=fmt.MESSAGE_ENCODING_JSON,
-                                                     schema_id=schema_id)
-        file.channel_ids[channel] = channel_id
+        message_encoding = fmt.MESSAGE_ENCODING_PROTOBUF if channel.image else fmt.MESSAGE_ENCODING_JSON
+        channel_id = file.mcap.register_channel(channel.topic, message_encoding, schema_id)
+        file.channel_ids[channel.topic] = channel_id
         return channel_id
 
     def _close_chunk(self) -> None:
@@ -632,7 +612,7 @@ class FlightLogWriter:
             self._chunk_started_s = None
             return
         try:
-            _close_chunk_of(file.mcap)
+            file.mcap.close_chunk()
             file.stream.flush()
         except Exception as error:
             self._fail(error, lost=0)
@@ -648,8 +628,7 @@ class FlightLogWriter:
             return  # written at the start of the next file
         try:
             now_ns = self._clock_wall_ns()
-            file.mcap.add_attachment(create_time=now_ns, log_time=now_ns, name=fmt.CONFIG_ATTACHMENT_NAME,
-                                     media_type=fmt.CONFIG_MEDIA_TYPE, data=text.encode())
+            file.mcap.add_attachment(now_ns, now_ns, fmt.CONFIG_ATTACHMENT_NAME, fmt.CONFIG_MEDIA_TYPE, text.encode())
             file.stream.flush()
         except Exception as error:
             self._fail(error, lost=0)
@@ -680,7 +659,7 @@ class FlightLogWriter:
         self._written += self._pending_messages
         self._pending_messages = self._pending_bytes = 0
         self._chunk_started_s = None
-        self._closed_bytes += file.stream.count
+        self._closed_bytes += file.mcap.bytes_written
         self._file = None
 
     def _reopen(self) -> bool:
@@ -703,13 +682,12 @@ class FlightLogWriter:
         self._enforce_total(reserve_bytes=self._settings.max_file_bytes)
         path = os.path.join(self._directory, fmt.format_file_name(self._prefix, self._stamp, self._index))
         self._index += 1
-        raw = self._open_file(path)
-        stream = _CountingStream(raw)
+        stream = self._open_file(path)
         self._files_opened += 1
         self._paths.append(path)
+        writer: McapWriter | None = None
         try:
-            writer = McapWriter(cast(IO[bytes], stream), chunk_size=_NO_AUTOMATIC_CHUNKS, compression=self._compression,
-                                index_types=_INDEXES, enable_crcs=True)
+            writer = McapWriter(stream, self._settings.compression, self._settings.compression_level)
             writer.start(profile="", library=_LIBRARY)
             writer.add_metadata(fmt.FILE_METADATA_NAME, {
                 "prefix": self._prefix, "run_stamp": self._stamp, "file_index": str(self._index - 1),
@@ -718,11 +696,11 @@ class FlightLogWriter:
                 config = self._config_text
             if config is not None:
                 now_ns = self._clock_wall_ns()
-                writer.add_attachment(create_time=now_ns, log_time=now_ns, name=fmt.CONFIG_ATTACHMENT_NAME,
-                                      media_type=fmt.CONFIG_MEDIA_TYPE, data=config.encode())
+                writer.add_attachment(now_ns, now_ns, fmt.CONFIG_ATTACHMENT_NAME, fmt.CONFIG_MEDIA_TYPE,
+                                      config.encode())
             stream.flush()
         except BaseException:
-            self._closed_bytes += stream.count
+            self._closed_bytes += writer.bytes_written if writer is not None else 0
             try:
                 stream.close()
             except Exception:
@@ -783,7 +761,7 @@ class FlightLogWriter:
         self._retry_at_s = time.monotonic() + self._settings.retry_period_s
         self._record_error(error, f"cannot write {file.path!r}" if file is not None else "cannot start a file")
         if file is not None:
-            self._closed_bytes += file.stream.count
+            self._closed_bytes += file.mcap.bytes_written
             try:
                 file.stream.close()
             except Exception:

@@ -184,16 +184,17 @@ async def _measure(frames: list[np.ndarray]) -> dict[str, float]:
 
 
 class _Spent:
-    """Wall time spent in the wrapped calls (on the loop: the recorder's cost to its callers)."""
+    """CPU time of the calling thread spent in the wrapped calls (on the loop: the recorder's cost to its
+    callers). Thread CPU, not wall time: a call that waits for the GIL costs the loop latency, not CPU."""
 
     def __init__(self) -> None:
         self.seconds = 0.0
 
     def timed(self, function: Callable[..., None]) -> Callable[..., None]:
         def call(*args: object) -> None:
-            started = time.perf_counter()
+            started = time.thread_time()
             function(*args)
-            self.seconds += time.perf_counter() - started
+            self.seconds += time.thread_time() - started
         return call
 
 
