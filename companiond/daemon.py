@@ -217,7 +217,8 @@ class Daemon:
             return "log=off"
         stats = self.recorder.writer.stats()
         lost = stats.messages_dropped_queue_full + stats.messages_lost_write_error
-        return f"log={stats.messages_written}w/{lost}lost/{stats.bytes_written / 1e6:.1f}MB" + (
+        return (f"log={stats.messages_written}w/{lost}lost/{stats.bytes_written / 1e6:.1f}MB/"
+                f"{100.0 * self.recorder.cpu_share():.0f}%cpu") + (
             f" log-error={stats.last_error!r}" if stats.write_errors else "")
 
     def _camera_summary(self) -> str:

@@ -26,6 +26,8 @@ from companiond.imu_state import SavedOffsets
 from companiond.perception import PerceptionInput, PerceptionOutput
 from drivers.fc.messages import ImuSample, Status
 from drivers.px4flow.codec import FlowSample
+from occupancy.avoidance import AvoidanceResult
+from occupancy.map import UpdateStats
 
 log = logging.getLogger(__name__)
 
@@ -40,7 +42,8 @@ T_HEALTH = "/health"
 T_EVENTS = "/events"
 
 _TOPICS = {
-    T_IMU: ("companiond.ImuSample", "Every IMU sample of the FC's sensor channel, as decoded."),
+    T_IMU: ("companiond.ImuBatch", "Every IMU sample of the FC's sensor channel, as decoded, IMU_BATCH (20) to a "
+            "message, column by column: seq[i], t_fc_us[i], t_rx_s[i], accel_q_mps2[i], gyro_q_radps[i]."),
     T_STATUS: ("companiond.Status", "Every FC status frame."),
     T_FLOW: ("companiond.FlowSample", "Every PX4Flow sample (flow and sonar), as decoded."),
     T_STEP_INPUT: ("companiond.PerceptionInput", "What a perception step read: the estimate, the command, "
@@ -58,19 +61,41 @@ def _schema(title: str, description: str) -> dict[str, Any]:
             "type": "object"}
 
 
-def imu_payload(sample: ImuSample) -> dict[str, Any]:
-    return {"seq": sample.seq, "t_fc_us": sample.t_fc_us, "t_rx_s": sample.t_rx_s,
-            "accel_q_mps2": sample.accel_q_mps2, "gyro_q_radps": sample.gyro_q_radps}
+IMU_BATCH = 20
+"""IMU samples per /fc/imu message (40 ms at 500 Hz): one message per sample cost the loop more than the
+whole rest of the log. A batch is written before any other message, so the order holds."""
+
+
+def _fields(cls: type) -> tuple[str, ...]:
+    return tuple(f.name for f in dataclasses.fields(cls))
+
+
+_STATUS_FIELDS = _fields(Status)
+_FLOW_FIELDS = _fields(FlowSample)
+_RESULT_FIELDS = _fields(AvoidanceResult)
+_UPDATE_FIELDS = _fields(UpdateStats)
+
+
+def _shallow(value: Any, names: tuple[str, ...]) -> dict[str, Any]:
+    """A flat dataclass's fields (scalars and tuples) as a dict: dataclasses.asdict deep-copies, 5x slower."""
+    return {name: getattr(value, name) for name in names}
+
+
+def imu_payload(samples: list[ImuSample]) -> dict[str, Any]:
+    """A batch, column by column (the replay reads sample i from index i of each column)."""
+    return {"seq": [s.seq for s in samples], "t_fc_us": [s.t_fc_us for s in samples],
+            "t_rx_s": [s.t_rx_s for s in samples], "accel_q_mps2": [s.accel_q_mps2 for s in samples],
+            "gyro_q_radps": [s.gyro_q_radps for s in samples]}
 
 
 def status_payload(status: Status) -> dict[str, Any]:
-    payload = dataclasses.asdict(status)
+    payload = _shallow(status, _STATUS_FIELDS)
     payload["failsafe_flags"] = int(status.failsafe_flags)
     return payload
 
 
 def flow_payload(sample: FlowSample) -> dict[str, Any]:
-    return dataclasses.asdict(sample)
+    return _shallow(sample, _FLOW_FIELDS)
 
 
 def step_input_payload(step: PerceptionInput, depth_logged: bool) -> dict[str, Any]:
@@ -88,8 +113,8 @@ def step_input_payload(step: PerceptionInput, depth_logged: bool) -> dict[str, A
 def step_output_payload(output: PerceptionOutput) -> dict[str, Any]:
     return {"reference": {"velocity_h_mps": output.reference.velocity_h_mps,
                           "yaw_rate_radps": output.reference.yaw_rate_radps},
-            "result": None if output.result is None else dataclasses.asdict(output.result),
-            "update": None if output.update is None else dataclasses.asdict(output.update),
+            "result": None if output.result is None else _shallow(output.result, _RESULT_FIELDS),
+            "update": None if output.update is None else _shallow(output.update, _UPDATE_FIELDS),
             "collision_probability": output.collision_probability, "refused": output.refused}
 
 
@@ -102,8 +127,8 @@ class _EventHandler(logging.Handler):
 
     def emit(self, record: logging.LogRecord) -> None:
         try:
-            self._recorder.write(T_EVENTS, {"level": record.levelname, "logger": record.name,
-                                            "message": record.getMessage()})
+            self._recorder.write_event({"level": record.levelname, "logger": record.name,
+                                        "message": record.getMessage()})
         except Exception:  # noqa: BLE001 - a log record must never break the code that logged it
             self.handleError(record)
 
@@ -126,6 +151,9 @@ class FlightRecorder:
         self._frames_seen = 0
         self._handler = _EventHandler(self)
         self._process_cpu0_s = time.process_time()
+        self.caller_cpu_s = 0.0
+        """CPU the callers spent building and enqueueing messages (each on its own thread's clock)."""
+        self._imu: list[ImuSample] = []
 
     def _now_ns(self) -> int:
         return self._offset_ns + int(self._clock.monotonic_s() * 1e9)
@@ -139,18 +167,38 @@ class FlightRecorder:
 
     def close(self) -> None:
         logging.getLogger().removeHandler(self._handler)
+        if self._imu:
+            self._flush_imu()
         if not self.writer.close():
             log.warning("flight log: the writer did not finish within its timeout")
         stats = self.writer.stats()
         process_cpu_s = time.process_time() - self._process_cpu0_s
-        log.info("flight log closed: %d messages written, %d lost, %.1f MB in %d file(s); writer thread CPU "
-                 "%.2f s = %.1f %% of the daemon's %.2f s since the log opened",
+        log.info("flight log closed: %d messages written, %d lost, %.1f MB in %d file(s); CPU: writer thread "
+                 "%.2f s + callers %.2f s = %.1f %% of the daemon's %.2f s since the log opened",
                  stats.messages_written, stats.messages_dropped_queue_full + stats.messages_lost_write_error,
-                 stats.bytes_written / 1e6, stats.files_opened, stats.worker_cpu_s,
-                 100.0 * stats.worker_cpu_s / max(process_cpu_s, 1e-9), process_cpu_s)
+                 stats.bytes_written / 1e6, stats.files_opened, stats.worker_cpu_s, self.caller_cpu_s,
+                 100.0 * self.cpu_share(), process_cpu_s)
 
     def write(self, topic: str, payload: dict[str, Any]) -> None:
+        """Enqueue one message now (after the IMU samples that came before it)."""
+        if self._imu:
+            self._flush_imu()
         self.writer.write(topic, self._now_ns(), payload)
+
+    def write_event(self, payload: dict[str, Any]) -> None:
+        """An event, from any thread (a worker's log record too): enqueued without the IMU batch's flush,
+        which only the loop may touch; events need no place in the inputs' order."""
+        self.writer.write(T_EVENTS, self._now_ns(), payload)
+
+    def _flush_imu(self) -> None:
+        samples, self._imu = self._imu, []
+        self.writer.write(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload(samples))
+
+    def cpu_share(self) -> float:
+        """The log's CPU (its callers' enqueueing, timed on their threads, and the writer thread's) as a
+        share of the whole process's CPU since the log opened."""
+        process_cpu_s = time.process_time() - self._process_cpu0_s
+        return (self.caller_cpu_s + self.writer.stats().worker_cpu_s) / max(process_cpu_s, 1e-9)
 
     def on_start(self, restored: SavedOffsets | None) -> None:
         self.write(T_START, {"restored": restored is not None,
@@ -158,26 +206,40 @@ class FlightRecorder:
                              "accel_offset_q_mps2": None if restored is None else restored.accel_offset_q_mps2})
 
     def on_imu(self, sample: ImuSample) -> None:
-        self.write(T_IMU, imu_payload(sample))
+        started = time.thread_time()
+        self._imu.append(sample)
+        if len(self._imu) >= IMU_BATCH:
+            self._flush_imu()
+        self.caller_cpu_s += time.thread_time() - started
 
     def on_status(self, status: Status) -> None:
-        self.write(T_STATUS, status_payload(status))
+        self._timed_write(T_STATUS, status_payload, status)
 
     def on_flow(self, sample: FlowSample) -> None:
-        self.write(T_FLOW, flow_payload(sample))
+        self._timed_write(T_FLOW, flow_payload, sample)
 
     def on_step_input(self, step: PerceptionInput) -> None:
+        started = time.thread_time()
         depth_logged = False
         if step.frame is not None:
             depth_logged = self._depth_every > 0 and self._frames_seen % self._depth_every == 0
             self._frames_seen += 1
             if depth_logged:  # before the input that names it: the replay has it when it needs it
+                if self._imu:
+                    self._flush_imu()
                 self.writer.write_image(T_DEPTH, self._now_ns(), step.frame.depth_mm, "camera",
                                         step.frame.t_device_us * 1000)
         self.write(T_STEP_INPUT, step_input_payload(step, depth_logged))
+        self.caller_cpu_s += time.thread_time() - started
 
     def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
-        self.write(T_STEP_OUTPUT, step_output_payload(output))
+        self._timed_write(T_STEP_OUTPUT, step_output_payload, output)
 
     def on_health(self, line: str) -> None:
-        self.write(T_HEALTH, {"line": line})
+        self._timed_write(T_HEALTH, dict, line=line)
+
+    def _timed_write(self, topic: str, build: Any, *args: Any, **kwargs: Any) -> None:
+        """Build the payload and enqueue it, both counted as the log's cost (on the caller's thread)."""
+        started = time.thread_time()
+        self.write(topic, build(*args, **kwargs))
+        self.caller_cpu_s += time.thread_time() - started

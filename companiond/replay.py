@@ -67,6 +67,7 @@ class ReplayReport:
     config_source: str
     """"log" (the recorded configuration) or the --config path."""
     counts: dict[str, int] = field(default_factory=dict)
+    imu_samples: int = 0
     steps: int = 0
     steps_with_frames: int = 0
     estimates_compared: int = 0
@@ -129,8 +130,10 @@ def load_logged_config(files: Sequence[str]) -> Config:
         raise ReplayError(f"{files[0]}: the recorded configuration does not load here: {exc}") from None
 
 
-def imu_sample(p: dict[str, Any]) -> ImuSample:
-    return ImuSample(p["seq"], p["t_fc_us"], p["t_rx_s"], tuple(p["accel_q_mps2"]), tuple(p["gyro_q_radps"]))
+def imu_samples(p: dict[str, Any]) -> list[ImuSample]:
+    """The samples of one /fc/imu batch, in order."""
+    return [ImuSample(seq, t_fc_us, t_rx_s, tuple(accel), tuple(gyro)) for seq, t_fc_us, t_rx_s, accel, gyro
+            in zip(p["seq"], p["t_fc_us"], p["t_rx_s"], p["accel_q_mps2"], p["gyro_q_radps"], strict=True)]
 
 
 def status_frame(p: dict[str, Any]) -> Status:
@@ -228,7 +231,9 @@ class Replay:
         for message in _messages(self.files, self.report):
             topic, p = message.topic, message.payload
             if topic == topics.T_IMU:
-                service.on_imu(imu_sample(p))
+                for sample in imu_samples(p):
+                    service.on_imu(sample)
+                    self.report.imu_samples += 1
             elif topic == topics.T_STATUS:
                 service.on_status(status_frame(p))
             elif topic == topics.T_FLOW:
@@ -250,7 +255,8 @@ def format_report(report: ReplayReport) -> str:
     lines = [f"replay of {len(report.files)} file(s): {', '.join(report.files)}",
              f"configuration: {report.config_source}",
              "messages: " + ", ".join(f"{topic} {n}" for topic, n in sorted(report.counts.items())),
-             f"perception steps: {report.steps} ({report.steps_with_frames} with a depth frame)"]
+             f"IMU samples: {report.imu_samples}; perception steps: {report.steps} ({report.steps_with_frames} "
+             "with a depth frame)"]
     if report.truncated:
         lines.append("the log is cut short (no footer): replayed up to its last complete chunk")
     if not report.map_replayed:

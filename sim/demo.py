@@ -157,7 +157,7 @@ def replay_log(path: str) -> None:
     verdict = ("IDENTICAL, bit for bit" if report.identical else
                f"diverged: {report.first_divergence}" if report.first_divergence else "map not replayed")
     print(f"flight log replay: {report.steps} perception steps ({report.steps_with_frames} with a depth frame), "
-          f"{report.counts.get('/fc/imu', 0)} IMU samples: {verdict} ({time.monotonic() - started:.1f} s)")
+          f"{report.imu_samples} IMU samples: {verdict} ({time.monotonic() - started:.1f} s)")
 
 
 def estimation_plot(observer: Observer) -> str:

@@ -79,7 +79,12 @@ def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_i
     log = summary([str(path)])
     counts = {t.topic: t.message_count for t in log.topics}
     rates = {t.topic: t.rate_hz or 0.0 for t in log.topics}
-    assert 480 <= rates[topics.T_IMU] <= 520
+    imu = [m.payload for m in read_messages([str(path)], [topics.T_IMU])]
+    seqs = [seq for batch in imu for seq in batch["seq"]]
+    t_rx = [t for batch in imu for t in batch["t_rx_s"]]
+    assert all(b - a == 1 for a, b in zip(seqs, seqs[1:], strict=False))  # every sample, in order
+    assert 480 <= (len(seqs) - 1) / (t_rx[-1] - t_rx[0]) <= 520
+    assert max(len(batch["seq"]) for batch in imu) <= topics.IMU_BATCH
     assert 45 <= rates[topics.T_FLOW] <= 55
     assert 25 <= rates[topics.T_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz
     assert abs(counts[topics.T_STEP_INPUT] - counts[topics.T_STEP_OUTPUT]) <= 1
@@ -112,9 +117,10 @@ def test_a_changed_imu_sample_is_named_as_the_first_divergence(flight, tmp_path)
     def nudge(message):
         if message.topic == topics.T_IMU:
             seen["imu"] += 1
-            if seen["imu"] == 1500:  # well into the flight: accel x by a micro-g
+            if seen["imu"] == 1500 // topics.IMU_BATCH:  # well into the flight: one sample's accel x by a micro-g
                 p = dict(message.payload)
-                p["accel_q_mps2"] = [p["accel_q_mps2"][0] + 1e-5, *p["accel_q_mps2"][1:]]
+                first = p["accel_q_mps2"][0]
+                p["accel_q_mps2"] = [[first[0] + 1e-5, *first[1:]], *p["accel_q_mps2"][1:]]
                 return p
         return message.payload
 

@@ -20,6 +20,7 @@ GROUPS: dict[str, str] = {
     "occupancy": "sim.bench.occupancy",
     "px4flow": "companiond.bench.px4flow",
     "perception": "sim.bench.perception",
+    "daemon": "sim.bench.daemon",
 }
 
 

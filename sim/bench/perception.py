@@ -12,11 +12,13 @@ commanding 0.5 m/s ahead, the map moved with the frames' own motion.
 - `imu_lateness_ms_p99_with_depth`: how late the 2 ms IMU timer runs while frames are processed
   (its callback would be delayed alike); `imu_lateness_ms_p99_idle` the same without frames, the
   baseline of the same run, and `imu_lateness_added_ms_p99` their difference (target <= 1 ms).
-- `log_cpu_share`: then the flight recorder is added, recording what the daemon records at full
+- `log_cpu_share_of_this_loop`: then the flight recorder is added, recording what the daemon records at full
   rates (every IMU sample, flow at 50 Hz and status at 10 Hz, every step's inputs and outputs and
   every QVGA depth frame, flight_log.depth_every = 1) into a temporary directory: its CPU (the
   callers' enqueueing on the loop, timed, plus the writer thread's own CPU time) over the whole
-  process's CPU in that phase. `log_mb_per_hour` is the file's growth rate;
+  process's CPU in that phase: a lean process (no serial decoding, no control loop), so a larger
+  share than in the daemon (`companiond bench --only daemon`: `log_cpu_share`, the issue's key).
+  `log_mb_per_hour` is the file's growth rate;
   `imu_lateness_ms_p99_with_depth_and_log` the IMU's lateness meanwhile.
 """
 
@@ -52,8 +54,7 @@ from occupancy.map import warm_up as warm_up_map
 from sim.bench.occupancy import ROOM
 from sim.depth_camera import DepthRenderer
 
-TARGETS = {"depth_to_reference_ms_p99": ("<=", 5.0), "imu_lateness_added_ms_p99": ("<=", 1.0),
-           "log_cpu_share": ("<=", 0.10)}
+TARGETS = {"depth_to_reference_ms_p99": ("<=", 5.0), "imu_lateness_added_ms_p99": ("<=", 1.0)}
 RATE_HZ = 30.0
 IMU_PERIOD_S = 0.002
 IDLE_S = 3.0
@@ -232,7 +233,7 @@ async def _with_log(perception: PerceptionLoop, imu: _Imu, config: Config) -> di
             grown = stats.bytes_written + stats.queue_bytes - bytes0
         log_cpu = (stats.worker_cpu_s - writer0) + (spent.seconds - spent0)
     writer_cpu = stats.worker_cpu_s - writer0
-    return {"log_cpu_share": log_cpu / cpu, "log_writer_cpu_share_of_a_core": writer_cpu / WITH_LOG_S,
+    return {"log_cpu_share_of_this_loop": log_cpu / cpu, "log_writer_cpu_share_of_a_core": writer_cpu / WITH_LOG_S,
             "log_mb_per_hour": grown / WITH_LOG_S * 3600 / 1e6,
             "imu_lateness_ms_p99_with_depth_and_log": float(np.percentile(lateness, 99))}
 
