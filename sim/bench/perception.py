@@ -18,7 +18,7 @@ commanding 0.5 m/s ahead, the map moved with the frames' own motion.
   callers' enqueueing on the loop, timed, plus the writer thread's own CPU time) over the whole
   process's CPU in that phase: a lean process (no serial decoding, no control loop), so a larger
   share than in the daemon (`companiond bench --only daemon`: `log_cpu_share`, the issue's key).
-  `log_mb_per_hour` is the file's growth rate;
+  `log_mb_per_hour_of_this_loop` is the file's growth rate;
   `imu_lateness_ms_p99_with_depth_and_log` the IMU's lateness meanwhile.
 """
 
@@ -234,7 +234,7 @@ async def _with_log(perception: PerceptionLoop, imu: _Imu, config: Config) -> di
         log_cpu = (stats.worker_cpu_s - writer0) + (spent.seconds - spent0)
     writer_cpu = stats.worker_cpu_s - writer0
     return {"log_cpu_share_of_this_loop": log_cpu / cpu, "log_writer_cpu_share_of_a_core": writer_cpu / WITH_LOG_S,
-            "log_mb_per_hour": grown / WITH_LOG_S * 3600 / 1e6,
+            "log_mb_per_hour_of_this_loop": grown / WITH_LOG_S * 3600 / 1e6,
             "imu_lateness_ms_p99_with_depth_and_log": float(np.percentile(lateness, 99))}
 
 
