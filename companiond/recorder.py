@@ -4,9 +4,11 @@ The raw inputs go in the order the daemon used them: every IMU sample, FC status
 sample is recorded by a listener registered after the estimator's, in the same callback, and each
 perception step's inputs (the estimate it read, the operator's command, the frame's stamps, and
 the depth image itself every `depth_every` frames) are recorded at the moment they are captured,
-before the event loop can run anything else. `companiond replay` feeds them back in that order
-(the writer's sequence numbers) through the same estimator, map and avoidance and compares every
-recorded output. Around them: the configuration (in every file), the offsets the estimator started
+before the event loop can run anything else. Each such input (and each step's output) takes the
+next number `n` of one counter: IMU and flow samples are written in batches (one message per 500 Hz
+sample cost the loop more than all the rest of the log), so file order is not input order: `n` is.
+`companiond replay` feeds them back in that order through the same estimator, map and avoidance and
+compares every recorded output. Around them: the configuration (in every file), the offsets the estimator started
 from, each step's outputs, the health line, and warnings and errors as events.
 
 Everything here runs on the event loop and only enqueues (a few microseconds per message); the
@@ -42,10 +44,12 @@ T_HEALTH = "/health"
 T_EVENTS = "/events"
 
 _TOPICS = {
-    T_IMU: ("companiond.ImuBatch", "Every IMU sample of the FC's sensor channel, as decoded, IMU_BATCH (20) to a "
-            "message, column by column: seq[i], t_fc_us[i], t_rx_s[i], accel_q_mps2[i], gyro_q_radps[i]."),
+    T_IMU: ("companiond.ImuBatch", "Every IMU sample of the FC's sensor channel, as decoded, IMU_BATCH (25) to a "
+            "message, column by column: n[i] (its place in the inputs' order), seq[i], t_fc_us[i], t_rx_s[i], "
+            "accel_q_mps2[i], gyro_q_radps[i]."),
     T_STATUS: ("companiond.Status", "Every FC status frame."),
-    T_FLOW: ("companiond.FlowSample", "Every PX4Flow sample (flow and sonar), as decoded."),
+    T_FLOW: ("companiond.FlowBatch", "Every PX4Flow sample (flow and sonar), as decoded, FLOW_BATCH (10) to a "
+             "message: n[i] and samples[i]."),
     T_STEP_INPUT: ("companiond.PerceptionInput", "What a perception step read: the estimate, the command, "
                    "the frame's stamps (the image itself on /camera/depth when depth_logged)."),
     T_STEP_OUTPUT: ("companiond.PerceptionOutput", "A perception step's outputs: the reference velocity, "
@@ -61,9 +65,11 @@ def _schema(title: str, description: str) -> dict[str, Any]:
             "type": "object"}
 
 
-IMU_BATCH = 20
-"""IMU samples per /fc/imu message (40 ms at 500 Hz): one message per sample cost the loop more than the
-whole rest of the log. A batch is written before any other message, so the order holds."""
+IMU_BATCH = 25
+"""IMU samples per /fc/imu message (50 ms at 500 Hz): one message per sample cost the loop more than the
+whole rest of the log."""
+FLOW_BATCH = 10
+"""PX4Flow samples per /px4flow/flow message (200 ms at 50 Hz)."""
 
 
 def _fields(cls: type) -> tuple[str, ...]:
@@ -81,9 +87,9 @@ def _shallow(value: Any, names: tuple[str, ...]) -> dict[str, Any]:
     return {name: getattr(value, name) for name in names}
 
 
-def imu_payload(samples: list[ImuSample]) -> dict[str, Any]:
+def imu_payload(order: list[int], samples: list[ImuSample]) -> dict[str, Any]:
     """A batch, column by column (the replay reads sample i from index i of each column)."""
-    return {"seq": [s.seq for s in samples], "t_fc_us": [s.t_fc_us for s in samples],
+    return {"n": order, "seq": [s.seq for s in samples], "t_fc_us": [s.t_fc_us for s in samples],
             "t_rx_s": [s.t_rx_s for s in samples], "accel_q_mps2": [s.accel_q_mps2 for s in samples],
             "gyro_q_radps": [s.gyro_q_radps for s in samples]}
 
@@ -153,7 +159,9 @@ class FlightRecorder:
         self._process_cpu0_s = time.process_time()
         self.caller_cpu_s = 0.0
         """CPU the callers spent building and enqueueing messages (each on its own thread's clock)."""
-        self._imu: list[ImuSample] = []
+        self._n = 0
+        self._imu: tuple[list[int], list[ImuSample]] = ([], [])
+        self._flow: tuple[list[int], list[dict[str, Any]]] = ([], [])
 
     def _now_ns(self) -> int:
         return self._offset_ns + int(self._clock.monotonic_s() * 1e9)
@@ -167,8 +175,10 @@ class FlightRecorder:
 
     def close(self) -> None:
         logging.getLogger().removeHandler(self._handler)
-        if self._imu:
+        if self._imu[1]:
             self._flush_imu()
+        if self._flow[1]:
+            self._flush_flow()
         if not self.writer.close():
             log.warning("flight log: the writer did not finish within its timeout")
         stats = self.writer.stats()
@@ -180,19 +190,25 @@ class FlightRecorder:
                  100.0 * self.cpu_share(), process_cpu_s)
 
     def write(self, topic: str, payload: dict[str, Any]) -> None:
-        """Enqueue one message now (after the IMU samples that came before it)."""
-        if self._imu:
-            self._flush_imu()
         self.writer.write(topic, self._now_ns(), payload)
 
+    def _next(self) -> int:
+        """The next input's place in the order the daemon used its inputs (`n` in the payloads)."""
+        n = self._n
+        self._n += 1
+        return n
+
     def write_event(self, payload: dict[str, Any]) -> None:
-        """An event, from any thread (a worker's log record too): enqueued without the IMU batch's flush,
-        which only the loop may touch; events need no place in the inputs' order."""
+        """An event, from any thread (a worker's log record too); events take no place in the inputs' order."""
         self.writer.write(T_EVENTS, self._now_ns(), payload)
 
     def _flush_imu(self) -> None:
-        samples, self._imu = self._imu, []
-        self.writer.write(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload(samples))
+        (order, samples), self._imu = self._imu, ([], [])
+        self.writer.write(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload(order, samples))
+
+    def _flush_flow(self) -> None:
+        (order, samples), self._flow = self._flow, ([], [])
+        self.writer.write(T_FLOW, self._offset_ns + int(samples[0]["t_rx_s"] * 1e9), {"n": order, "samples": samples})
 
     def cpu_share(self) -> float:
         """The log's CPU (its callers' enqueueing, timed on their threads, and the writer thread's) as a
@@ -207,16 +223,22 @@ class FlightRecorder:
 
     def on_imu(self, sample: ImuSample) -> None:
         started = time.thread_time()
-        self._imu.append(sample)
-        if len(self._imu) >= IMU_BATCH:
+        self._imu[0].append(self._next())
+        self._imu[1].append(sample)
+        if len(self._imu[1]) >= IMU_BATCH:
             self._flush_imu()
         self.caller_cpu_s += time.thread_time() - started
 
     def on_status(self, status: Status) -> None:
-        self._timed_write(T_STATUS, status_payload, status)
+        self._timed_write(T_STATUS, lambda: {"n": self._next(), **status_payload(status)})
 
     def on_flow(self, sample: FlowSample) -> None:
-        self._timed_write(T_FLOW, flow_payload, sample)
+        started = time.thread_time()
+        self._flow[0].append(self._next())
+        self._flow[1].append(flow_payload(sample))
+        if len(self._flow[1]) >= FLOW_BATCH:
+            self._flush_flow()
+        self.caller_cpu_s += time.thread_time() - started
 
     def on_step_input(self, step: PerceptionInput) -> None:
         started = time.thread_time()
@@ -225,15 +247,13 @@ class FlightRecorder:
             depth_logged = self._depth_every > 0 and self._frames_seen % self._depth_every == 0
             self._frames_seen += 1
             if depth_logged:  # before the input that names it: the replay has it when it needs it
-                if self._imu:
-                    self._flush_imu()
                 self.writer.write_image(T_DEPTH, self._now_ns(), step.frame.depth_mm, "camera",
                                         step.frame.t_device_us * 1000)
-        self.write(T_STEP_INPUT, step_input_payload(step, depth_logged))
+        self.write(T_STEP_INPUT, {"n": self._next(), **step_input_payload(step, depth_logged)})
         self.caller_cpu_s += time.thread_time() - started
 
     def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
-        self._timed_write(T_STEP_OUTPUT, step_output_payload, output)
+        self._timed_write(T_STEP_OUTPUT, lambda: {"n": self._next(), **step_output_payload(output)})
 
     def on_health(self, line: str) -> None:
         self._timed_write(T_HEALTH, dict, line=line)

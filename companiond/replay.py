@@ -68,6 +68,8 @@ class ReplayReport:
     """"log" (the recorded configuration) or the --config path."""
     counts: dict[str, int] = field(default_factory=dict)
     imu_samples: int = 0
+    inputs_not_replayed: int = 0
+    """Inputs read after the first missing one (the batch a crash or a cut lost): not applied."""
     steps: int = 0
     steps_with_frames: int = 0
     estimates_compared: int = 0
@@ -137,12 +139,17 @@ def imu_samples(p: dict[str, Any]) -> list[ImuSample]:
 
 
 def status_frame(p: dict[str, Any]) -> Status:
-    return Status(**{**p, "failsafe_flags": FailsafeFlag(p["failsafe_flags"])})
+    fields = {k: v for k, v in p.items() if k != "n"}
+    return Status(**{**fields, "failsafe_flags": FailsafeFlag(p["failsafe_flags"])})
 
 
 def flow_sample(p: dict[str, Any]) -> FlowSample:
     rate = p["rate_q_per_s"]
     return FlowSample(**{**p, "rate_q_per_s": None if rate is None else tuple(rate)})
+
+
+def _without_order(payload: dict[str, Any]) -> dict[str, Any]:
+    return {k: v for k, v in payload.items() if k != "n"}
 
 
 def _messages(files: Sequence[str], report: ReplayReport) -> Iterator[LogMessage]:
@@ -168,6 +175,7 @@ class Replay:
         self.avoidance = build_avoidance(self.config)
         self._depth: dict[int, np.ndarray] = {}
         self._pending: tuple[PerceptionInput, PerceptionOutput | None] | None = None
+        self._next_n = 0
 
     def _diverged(self, message: LogMessage, found: tuple[str, Any, Any]) -> None:
         if self.report.first_divergence is None:
@@ -197,7 +205,9 @@ class Replay:
                 report.map_replayed = False
             else:
                 frame = DepthFrame(depth, p["frame"]["t_device_us"], p["frame"]["t_rx_s"], p["frame"]["index"])
-        self._depth.clear()
+            # images of earlier frames no step used (a step refused them) are not needed any more
+            for stale in [t for t in self._depth if t < p["frame"]["t_device_us"]]:
+                del self._depth[stale]
         command = OperatorCommand(tuple(p["command"]["velocity_h_mps"]), p["command"]["yaw_rate_radps"])
         # With the recorded configuration the replayed estimate is the recorded one (compared above);
         # with another, it is what that configuration estimates, and the map flies on it.
@@ -221,34 +231,55 @@ class Replay:
         report.reference_replayed.append(tuple(replayed["reference"]["velocity_h_mps"]))
         if self.compare:
             report.outputs_compared += 1
-            found = first_difference(message.payload, replayed)
+            found = first_difference(_without_order(message.payload), replayed)
             if found is not None:
                 report.output_diverged_steps += 1
                 self._diverged(message, found)
 
     def run(self) -> ReplayReport:
-        service = self.estimation
+        """Read the run's messages and apply its inputs in their recorded order `n` (file order differs:
+        IMU and flow samples come in batches), each as soon as every input before it has been read."""
+        pending: dict[int, tuple[str, Any]] = {}
         for message in _messages(self.files, self.report):
             topic, p = message.topic, message.payload
             if topic == topics.T_IMU:
-                for sample in imu_samples(p):
-                    service.on_imu(sample)
-                    self.report.imu_samples += 1
-            elif topic == topics.T_STATUS:
-                service.on_status(status_frame(p))
+                for n, sample in zip(p["n"], imu_samples(p), strict=True):
+                    pending[n] = ("imu", sample)
             elif topic == topics.T_FLOW:
-                service.on_flow(flow_sample(p))
+                for n, sample in zip(p["n"], p["samples"], strict=True):
+                    pending[n] = ("flow", flow_sample(sample))
+            elif topic == topics.T_STATUS:
+                pending[p["n"]] = ("status", status_frame(p))
+            elif topic in (topics.T_STEP_INPUT, topics.T_STEP_OUTPUT):
+                pending[p["n"]] = (topic, message)
             elif topic == topics.T_DEPTH and message.image is not None:
                 stamp = message.image_timestamp_ns
                 if stamp is not None:
                     self._depth[stamp // 1000] = message.image
-            elif topic == topics.T_STEP_INPUT:
-                self._step_input(message)
-            elif topic == topics.T_STEP_OUTPUT:
-                self._step_output(message)
             elif topic == topics.T_START and p["restored"]:
-                service.estimator.restore_offsets(tuple(p["gyro_offset_q_radps"]), tuple(p["accel_offset_q_mps2"]))
+                self.estimation.estimator.restore_offsets(tuple(p["gyro_offset_q_radps"]),
+                                                          tuple(p["accel_offset_q_mps2"]))
+            while self._next_n in pending:
+                self._apply(*pending.pop(self._next_n))
+                self._next_n += 1
+        # A log cut short (or a crash) loses the batch in progress: what follows the first missing input
+        # cannot be applied in its order, and is not replayed.
+        self.report.inputs_not_replayed = len(pending)
         return self.report
+
+    def _apply(self, kind: str, item: Any) -> None:
+        service = self.estimation
+        if kind == "imu":
+            service.on_imu(item)
+            self.report.imu_samples += 1
+        elif kind == "flow":
+            service.on_flow(item)
+        elif kind == "status":
+            service.on_status(item)
+        elif kind == topics.T_STEP_INPUT:
+            self._step_input(item)
+        else:
+            self._step_output(item)
 
 
 def format_report(report: ReplayReport) -> str:
@@ -258,7 +289,8 @@ def format_report(report: ReplayReport) -> str:
              f"IMU samples: {report.imu_samples}; perception steps: {report.steps} ({report.steps_with_frames} "
              "with a depth frame)"]
     if report.truncated:
-        lines.append("the log is cut short (no footer): replayed up to its last complete chunk")
+        lines.append(f"the log is cut short (no footer): replayed up to its last complete chunk; "
+                     f"{report.inputs_not_replayed} inputs after the first lost one not replayed")
     if not report.map_replayed:
         lines.append("map and avoidance: NOT replayed (depth frames were decimated: flight_log.depth_every > 1); "
                      "the estimate alone is compared")

@@ -84,8 +84,13 @@ def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_i
     t_rx = [t for batch in imu for t in batch["t_rx_s"]]
     assert all(b - a == 1 for a, b in zip(seqs, seqs[1:], strict=False))  # every sample, in order
     assert 480 <= (len(seqs) - 1) / (t_rx[-1] - t_rx[0]) <= 520
-    assert max(len(batch["seq"]) for batch in imu) <= topics.IMU_BATCH
-    assert 45 <= rates[topics.T_FLOW] <= 55
+    assert max(len(batch["seq"]) for batch in imu) == topics.IMU_BATCH
+    flow = [m.payload for m in read_messages([str(path)], [topics.T_FLOW])]
+    flow_t = [sample["t_rx_s"] for batch in flow for sample in batch["samples"]]
+    assert 45 <= (len(flow_t) - 1) / (flow_t[-1] - flow_t[0]) <= 55
+    order = sorted(n for m in read_messages([str(path)]) for n in (
+        m.payload.get("n") if isinstance(m.payload.get("n"), list) else [m.payload.get("n")]) if n is not None)
+    assert order == list(range(len(order)))  # every input and output has its place, none twice
     assert 25 <= rates[topics.T_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz
     assert abs(counts[topics.T_STEP_INPUT] - counts[topics.T_STEP_OUTPUT]) <= 1
     assert counts[topics.T_DEPTH] >= 100 and counts[topics.T_HEALTH] >= 5
