@@ -217,8 +217,9 @@ class Daemon:
             return "log=off"
         stats = self.recorder.writer.stats()
         lost = stats.messages_dropped_queue_full + stats.messages_lost_write_error
+        errors = f"/{self.recorder.errors}err" if self.recorder.errors else ""
         return (f"log={stats.messages_written}w/{lost}lost/{stats.bytes_written / 1e6:.1f}MB/"
-                f"{100.0 * self.recorder.cpu_share():.0f}%cpu") + (
+                f"{100.0 * self.recorder.cpu_share():.0f}%cpu{errors}") + (
             f" log-error={stats.last_error!r}" if stats.write_errors else "")
 
     def _camera_summary(self) -> str:

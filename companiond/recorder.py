@@ -18,8 +18,10 @@ writer's thread encodes images, compresses and writes (companiond/flightlog/writ
 from __future__ import annotations
 
 import dataclasses
+import functools
 import logging
 import time
+from collections.abc import Callable
 from typing import Any
 
 from companiond.clock import Clock
@@ -139,8 +141,26 @@ class _EventHandler(logging.Handler):
             self.handleError(record)
 
 
+def _never_raises(method: Callable[..., None]) -> Callable[..., None]:
+    """The daemon calls the recorder from its flight path (the FC link's listeners, the perception
+    loop): a recording problem (a value the log cannot hold, a bug here) is counted and logged once,
+    and never reaches the caller, whose exception would fail a critical task."""
+
+    @functools.wraps(method)
+    def guarded(self: FlightRecorder, *args: Any) -> None:
+        try:
+            method(self, *args)
+        except Exception as exc:  # noqa: BLE001 - see the docstring
+            self.errors += 1
+            if self.errors == 1:
+                log.error("flight log: %s not recorded (%s: %s); counted from now on", method.__name__,
+                          type(exc).__name__, exc)
+
+    return guarded
+
+
 class FlightRecorder:
-    """`with FlightRecorder(...) as recorder:`; the daemon calls its `on_*` methods."""
+    """`with FlightRecorder(...) as recorder:`; the daemon calls its `on_*` methods (which never raise)."""
 
     def __init__(self, settings: FlightLogSettings, clock: Clock, depth_every: int, config_text: str):
         if depth_every < 0:
@@ -159,6 +179,8 @@ class FlightRecorder:
         self._process_cpu0_s = time.process_time()
         self.caller_cpu_s = 0.0
         """CPU the callers spent building and enqueueing messages (each on its own thread's clock)."""
+        self.errors = 0
+        """Inputs or outputs that could not be recorded (see _never_raises)."""
         self._n = 0
         self._imu: tuple[list[int], list[ImuSample]] = ([], [])
         self._flow: tuple[list[int], list[dict[str, Any]]] = ([], [])
@@ -216,11 +238,13 @@ class FlightRecorder:
         process_cpu_s = time.process_time() - self._process_cpu0_s
         return (self.caller_cpu_s + self.writer.stats().worker_cpu_s) / max(process_cpu_s, 1e-9)
 
+    @_never_raises
     def on_start(self, restored: SavedOffsets | None) -> None:
         self.write(T_START, {"restored": restored is not None,
                              "gyro_offset_q_radps": None if restored is None else restored.gyro_offset_q_radps,
                              "accel_offset_q_mps2": None if restored is None else restored.accel_offset_q_mps2})
 
+    @_never_raises
     def on_imu(self, sample: ImuSample) -> None:
         started = time.thread_time()
         self._imu[0].append(self._next())
@@ -229,9 +253,11 @@ class FlightRecorder:
             self._flush_imu()
         self.caller_cpu_s += time.thread_time() - started
 
+    @_never_raises
     def on_status(self, status: Status) -> None:
         self._timed_write(T_STATUS, lambda: {"n": self._next(), **status_payload(status)})
 
+    @_never_raises
     def on_flow(self, sample: FlowSample) -> None:
         started = time.thread_time()
         self._flow[0].append(self._next())
@@ -240,6 +266,7 @@ class FlightRecorder:
             self._flush_flow()
         self.caller_cpu_s += time.thread_time() - started
 
+    @_never_raises
     def on_step_input(self, step: PerceptionInput) -> None:
         started = time.thread_time()
         depth_logged = False
@@ -252,9 +279,11 @@ class FlightRecorder:
         self.write(T_STEP_INPUT, {"n": self._next(), **step_input_payload(step, depth_logged)})
         self.caller_cpu_s += time.thread_time() - started
 
+    @_never_raises
     def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
         self._timed_write(T_STEP_OUTPUT, lambda: {"n": self._next(), **step_output_payload(output)})
 
+    @_never_raises
     def on_health(self, line: str) -> None:
         self._timed_write(T_HEALTH, dict, line=line)
 

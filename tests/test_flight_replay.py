@@ -238,3 +238,18 @@ flush_period_s = 0.5
     last_ns = max(m.log_time_ns for m in read_messages([str(logs[0])], [topics.T_IMU]))
     assert (killed_at_ns - last_ns) / 1e9 < 1.0  # at most the last second lost
     assert report.steps_with_frames >= 40
+
+
+def test_a_recording_problem_never_reaches_the_flight_path(tmp_path):
+    from companiond.clock import FakeClock
+    from drivers.fc.messages import ImuSample
+
+    with topics.FlightRecorder(FlightLogSettings(str(tmp_path)), FakeClock(5.0), 1, "") as recorder:
+        recorder.on_imu(ImuSample(1, 2000, float("nan"), (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))  # ok: batched
+        for k in range(topics.IMU_BATCH):  # the batch's first sample has a NaN receive time: its flush fails
+            recorder.on_imu(ImuSample(2 + k, 4000 + 2000 * k, 5.0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
+        recorder.on_status(object())  # not a Status at all
+        assert recorder.errors == 2
+        recorder.on_health("still recording")
+    assert [m.payload["line"] for m in read_messages([str(p) for p in sorted(tmp_path.glob("*.mcap"))],
+                                                     [topics.T_HEALTH])] == ["still recording"]
