@@ -186,17 +186,6 @@ class Replay:
     def _step_input(self, message: LogMessage) -> None:
         p, report = message.payload, self.report
         report.steps += 1
-        state = self.estimation.state()
-        sigma = state.velocity_sigma_h_mps
-        replayed = {"velocity_h_mps": state.velocity_h_mps, "velocity_sigma_mps": max(sigma[0], sigma[1]),
-                    "yaw_rate_radps": state.yaw_rate_radps, "roll_rad": state.roll_rad, "pitch_rad": state.pitch_rad,
-                    "ground_distance_m": state.ground_distance_m}
-        if self.compare:
-            report.estimates_compared += 1
-            found = first_difference({k: p[k] for k in _STATE_FIELDS}, _as_logged(replayed))
-            if found is not None:
-                report.estimate_diverged_steps += 1
-                self._diverged(message, (f"estimate.{found[0]}", found[1], found[2]))
         frame = None
         if p["frame"] is not None:
             report.steps_with_frames += 1
@@ -209,11 +198,17 @@ class Replay:
             for stale in [t for t in self._depth if t < p["frame"]["t_device_us"]]:
                 del self._depth[stale]
         command = OperatorCommand(tuple(p["command"]["velocity_h_mps"]), p["command"]["yaw_rate_radps"])
-        # With the recorded configuration the replayed estimate is the recorded one (compared above);
-        # with another, it is what that configuration estimates, and the map flies on it.
-        step = PerceptionInput(p["t_s"], p["dt_s"], frame, state.velocity_h_mps, max(sigma[0], sigma[1]),
-                               state.yaw_rate_radps, state.roll_rad, state.pitch_rad, state.ground_distance_m,
-                               command)
+        # The daemon's own capture, on the replayed estimate: with the recorded configuration that is the
+        # recorded estimate (compared here); with another, it is what that configuration estimates, and
+        # the map flies on it.
+        step = PerceptionInput.capture(p["t_s"], p["dt_s"], frame, self.estimation.state(), command)
+        if self.compare:
+            report.estimates_compared += 1
+            replayed = _as_logged({name: getattr(step, name) for name in _STATE_FIELDS})
+            found = first_difference({name: p[name] for name in _STATE_FIELDS}, replayed)
+            if found is not None:
+                report.estimate_diverged_steps += 1
+                self._diverged(message, (f"estimate.{found[0]}", found[1], found[2]))
         output = perception_step(self.avoidance, step) if report.map_replayed else None
         self._pending = (step, output)
 
