@@ -228,7 +228,9 @@ class Daemon:
         if self.camera is None:
             return "camera=down"
         stats = self.camera.stats()
-        return (f"camera=up depth={stats.depth_frames} dropped={stats.depth_dropped} gaps={stats.depth_gaps} "
+        silent_s = self.clock.monotonic_s() - self.perception.last_frame_rx_s
+        state = "up" if silent_s <= self.config.camera.stale_timeout_s else "silent"  # open, but no frames
+        return (f"camera={state} depth={stats.depth_frames} dropped={stats.depth_dropped} gaps={stats.depth_gaps} "
                 f"rejected={stats.rejected}")
 
     def _imu_fresh(self) -> bool:

@@ -99,6 +99,14 @@ class EmulatedDevices:
     async def __aexit__(self, *exc_info: object) -> None:
         await self._stop()
 
+    async def control(self, command: dict[str, object]) -> None:
+        """Send one fault-injection or RC command to the emulator (sim/cli.py: arm, disarm, battery,
+        camera, stop); its answer comes back as an event on the emulator's stdout (the debug log)."""
+        if self._process is None or self._process.stdin is None:
+            raise EmulatorError("no emulator is running")
+        self._process.stdin.write((json.dumps(command) + "\n").encode())
+        await self._process.stdin.drain()
+
     async def run(self) -> None:
         """Relay the emulator's events to the log; raises when the emulator exits (like unplugged devices)."""
         assert self._process is not None and self._process.stdout is not None

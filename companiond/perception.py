@@ -178,6 +178,8 @@ class PerceptionLoop:
         self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
         self._last_t_s: float | None = None
         self.last_output: PerceptionOutput | None = None
+        self.last_frame_rx_s = -math.inf
+        """When the newest frame a step used was received (daemon clock)."""
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)
@@ -237,6 +239,7 @@ class PerceptionLoop:
         if step.frame is None:
             stats.holds += 1
             return
+        self.last_frame_rx_s = step.frame.t_rx_s
         self._latency_ms[stats.frames % LATENCY_WINDOW] = (self._clock.monotonic_s() - step.frame.t_rx_s) * 1e3
         stats.frames += 1
 

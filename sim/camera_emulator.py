@@ -92,6 +92,8 @@ class CameraServeStats:
     dropped: int = 0
     """Frames not written to a client whose socket still held the previous ones."""
     clients: int = 0
+    paused: bool = False
+    """Fault injection (the emulator's stdin, {"command": "camera", "on": false}): no frames, as unplugged."""
 
 
 async def serve_camera(emulator: CameraEmulator, path: str | os.PathLike[str], stop: asyncio.Event, rate_hz: float,
@@ -118,9 +120,9 @@ async def serve_camera(emulator: CameraEmulator, path: str | os.PathLike[str], s
         next_tick = 0.0
         while not stop.is_set():
             t = now_s() - t0
-            frames = await asyncio.to_thread(emulator.frames, t)
+            frames = [] if stats.paused else await asyncio.to_thread(emulator.frames, t)
             size = sum(len(f) for f in frames)
-            for writer in list(clients):
+            for writer in list(clients) if frames else []:
                 if writer.transport.get_write_buffer_size() > size:  # still sending an older frame
                     stats.dropped += 1
                     continue

@@ -16,7 +16,8 @@ from the same motion (sim/camera_emulator.py; wire format in drivers/xtion/strea
 
 With --control-stdin, stdin carries one JSON command per line, the emulator's fault-injection and
 RC-switch hooks: {"command": "arm"} / {"command": "disarm"} (as the pilot's switch would, bypassing
-the link), {"command": "battery", "volts": 10.2}, {"command": "stop"}. Each is answered with
+the link), {"command": "battery", "volts": 10.2}, {"command": "camera", "on": false} (the camera
+stops sending frames, as an unplugged one; "on": true resumes), {"command": "stop"}. Each is answered with
 {"event": "control", "command": ..., "ok": true|false}. End of stdin stops the emulator: the
 daemon that started it holds the other end, so the devices go away when the daemon does.
 """
@@ -56,7 +57,8 @@ def _motion(name: str, imu_rate_hz: int) -> MotionSource:
     return Playback(getattr(trajectory, name)(rate_hz=imu_rate_hz))
 
 
-def _control(fc: FcEmulator | None, line: bytes, stop: asyncio.Event) -> dict[str, object]:
+def _control(fc: FcEmulator | None, line: bytes, stop: asyncio.Event,
+             camera: CameraServeStats | None = None) -> dict[str, object]:
     """Apply one stdin command; the answer event."""
     try:
         request = json.loads(line)
@@ -66,6 +68,11 @@ def _control(fc: FcEmulator | None, line: bytes, stop: asyncio.Event) -> dict[st
     answer: dict[str, object] = {"event": "control", "command": command, "ok": True}
     if command == "stop":
         stop.set()
+    elif command == "camera":
+        if camera is None or not isinstance(request.get("on"), bool):
+            answer.update(ok=False, error="no camera emulated" if camera is None else 'needs "on": true|false')
+        else:
+            camera.paused = not request["on"]
     elif fc is None:
         answer.update(ok=False, error="no flight controller emulated")
     elif command == "arm":
@@ -79,13 +86,13 @@ def _control(fc: FcEmulator | None, line: bytes, stop: asyncio.Event) -> dict[st
     return answer
 
 
-async def _read_control(fc: FcEmulator | None, stop: asyncio.Event) -> None:
+async def _read_control(fc: FcEmulator | None, stop: asyncio.Event, camera: CameraServeStats | None) -> None:
     loop = asyncio.get_running_loop()
     reader = asyncio.StreamReader()
     await loop.connect_read_pipe(lambda: asyncio.StreamReaderProtocol(reader), sys.stdin)
     while line := await reader.readline():
         if line.strip():
-            _emit(_control(fc, line, stop))
+            _emit(_control(fc, line, stop, camera))
     stop.set()  # end of stdin: the daemon that started us is gone
 
 
@@ -135,7 +142,8 @@ async def _run(args: argparse.Namespace) -> int:
                 group.create_task(serve_camera(camera, args.camera_link, stop, args.camera_rate_hz, time.monotonic,
                                                t0, camera_stats), name="serve-camera")
             if args.control_stdin:
-                control = group.create_task(_read_control(fc, stop), name="control-stdin")
+                control = group.create_task(_read_control(fc, stop, camera_stats if camera else None),
+                                            name="control-stdin")
                 await stop.wait()
                 control.cancel()
         report: dict[str, object] = {"event": "stopped"}

@@ -102,3 +102,48 @@ def test_a_reference_the_perception_loop_stopped_renewing_is_not_flown():
             daemon.perception.close()
 
     asyncio.run(scenario())
+
+
+def test_an_unplugged_camera_is_reopened_and_the_map_keeps_stepping_meanwhile(tmp_path):
+    """The emulator's camera stops sending (as unplugged) for 2 s: the camera task raises CameraLost after
+    stale_timeout_s and is restarted with backoff, the perception loop holds (the map ages and moves),
+    the health line says camera=down; frames resume and the map is fed again."""
+    import asyncio
+
+    from companiond.config_files import parse_config
+    from companiond.daemon import Daemon
+
+    config = parse_config({
+        "daemon": {"runtime_dir": str(tmp_path / "run"), "status_period_s": 0.5},
+        "supervisor": {"backoff_initial_s": 0.2, "backoff_max_s": 0.5},
+        "fc": {"backend": "emulated"}, "px4flow": {"backend": "emulated"},
+        "camera": {"backend": "emulated", "stale_timeout_s": 0.5}, "flight_log": {"enabled": False},
+    })
+
+    async def scenario() -> dict[str, object]:
+        daemon = Daemon(config)
+        run = asyncio.create_task(daemon.run(duration_s=9.0))
+        while daemon.perception.stats.frames < 30:
+            assert not run.done(), "the daemon stopped before streaming"
+            await asyncio.sleep(0.05)
+        assert daemon.emulator is not None
+        await daemon.emulator.control({"command": "camera", "on": False})
+        await asyncio.sleep(0.3)
+        frames_at_unplug, holds_at_unplug = daemon.perception.stats.frames, daemon.perception.stats.holds
+        await asyncio.sleep(1.7)
+        seen = {"frames_while_unplugged": daemon.perception.stats.frames - frames_at_unplug,
+                "holds_while_unplugged": daemon.perception.stats.holds - holds_at_unplug,
+                "health_while_unplugged": daemon.health_line()}
+        await daemon.emulator.control({"command": "camera", "on": True})
+        await asyncio.sleep(2.0)
+        seen["frames_after"] = daemon.perception.stats.frames - frames_at_unplug
+        seen["restarts"] = daemon.supervisor.tasks["camera"].restarts
+        report = await run
+        seen["exit"] = report.exit_code
+        return seen
+
+    seen = asyncio.run(scenario())
+    assert seen["exit"] == 0
+    assert seen["frames_while_unplugged"] <= 2 and seen["holds_while_unplugged"] >= 10, seen
+    assert re.search(r"camera=(down|silent)", seen["health_while_unplugged"]), seen
+    assert seen["restarts"] >= 1 and seen["frames_after"] >= 30, seen
