@@ -5,7 +5,7 @@
     companiond bench [--json] [--only GROUP]
     companiond calibrate accel (--config PATH [--out CSV] | --fit CSV) [--write CONFIG]
     companiond replay-ulog LOG.ulg [--config PATH] [--json] [--plot PNG | --no-plot]
-    companiond replay LOG.mcap [--config PATH] [--plot PNG]
+    companiond replay LOG.mcap [--config PATH] [--set KEY=VALUE ...] [--plot PNG]
     companiond log info LOG.mcap|DIR [--run]
     companiond log export LOG.mcap [--topic T ...] OUT [--run]
 """
@@ -17,6 +17,7 @@ import asyncio
 import signal
 import sys
 from collections.abc import Sequence
+from pathlib import Path
 from typing import TYPE_CHECKING
 
 from companiond.bench import GROUPS as BENCH_GROUPS  # a dict of names only: the groups load on demand
@@ -119,14 +120,29 @@ def _cmd_replay_ulog(args: argparse.Namespace) -> int:
 
 
 def _cmd_replay(args: argparse.Namespace) -> int:
-    config = None
+    from companiond.flightlog import read_config, run_files
+    from companiond.replay import main as replay_main
+    from companiond.replay import with_overrides
+
+    config, source = None, "log"
     if args.config is not None:
-        config = load_or_report(args.config)
+        config, source = load_or_report(args.config), args.config
         if config is None:
             return EX_CONFIG
-    from companiond.replay import main as replay_main
-
-    return replay_main(args.log, config, args.config or "log", plot_path=args.plot)
+    if args.set:
+        try:
+            text = (Path(args.config).read_text() if args.config else
+                    read_config((run_files(args.log) or [args.log])[0]) or "")
+            source = f"{args.config or 'the recorded configuration'} with {', '.join(args.set)}"
+            config = with_overrides(text, args.set, source)
+        except ConfigError as exc:
+            for problem in exc.problems:
+                print(f"companiond: config error: {problem}", file=sys.stderr)
+            return EX_CONFIG
+        except (OSError, ValueError) as exc:
+            print(f"companiond replay: {exc}", file=sys.stderr)
+            return EX_CONFIG
+    return replay_main(args.log, config, source, plot_path=args.plot)
 
 
 def _cmd_log(args: argparse.Namespace) -> int:
@@ -201,7 +217,10 @@ def main(argv: Sequence[str] | None = None) -> int:
                     "the log cannot be replayed. See docs/flight-log.md.")
     replay.add_argument("log", help="a .mcap file of the run (the others of its run are found beside it)")
     replay.add_argument("--config", help="a changed configuration to replay through (default: the recorded one)")
-    replay.add_argument("--plot", metavar="PNG", help="with --config: draw the recorded and the replayed "
+    replay.add_argument("--set", action="append", metavar="KEY=VALUE",
+                        help="change one setting of the recorded configuration (or of --config), e.g. "
+                        "avoidance.max_speed_xy_mps=0.4 (repeatable; TOML values)")
+    replay.add_argument("--plot", metavar="PNG", help="with --config or --set: draw the recorded and the replayed "
                         "reference velocity")
     replay.set_defaults(func=_cmd_replay)
 

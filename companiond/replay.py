@@ -132,6 +132,28 @@ def load_logged_config(files: Sequence[str]) -> Config:
         raise ReplayError(f"{files[0]}: the recorded configuration does not load here: {exc}") from None
 
 
+def with_overrides(config_text: str, overrides: Sequence[str], source: str) -> Config:
+    """The configuration `config_text` with each "dotted.key=value" applied (value in TOML syntax:
+    0.3, true, "text", [1, 2]); ConfigError (one line per problem) or ValueError for a bad override."""
+    data = tomllib.loads(config_text)
+    for override in overrides:
+        key, sep, value = override.partition("=")
+        path = [part.strip() for part in key.split(".")]
+        if not sep or not all(path):
+            raise ValueError(f"--set {override!r}: expected dotted.key=value, e.g. avoidance.max_speed_xy_mps=0.4")
+        try:
+            parsed = tomllib.loads(f"v = {value.strip()}")["v"]
+        except tomllib.TOMLDecodeError as exc:
+            raise ValueError(f"--set {override!r}: the value is not TOML ({exc})") from None
+        section = data
+        for part in path[:-1]:
+            section = section.setdefault(part, {})
+            if not isinstance(section, dict):
+                raise ValueError(f"--set {override!r}: {part} is not a section")
+        section[path[-1]] = parsed
+    return parse_config(data, source)
+
+
 def imu_samples(p: dict[str, Any]) -> list[ImuSample]:
     """The samples of one /fc/imu batch, in order."""
     return [ImuSample(seq, t_fc_us, t_rx_s, tuple(accel), tuple(gyro)) for seq, t_fc_us, t_rx_s, accel, gyro
@@ -323,7 +345,7 @@ def main(path: str, config: Config | None, config_source: str, plot_path: str | 
     if plot_path and report.reference_recorded:
         from companiond.replay_plot import write_reference_plot
 
-        write_reference_plot(plot_path, report)
+        write_reference_plot(plot_path, report.reference_t_s, report.reference_recorded, report.reference_replayed)
         print(f"plot: {plot_path}")
     if config is None:
         return 0 if report.identical else 1

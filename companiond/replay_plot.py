@@ -4,19 +4,22 @@ Drawn with OpenCV like the ULog replay's (companiond/ulog_plot.py, whose panel i
 
 from __future__ import annotations
 
+from collections.abc import Sequence
+
 import numpy as np
 
-from companiond.replay import ReplayReport
 from companiond.ulog_plot import _ESTIMATE, _REFERENCE, _panel, write_png
 
 WIDTH_PX, HEIGHT_PX = 1200, 640
 
 
-def draw(report: ReplayReport) -> np.ndarray:
+def draw(t_s: Sequence[float], recorded_h_mps: Sequence[Sequence[float]],
+         replayed_h_mps: Sequence[Sequence[float]]) -> np.ndarray:
+    """Per step: its time, the recorded and the replayed reference velocity (x, y, z of H)."""
     image = np.full((HEIGHT_PX, WIDTH_PX, 3), 255, dtype=np.uint8)
-    t = np.asarray(report.reference_t_s, dtype=float)
+    t = np.asarray(t_s, dtype=float)
     t = t - t[0]
-    recorded, replayed = np.asarray(report.reference_recorded), np.asarray(report.reference_replayed)
+    recorded, replayed = np.asarray(recorded_h_mps), np.asarray(replayed_h_mps)
     no_flight = np.zeros(len(t), dtype=bool)
     top, gap, bottom = 56, 40, 46
     height = (HEIGHT_PX - top - gap - bottom) // 2
@@ -28,5 +31,6 @@ def draw(report: ReplayReport) -> np.ndarray:
     return image
 
 
-def write_reference_plot(path: str, report: ReplayReport) -> None:
-    write_png(path, draw(report))
+def write_reference_plot(path: str, t_s: Sequence[float], recorded_h_mps: Sequence[Sequence[float]],
+                         replayed_h_mps: Sequence[Sequence[float]]) -> None:
+    write_png(path, draw(t_s, recorded_h_mps, replayed_h_mps))

@@ -253,3 +253,20 @@ def test_a_recording_problem_never_reaches_the_flight_path(tmp_path):
         recorder.on_health("still recording")
     assert [m.payload["line"] for m in read_messages([str(p) for p in sorted(tmp_path.glob("*.mcap"))],
                                                      [topics.T_HEALTH])] == ["still recording"]
+
+
+def test_one_setting_changed_on_the_recorded_configuration(flight):
+    path, _ = flight
+    from companiond.replay import with_overrides
+
+    text = read_config(path) or ""
+    same = Replay(str(path), with_overrides(text, ["daemon.status_period_s=2.0"], "x"), "x").run()
+    assert same.reference_replayed == same.reference_recorded  # a setting the map never reads changes nothing
+    slower = subprocess.run([sys.executable, "-m", "companiond", "replay", str(path), "--set",
+                             "avoidance.max_speed_xy_mps=0.1"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert slower.returncode == 0 and "differs in" in slower.stdout and "differs in 0 steps" not in slower.stdout
+    refused = subprocess.run([sys.executable, "-m", "companiond", "replay", str(path), "--set",
+                              "avoidance.max_speed_xy_mps=9"], cwd=ROOT, capture_output=True, text=True, timeout=60)
+    assert refused.returncode == 78 and "avoidance.max_speed_xy_mps" in refused.stderr
+    with pytest.raises(ValueError, match="dotted.key=value"):
+        with_overrides(text, ["nonsense"], "x")
