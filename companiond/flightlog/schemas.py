@@ -233,22 +233,33 @@ def encode_json(payload: dict[str, Any]) -> bytes:
     A genuine string equal to "~"*k + one of those texts gets one more "~", so decoding is exact.
     Tuples become lists; numpy scalars and arrays become Python numbers and lists. Keys must be str.
 
-    Cost: one C-speed json encode; the walk that rewrites non-finite floats and look-alike strings
-    runs only when the fast encode refuses a non-finite float or the text contains 'NaN"'/'Infinity"'.
+    Cost: one C-speed json encode, and one regular-expression pass over the text only when it holds
+    "NaN" or "Infinity" somewhere (every step output does: its opening_m is NaN without an opening).
     Raises TypeError (or ValueError for a circular structure) for what cannot be stored.
     """
     if not isinstance(payload, dict):
         raise TypeError(f"a flight log payload is a dict, got {type(payload).__name__}")
-    try:
-        text = _ENCODER.encode(payload)
-    except ValueError as error:
-        if "ircular" in str(error):
-            raise
-        text = _ENCODER.encode(_to_stored(payload))  # a non-finite float somewhere
-    else:
-        if _SENTINEL_TAILS[0] in text or _SENTINEL_TAILS[1] in text:
-            text = _ENCODER.encode(_to_stored(payload))  # a genuine string that looks like a sentinel
+    text = _ENCODER_WITH_NAN.encode(payload)  # raises ValueError for a circular structure
+    if "NaN" in text or "Infinity" in text:
+        # json's own NaN/Infinity/-Infinity tokens become the stored strings, and string values that look
+        # like those are escaped, in one pass over the text (C-speed; the payload is not walked again)
+        text = _TOKEN_OR_STRING.sub(_stored_token, text)
     return text.encode()
+
+
+_ENCODER_WITH_NAN = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=_default)
+_TOKEN_OR_STRING = re.compile(r'"((?:[^"\\]|\\.)*)"(:?)|-?Infinity|NaN')
+"""A JSON string (and whether a ':' follows: an object key) or one of json's non-finite tokens, which
+appear only outside strings."""
+
+
+def _stored_token(match: re.Match[str]) -> str:
+    text = match.group(0)
+    if text[0] != '"':
+        return '"' + text + '"'  # NaN, Infinity, -Infinity: as the stored strings
+    if match.group(2) or not _is_sentinel_like(match.group(1)):
+        return text  # a key (never escaped, as before), or an ordinary string
+    return '"' + ESCAPE_CHAR + match.group(1) + '"'  # a genuine string that looks like a sentinel
 
 
 def decode_json(data: bytes | memoryview) -> dict[str, Any]:
