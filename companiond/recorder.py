@@ -11,8 +11,10 @@ sample cost the loop more than all the rest of the log), so file order is not in
 compares every recorded output. Around them: the configuration (in every file), the offsets the estimator started
 from, each step's outputs, the health line, and warnings and errors as events.
 
-Everything here runs on the event loop and only enqueues (a few microseconds per message); the
-writer's thread encodes images, compresses and writes (companiond/flightlog/writer.py).
+Everything here runs on the event loop and only builds and enqueues payloads; the writer's thread
+encodes them (JSON, and the images' protobuf framing), compresses and writes
+(companiond/flightlog/writer.py): JSON encoding on the loop, cold in the cache between callbacks, was
+half of the log's CPU.
 """
 
 from __future__ import annotations
@@ -212,7 +214,8 @@ class FlightRecorder:
                  100.0 * self.cpu_share(), process_cpu_s)
 
     def write(self, topic: str, payload: dict[str, Any]) -> None:
-        self.writer.write(topic, self._now_ns(), payload)
+        # encoded by the writer thread: every payload here is built fresh for the call and not kept
+        self.writer.write_deferred(topic, self._now_ns(), payload)
 
     def _next(self) -> int:
         """The next input's place in the order the daemon used its inputs (`n` in the payloads)."""
@@ -222,15 +225,16 @@ class FlightRecorder:
 
     def write_event(self, payload: dict[str, Any]) -> None:
         """An event, from any thread (a worker's log record too); events take no place in the inputs' order."""
-        self.writer.write(T_EVENTS, self._now_ns(), payload)
+        self.writer.write_deferred(T_EVENTS, self._now_ns(), payload)
 
     def _flush_imu(self) -> None:
         (order, samples), self._imu = self._imu, ([], [])
-        self.writer.write(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload(order, samples))
+        self.writer.write_deferred(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload(order, samples))
 
     def _flush_flow(self) -> None:
         (order, samples), self._flow = self._flow, ([], [])
-        self.writer.write(T_FLOW, self._offset_ns + int(samples[0]["t_rx_s"] * 1e9), {"n": order, "samples": samples})
+        self.writer.write_deferred(T_FLOW, self._offset_ns + int(samples[0]["t_rx_s"] * 1e9),
+                                   {"n": order, "samples": samples})
 
     def cpu_share(self) -> float:
         """The log's CPU (its callers' enqueueing, timed on their threads, and the writer thread's) as a

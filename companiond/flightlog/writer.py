@@ -198,6 +198,20 @@ def _open_exclusive(path: str) -> BinaryIO:
     return open(path, "xb")
 
 
+@dataclass(frozen=True, slots=True)
+class _Deferred:
+    """A JSON payload the writer thread encodes (write_deferred)."""
+
+    payload: dict[str, Any]
+
+
+_DEFERRED_BYTES_ESTIMATE = 512
+"""What a deferred payload counts against queue_bytes before it is encoded (a step record's size)."""
+_GIL_BREAK_EVERY = 16
+"""The writer thread lets other threads take the GIL after this many encodings of a batch (encoding
+holds it; without a break a batch of 256 could keep the event loop waiting for milliseconds)."""
+
+
 class FlightLogWriter:
     """Writes the flight log: JSON messages and images to MCAP files, off the caller's thread.
 
@@ -319,6 +333,19 @@ class FlightLogWriter:
             raise ValueError(f"log_time_ns must be in [0, 2**64), got {log_time_ns}")
         data = fmt.encode_json(payload)
         self._enqueue(channel, time_ns, data, len(data))
+
+    def write_deferred(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None:
+        """`write`, with the JSON encoding done by the writer thread (batched, warm in the cache: a
+        fraction of what it costs the caller's thread between callbacks). The payload must not change
+        after the call (build it fresh, of immutable values); one the format cannot hold is counted as
+        lost and recorded as an error by the writer thread instead of raising here."""
+        channel = self._channels.get(topic)
+        if channel is None or channel.image:
+            raise ValueError(f"topic {topic!r} is not registered for JSON messages (register_json first)")
+        time_ns = operator.index(log_time_ns)
+        if not 0 <= time_ns < 1 << 64:
+            raise ValueError(f"log_time_ns must be in [0, 2**64), got {log_time_ns}")
+        self._enqueue(channel, time_ns, _Deferred(payload), _DEFERRED_BYTES_ESTIMATE)
 
     def write_image(self, topic: str, log_time_ns: int, image: np.ndarray, frame_id: str, timestamp_ns: int) -> None:
         """Enqueue one image as a foxglove.RawImage: (h, w) uint16 depth (16UC1) or (h, w, 3) uint8 RGB (rgb8).
@@ -538,8 +565,10 @@ class FlightLogWriter:
                 self._finish_file()
                 return
             if batch:
-                for item in batch:
+                for index, item in enumerate(batch):
                     self._write_item(item)
+                    if index % _GIL_BREAK_EVERY == _GIL_BREAK_EVERY - 1:
+                        time.sleep(0)  # releases the GIL: the event loop's callbacks go first
             elif config is not None:
                 self._write_config(config)
             elif ready:
@@ -570,6 +599,13 @@ class FlightLogWriter:
                 self._record_error(error, f"cannot encode an image of {channel.topic!r}")
                 return
         else:
+            if isinstance(data, _Deferred):
+                try:
+                    data = fmt.encode_json(data.payload)
+                except (TypeError, ValueError) as error:  # the caller's payload: lost, the file goes on
+                    self._lost += 1
+                    self._record_error(error, f"cannot encode a message of {channel.topic!r}")
+                    return
             size = len(data) + MESSAGE_RECORD_OVERHEAD
         try:
             file = self._file
