@@ -974,3 +974,23 @@ def test_entry_points(tmp_path: Path) -> None:
     err = io.StringIO()
     assert main_export(paths[0], ["/a", "/b"], "-", stdout=out, err=err) == 1 and "exactly one" in err.getvalue()
     assert main_export(paths[0], ["/zz"], str(tmp_path / "dir"), stdout=out, err=err) == 1
+
+
+def test_a_deferred_payload_is_encoded_by_the_writer_and_an_unencodable_one_is_counted(tmp_path):
+    from companiond.flightlog import FlightLogSettings as Settings
+    from companiond.flightlog import FlightLogWriter as Writer
+    from companiond.flightlog import read_messages as read
+
+    writer = Writer(Settings(str(tmp_path)))
+    writer.register_json("/x", "x", {"type": "object"})
+    writer.write_deferred("/x", 1, {"v": [1.5, math.nan, -0.0], "s": "NaN"})
+    writer.write_deferred("/x", 2, {"bad": object()})  # not JSON: lost in the writer thread, not raised here
+    writer.write_deferred("/x", 3, {"after": True})
+    with pytest.raises(ValueError, match="not registered"):
+        writer.write_deferred("/y", 4, {})
+    writer.close()
+    stats = writer.stats()
+    assert stats.messages_written == 2 and stats.write_errors == 1 and "cannot encode" in (stats.last_error or "")
+    got = [m.payload for m in read(writer.paths())]
+    assert got[0]["s"] == "NaN" and math.isnan(got[0]["v"][1]) and math.copysign(1.0, got[0]["v"][2]) == -1.0
+    assert got[1] == {"after": True}
