@@ -130,8 +130,20 @@ def check_runtime_dir(config: Config) -> list[str]:
     calls it and the daemon calls it again at start-up, before creating the directory (exit 78 on
     problems, rather than a traceback from mkdir). Nothing is created or changed.
     """
-    key = "daemon.runtime_dir"
-    value = config.daemon.runtime_dir
+    return directory_problems("daemon.runtime_dir", config.daemon.runtime_dir)
+
+
+def flight_log_directory_problems(config: Config) -> list[str]:
+    """The same check for `flight_log.directory` when the log is on and the directory is set. The daemon
+    flies on without a log when it cannot write one, so check-config reports these as warnings."""
+    flight_log = config.flight_log
+    if not flight_log.enabled or not flight_log.directory:
+        return []
+    return directory_problems("flight_log.directory", flight_log.directory)
+
+
+def directory_problems(key: str, value: str) -> list[str]:
+    """What would stop the directory `value` (the setting `key`) from being created or written here."""
     static = runtime_dir_static_problem(value)
     if static is not None:  # only for a Config built without validation (model_construct)
         return [f"{key}: {static}"]

@@ -538,3 +538,14 @@ def test_viewpoints_are_on_unless_the_config_turns_them_off():
     assert not build_avoidance(Config.model_validate({"avoidance": {"viewpoints": False}})).settings.viewpoints
     with pytest.raises(ValueError, match="viewpoints"):
         Config.model_validate({"avoidance": {"viewpoints": "sometimes"}})
+
+
+def test_check_config_warns_of_a_flight_log_directory_it_cannot_create(tmp_path):
+    blocker = tmp_path / "a-file"
+    blocker.write_text("")
+    config = tmp_path / "c.toml"
+    config.write_text(f'[daemon]\nruntime_dir = "{tmp_path / "run"}"\n[flight_log]\ndirectory = "{blocker / "logs"}"\n')
+    done = subprocess.run([sys.executable, "-m", "companiond", "check-config", str(config)], capture_output=True,
+                          text=True, timeout=60)
+    assert done.returncode == 0  # a warning: the daemon flies on without a log
+    assert "config warning: flight_log.directory:" in done.stderr and "not a directory" in done.stderr
