@@ -75,8 +75,13 @@ class ReplayReport:
     estimates_compared: int = 0
     outputs_compared: int = 0
     map_replayed: bool = True
-    """False when depth frames were not all recorded (flight_log.depth_every > 1): then only the
-    estimate is compared, and the map and the avoidance are not replayed past the first missing frame."""
+    """False when depth frames were not all recorded (flight_log.depth_every > 1). The map and the
+    avoidance still run, the missing frames as steps without a frame, so their outputs are no longer
+    the daemon's: against the recording only the estimate is compared from the first missing frame on,
+    and a changed configuration is compared with the recorded one replayed alike (`baseline`)."""
+    baseline: bool = False
+    """The comparison of a changed configuration is against the recorded configuration replayed on the
+    same (decimated) inputs, not against the recorded outputs."""
     first_divergence: Divergence | None = None
     estimate_diverged_steps: int = 0
     output_diverged_steps: int = 0
@@ -231,7 +236,7 @@ class Replay:
             if found is not None:
                 report.estimate_diverged_steps += 1
                 self._diverged(message, (f"estimate.{found[0]}", found[1], found[2]))
-        output = perception_step(self.avoidance, step) if report.map_replayed else None
+        output = perception_step(self.avoidance, step)
         self._pending = (step, output)
 
     def _step_output(self, message: LogMessage) -> None:
@@ -246,7 +251,7 @@ class Replay:
         report.reference_t_s.append(step.t_s)
         report.reference_recorded.append(tuple(message.payload["reference"]["velocity_h_mps"]))
         report.reference_replayed.append(tuple(replayed["reference"]["velocity_h_mps"]))
-        if self.compare:
+        if self.compare and report.map_replayed:  # past a missing frame the map is not the daemon's
             report.outputs_compared += 1
             found = first_difference(_without_order(message.payload), replayed)
             if found is not None:
@@ -309,8 +314,10 @@ def format_report(report: ReplayReport) -> str:
         lines.append(f"the log is cut short (no footer): replayed up to its last complete chunk; "
                      f"{report.inputs_not_replayed} inputs after the first lost one not replayed")
     if not report.map_replayed:
-        lines.append("map and avoidance: NOT replayed (depth frames were decimated: flight_log.depth_every > 1); "
-                     "the estimate alone is compared")
+        lines.append("depth frames were decimated (flight_log.depth_every > 1): the map and the avoidance ran "
+                     "without the missing ones, so from the first of them on only the estimate is compared "
+                     "with the recording" + ("; the changed configuration is compared with the recorded one "
+                                             "replayed alike" if report.baseline else ""))
     if report.config_source == "log":
         lines.append(f"compared bit for bit: {report.estimates_compared} estimates, {report.outputs_compared} "
                      f"step outputs; diverged: {report.estimate_diverged_steps} estimates, "
@@ -326,11 +333,22 @@ def format_report(report: ReplayReport) -> str:
         recorded, replayed = np.asarray(report.reference_recorded), np.asarray(report.reference_replayed)
         diff = np.linalg.norm(replayed[:, :2] - recorded[:, :2], axis=1)
         speed_rec, speed_new = np.linalg.norm(recorded[:, :2], axis=1), np.linalg.norm(replayed[:, :2], axis=1)
-        lines += [f"reference velocity (horizontal) against the recorded flight over {len(diff)} steps:",
+        against = "the recorded configuration replayed alike" if report.baseline else "the recorded flight"
+        lines += [f"reference velocity (horizontal) against {against} over {len(diff)} steps:",
                   f"  differs in {np.count_nonzero(diff > 1e-12)} steps; |difference| mean {diff.mean():.4f} m/s, "
                   f"p95 {np.percentile(diff, 95):.4f}, max {diff.max():.4f}",
                   f"  mean speed recorded {speed_rec.mean():.4f} m/s, replayed {speed_new.mean():.4f} m/s"]
     return "\n".join(lines)
+
+
+def against_baseline(changed: ReplayReport, baseline: ReplayReport) -> ReplayReport:
+    """`changed`, its references compared with the recorded configuration's replayed on the same inputs
+    (a decimated log: the recorded outputs came from frames the replay does not have)."""
+    if baseline.reference_t_s != changed.reference_t_s:
+        raise ReplayError("the baseline replay stepped differently from the changed one (a bug)")
+    changed.reference_recorded = list(baseline.reference_replayed)
+    changed.baseline = True
+    return changed
 
 
 def main(path: str, config: Config | None, config_source: str, plot_path: str | None = None) -> int:
@@ -338,6 +356,8 @@ def main(path: str, config: Config | None, config_source: str, plot_path: str | 
     the log cannot be replayed."""
     try:
         report = Replay(path, config, config_source).run()
+        if config is not None and not report.map_replayed:
+            report = against_baseline(report, Replay(path).run())
     except (ReplayError, OSError, ValueError) as exc:
         print(f"companiond replay: {exc}")
         return 2

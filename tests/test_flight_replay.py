@@ -270,3 +270,25 @@ def test_one_setting_changed_on_the_recorded_configuration(flight):
     assert refused.returncode == 78 and "avoidance.max_speed_xy_mps" in refused.stderr
     with pytest.raises(ValueError, match="dotted.key=value"):
         with_overrides(text, ["nonsense"], "x")
+
+
+def test_a_decimated_log_compares_a_changed_setting_with_the_recorded_one_replayed_alike(flight, tmp_path):
+    path, _ = flight
+    kept = {"depth": 0}
+
+    def decimate(message):
+        if message.topic == topics.T_DEPTH:
+            kept["depth"] += 1
+            return None if kept["depth"] % 3 else message.payload
+        return message.payload
+
+    decimated = _rewrite(path, tmp_path, decimate)
+    runs = {}
+    for name, setting in (("same", "daemon.status_period_s=2.0"), ("slower", "avoidance.max_speed_xy_mps=0.1")):
+        done = subprocess.run([sys.executable, "-m", "companiond", "replay", str(decimated), "--set", setting],
+                              cwd=ROOT, capture_output=True, text=True, timeout=120)
+        assert done.returncode == 0, done.stdout + done.stderr
+        assert "against the recorded configuration replayed alike" in done.stdout
+        runs[name] = done.stdout
+    assert "differs in 0 steps" in runs["same"]
+    assert "differs in 0 steps" not in runs["slower"]
