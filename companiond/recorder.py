@@ -143,13 +143,15 @@ class _EventHandler(logging.Handler):
             self.handleError(record)
 
 
-def _never_raises(method: Callable[..., None]) -> Callable[..., None]:
-    """The daemon calls the recorder from its flight path (the FC link's listeners, the perception
-    loop): a recording problem (a value the log cannot hold, a bug here) is counted and logged once,
-    and never reaches the caller, whose exception would fail a critical task."""
+def _recorded(method: Callable[..., None]) -> Callable[..., None]:
+    """Each `on_*` method: its CPU on the caller's thread counted as the log's cost (`caller_cpu_s`),
+    and a recording problem (a value the log cannot hold, a bug here) counted and logged once, never
+    passed to the caller: the daemon calls these from its flight path (the FC link's listeners, the
+    perception loop), where an exception would fail a critical task."""
 
     @functools.wraps(method)
     def guarded(self: FlightRecorder, *args: Any) -> None:
+        started = time.thread_time()
         try:
             method(self, *args)
         except Exception as exc:  # noqa: BLE001 - see the docstring
@@ -157,6 +159,8 @@ def _never_raises(method: Callable[..., None]) -> Callable[..., None]:
             if self.errors == 1:
                 log.error("flight log: %s not recorded (%s: %s); counted from now on", method.__name__,
                           type(exc).__name__, exc)
+        finally:
+            self.caller_cpu_s += time.thread_time() - started
 
     return guarded
 
@@ -182,7 +186,7 @@ class FlightRecorder:
         self.caller_cpu_s = 0.0
         """CPU the callers spent building and enqueueing messages (each on its own thread's clock)."""
         self.errors = 0
-        """Inputs or outputs that could not be recorded (see _never_raises)."""
+        """Inputs or outputs that could not be recorded (see _recorded)."""
         self._n = 0
         self._imu: tuple[list[int], list[ImuSample]] = ([], [])
         self._flow: tuple[list[int], list[dict[str, Any]]] = ([], [])
@@ -242,37 +246,32 @@ class FlightRecorder:
         process_cpu_s = time.process_time() - self._process_cpu0_s
         return (self.caller_cpu_s + self.writer.stats().worker_cpu_s) / max(process_cpu_s, 1e-9)
 
-    @_never_raises
+    @_recorded
     def on_start(self, restored: SavedOffsets | None) -> None:
         self.write(T_START, {"restored": restored is not None,
                              "gyro_offset_q_radps": None if restored is None else restored.gyro_offset_q_radps,
                              "accel_offset_q_mps2": None if restored is None else restored.accel_offset_q_mps2})
 
-    @_never_raises
+    @_recorded
     def on_imu(self, sample: ImuSample) -> None:
-        started = time.thread_time()
         self._imu[0].append(self._next())
         self._imu[1].append(sample)
         if len(self._imu[1]) >= IMU_BATCH:
             self._flush_imu()
-        self.caller_cpu_s += time.thread_time() - started
 
-    @_never_raises
+    @_recorded
     def on_status(self, status: Status) -> None:
-        self._timed_write(T_STATUS, lambda: {"n": self._next(), **status_payload(status)})
+        self.write(T_STATUS, {"n": self._next(), **status_payload(status)})
 
-    @_never_raises
+    @_recorded
     def on_flow(self, sample: FlowSample) -> None:
-        started = time.thread_time()
         self._flow[0].append(self._next())
         self._flow[1].append(flow_payload(sample))
         if len(self._flow[1]) >= FLOW_BATCH:
             self._flush_flow()
-        self.caller_cpu_s += time.thread_time() - started
 
-    @_never_raises
+    @_recorded
     def on_step_input(self, step: PerceptionInput) -> None:
-        started = time.thread_time()
         depth_logged = False
         if step.frame is not None:
             depth_logged = self._depth_every > 0 and self._frames_seen % self._depth_every == 0
@@ -281,18 +280,11 @@ class FlightRecorder:
                 self.writer.write_image(T_DEPTH, self._now_ns(), step.frame.depth_mm, "camera",
                                         step.frame.t_device_us * 1000)
         self.write(T_STEP_INPUT, {"n": self._next(), **step_input_payload(step, depth_logged)})
-        self.caller_cpu_s += time.thread_time() - started
 
-    @_never_raises
+    @_recorded
     def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
-        self._timed_write(T_STEP_OUTPUT, lambda: {"n": self._next(), **step_output_payload(output)})
+        self.write(T_STEP_OUTPUT, {"n": self._next(), **step_output_payload(output)})
 
-    @_never_raises
+    @_recorded
     def on_health(self, line: str) -> None:
-        self._timed_write(T_HEALTH, dict, line=line)
-
-    def _timed_write(self, topic: str, build: Any, *args: Any, **kwargs: Any) -> None:
-        """Build the payload and enqueue it, both counted as the log's cost (on the caller's thread)."""
-        started = time.thread_time()
-        self.write(topic, build(*args, **kwargs))
-        self.caller_cpu_s += time.thread_time() - started
+        self.write(T_HEALTH, {"line": line})

@@ -184,24 +184,9 @@ async def _measure(frames: list[np.ndarray]) -> dict[str, float]:
     }
 
 
-class _Spent:
-    """CPU time of the calling thread spent in the wrapped calls (on the loop: the recorder's cost to its
-    callers). Thread CPU, not wall time: a call that waits for the GIL costs the loop latency, not CPU."""
-
-    def __init__(self) -> None:
-        self.seconds = 0.0
-
-    def timed(self, function: Callable[..., None]) -> Callable[..., None]:
-        def call(*args: object) -> None:
-            started = time.thread_time()
-            function(*args)
-            self.seconds += time.thread_time() - started
-        return call
-
-
-async def _low_rate_inputs(recorder: FlightRecorder, spent: _Spent) -> None:
+async def _low_rate_inputs(recorder: FlightRecorder) -> None:
     """The PX4Flow at 50 Hz and the FC's status at 10 Hz, as the daemon records them."""
-    on_flow, on_status = spent.timed(recorder.on_flow), spent.timed(recorder.on_status)
+    on_flow, on_status = recorder.on_flow, recorder.on_status
     n = 0
     while True:
         await asyncio.sleep(0.02)
@@ -213,16 +198,15 @@ async def _low_rate_inputs(recorder: FlightRecorder, spent: _Spent) -> None:
 
 
 async def _with_log(perception: PerceptionLoop, imu: _Imu, config: Config) -> dict[str, float]:
-    spent = _Spent()
     with tempfile.TemporaryDirectory(prefix="companiond-bench-log-") as directory:
         recorder = FlightRecorder(FlightLogSettings(directory), SystemClock(), 1, to_toml(config))
         with recorder:
-            imu.listeners.append(spent.timed(recorder.on_imu))
-            perception.set_recorder(spent.timed(recorder.on_step_input), spent.timed(recorder.on_step_output))
-            low_rate = asyncio.create_task(_low_rate_inputs(recorder, spent))
+            imu.listeners.append(recorder.on_imu)
+            perception.set_recorder(recorder.on_step_input, recorder.on_step_output)
+            low_rate = asyncio.create_task(_low_rate_inputs(recorder))
             await asyncio.sleep(0.5)
             imu.lateness_ms = []
-            cpu0, writer0, spent0 = time.process_time(), recorder.writer.stats().worker_cpu_s, spent.seconds
+            cpu0, writer0, caller0 = time.process_time(), recorder.writer.stats().worker_cpu_s, recorder.caller_cpu_s
             bytes0 = recorder.writer.stats().bytes_written + recorder.writer.stats().queue_bytes
             await asyncio.sleep(WITH_LOG_S)
             cpu, stats = time.process_time() - cpu0, recorder.writer.stats()
@@ -231,7 +215,7 @@ async def _with_log(perception: PerceptionLoop, imu: _Imu, config: Config) -> di
             perception.set_recorder(None, None)
             imu.listeners.clear()
             grown = stats.bytes_written + stats.queue_bytes - bytes0
-        log_cpu = (stats.worker_cpu_s - writer0) + (spent.seconds - spent0)
+            log_cpu = (stats.worker_cpu_s - writer0) + (recorder.caller_cpu_s - caller0)
     writer_cpu = stats.worker_cpu_s - writer0
     return {"log_cpu_share_of_this_loop": log_cpu / cpu, "log_writer_cpu_share_of_a_core": writer_cpu / WITH_LOG_S,
             "log_mb_per_hour_of_this_loop": grown / WITH_LOG_S * 3600 / 1e6,
