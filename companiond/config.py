@@ -128,6 +128,15 @@ def runtime_dir_static_problem(value: str) -> str | None:
     return None
 
 
+def optional_directory(value: str) -> str:
+    """A directory setting that may be empty (the default place, or off): refused by the rules of
+    runtime_dir_static_problem when set."""
+    problem = runtime_dir_static_problem(value) if value else None
+    if problem is not None:
+        raise ValueError(problem)
+    return value
+
+
 class DaemonConfig(Section):
     log_level: Literal["debug", "info", "warning", "error"] = setting(
         "info", "Lowest severity written to stderr (journald).", "-")
@@ -146,13 +155,7 @@ class DaemonConfig(Section):
         "imu-offsets.json): empty uses $STATE_DIRECTORY (systemd's StateDirectory=, /var/lib/companiond); with "
         "neither, nothing is kept. Not writable: a warning, and the daemon flies on.", "path")
 
-    @field_validator("state_dir")
-    @classmethod
-    def _state_dir_static(cls, value: str) -> str:
-        problem = runtime_dir_static_problem(value) if value else None
-        if problem is not None:
-            raise ValueError(problem)
-        return value
+    _state_dir_static = field_validator("state_dir")(optional_directory)
 
     @field_validator("runtime_dir")
     @classmethod
@@ -525,13 +528,7 @@ class FlightLogConfig(Section):
     compression_level: int = setting(1, "zstd level (higher: smaller files, more CPU; 3 is 5x the CPU of 1 for "
                                      "18 % less).", "-", ge=1, le=22)
 
-    @field_validator("directory")
-    @classmethod
-    def _directory_static(cls, value: str) -> str:
-        problem = runtime_dir_static_problem(value) if value else None
-        if problem is not None:
-            raise ValueError(problem)
-        return value
+    _directory_static = field_validator("directory")(optional_directory)
 
     @model_validator(mode="after")
     def _total_holds_a_file(self) -> FlightLogConfig:

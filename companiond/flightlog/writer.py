@@ -653,10 +653,14 @@ class FlightLogWriter:
         except Exception as error:
             self._fail(error, lost=0)
             return
+        self._pending_now_written()
+        self._worker_cpu_s = time.thread_time()
+
+    def _pending_now_written(self) -> None:
+        """The messages of the closed chunk (or file) are in the file: count them, start a new chunk."""
         self._written += self._pending_messages
         self._pending_messages = self._pending_bytes = 0
         self._chunk_started_s = None
-        self._worker_cpu_s = time.thread_time()
 
     def _write_config(self, text: str) -> None:
         file = self._file
@@ -692,9 +696,7 @@ class FlightLogWriter:
         except Exception as error:
             self._fail(error, lost=0)
             return
-        self._written += self._pending_messages
-        self._pending_messages = self._pending_bytes = 0
-        self._chunk_started_s = None
+        self._pending_now_written()
         self._closed_bytes += file.mcap.bytes_written
         self._file = None
 
