@@ -26,6 +26,7 @@ from filters.frames import rot_z
 from occupancy.geometry import DepthCamera
 from sim.depth_camera import Box, DepthRenderer, World
 from sim.motion import MotionSource
+from sim.pty_port import ticks
 
 NOISE_M_PER_M2 = 0.0015
 """The renderer's structured-light noise (1 sigma at 1 m), as the scenario harness flies."""
@@ -115,23 +116,19 @@ async def serve_camera(emulator: CameraEmulator, path: str | os.PathLike[str], s
         writer.close()
 
     server = await asyncio.start_unix_server(on_client, path=str(link))
-    period_s = 1.0 / rate_hz
     try:
-        next_tick = 0.0
-        while not stop.is_set():
-            t = now_s() - t0
-            frames = [] if stats.paused else await asyncio.to_thread(emulator.frames, t)
+        async for t in ticks(stop, 1.0 / rate_hz, now_s, t0):
+            if stats.paused:
+                continue
+            frames = await asyncio.to_thread(emulator.frames, t)
             size = sum(len(f) for f in frames)
-            for writer in list(clients) if frames else []:
+            for writer in list(clients):
                 if writer.transport.get_write_buffer_size() > size:  # still sending an older frame
                     stats.dropped += 1
                     continue
                 for frame in frames:
                     writer.write(frame)
                 stats.sent += 1
-            next_tick = max(next_tick + period_s, t)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), max(0.0, next_tick - (now_s() - t0)))
     finally:
         server.close()
         for writer in clients:

@@ -13,7 +13,7 @@ import errno
 import os
 import time
 import tty
-from collections.abc import Callable
+from collections.abc import AsyncIterator, Callable
 from pathlib import Path
 from typing import Protocol
 
@@ -96,12 +96,19 @@ async def serve(device: Device, port: PtyPort, stop: asyncio.Event, period_s: fl
 
     loop.add_reader(port.master_fd, on_readable)
     try:
-        next_tick = 0.0
-        while not stop.is_set():
-            t = now_s() - t0
+        async for t in ticks(stop, period_s, now_s, t0):
             port.write(device.tick(t))
-            next_tick = max(next_tick + period_s, t)
-            with contextlib.suppress(TimeoutError):
-                await asyncio.wait_for(stop.wait(), max(0.0, next_tick - (now_s() - t0)))
     finally:
         loop.remove_reader(port.master_fd)
+
+
+async def ticks(stop: asyncio.Event, period_s: float, now_s: Callable[[], float], t0: float) -> AsyncIterator[float]:
+    """The emulator's time (now_s() - t0) every period_s until `stop`; a late tick is not caught up on
+    (the next one is a period after it), as a device's own schedule slips rather than bursts."""
+    next_tick = 0.0
+    while not stop.is_set():
+        t = now_s() - t0
+        yield t
+        next_tick = max(next_tick + period_s, t)
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(stop.wait(), max(0.0, next_tick - (now_s() - t0)))
