@@ -14,20 +14,9 @@ from pathlib import Path
 
 import pytest
 
+from tests.daemon_runs import write_config
+
 ROOT = Path(__file__).resolve().parent.parent
-
-
-def write_config(tmp_path: Path, fc_section: str) -> Path:
-    path = tmp_path / "companiond.toml"
-    path.write_text(f"""
-[daemon]
-status_period_s = 0.2
-shutdown_timeout_s = 1.0
-runtime_dir = "{tmp_path / 'run'}"
-
-{fc_section}
-""")
-    return path
 
 
 def start_daemon(config: Path, notify_path: str | None = None, watchdog_usec: int | None = None, *extra: str):

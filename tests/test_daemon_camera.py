@@ -4,35 +4,25 @@ camera at all. In both the perception loop runs, and the daemon flies on: a came
 from __future__ import annotations
 
 import re
-import subprocess
-import sys
 from pathlib import Path
 
 import pytest
+
+from tests.daemon_runs import run_daemon, write_config
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
 def _run(tmp_path: Path, camera: str, seconds: float = 4.0) -> str:
-    config = tmp_path / "companiond.toml"
-    config.write_text(f"""
-[daemon]
-status_period_s = 0.5
-shutdown_timeout_s = 1.0
-runtime_dir = "{tmp_path / 'run'}"
-[fc]
+    config = write_config(tmp_path, f"""[fc]
 backend = "emulated"
 [px4flow]
 backend = "emulated"
 [camera]
 {camera}
 [flight_log]
-enabled = false
-""")
-    done = subprocess.run([sys.executable, "-m", "companiond", "run", "--config", str(config), "--duration-s",
-                           str(seconds)], cwd=ROOT, capture_output=True, text=True, timeout=90)
-    assert done.returncode == 0, done.stderr
-    return done.stderr
+enabled = false""", status_period_s=0.5)
+    return run_daemon(config, seconds)
 
 
 def _last_health(stderr: str) -> str:

@@ -16,6 +16,7 @@ import pytest
 from companiond import recorder as topics
 from companiond.flightlog import FlightLogSettings, FlightLogWriter, read_config, read_messages, summary
 from companiond.replay import Replay, first_difference
+from tests.daemon_runs import run_daemon, write_config
 
 ROOT = Path(__file__).resolve().parent.parent
 pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
@@ -25,13 +26,7 @@ pytestmark = pytest.mark.filterwarnings("ignore::DeprecationWarning")
 def flight(tmp_path_factory) -> tuple[Path, str]:
     """(the log file, the daemon's stderr) of a 5 s flight through the door scene with a 0.3 m/s command."""
     tmp = tmp_path_factory.mktemp("flight")
-    config = tmp / "companiond.toml"
-    config.write_text(f"""
-[daemon]
-status_period_s = 0.5
-shutdown_timeout_s = 1.0
-runtime_dir = "{tmp / 'run'}"
-[fc]
+    config = write_config(tmp, f"""[fc]
 backend = "emulated"
 [px4flow]
 backend = "emulated"
@@ -44,14 +39,11 @@ scene = "{ROOT / 'scenarios' / 'door_1_2_0deg.toml'}"
 command_velocity_mps = [0.3, 0.0, 0.0]
 [flight_log]
 directory = "{tmp / 'logs'}"
-flush_period_s = 0.2
-""")
-    daemon = subprocess.run([sys.executable, "-m", "companiond", "run", "--config", str(config), "--duration-s", "5"],
-                            cwd=ROOT, capture_output=True, text=True, timeout=90)
-    assert daemon.returncode == 0, daemon.stderr
+flush_period_s = 0.2""", status_period_s=0.5)
+    stderr = run_daemon(config, 5.0)
     logs = sorted((tmp / "logs").glob("*.mcap"))
     assert len(logs) == 1, logs
-    return logs[0], daemon.stderr
+    return logs[0], stderr
 
 
 def _rewrite(source: Path, target_dir: Path, change) -> Path:
@@ -72,6 +64,19 @@ def _rewrite(source: Path, target_dir: Path, change) -> Path:
             writer.write(message.topic, message.log_time_ns, payload)
     writer.close()
     return Path(writer.paths()[0])
+
+
+def _every_nth_depth_frame(n: int):
+    """A change for _rewrite that keeps every n-th depth image and drops the others."""
+    seen = {"depth": 0}
+
+    def change(message):
+        if message.topic == topics.T_DEPTH:
+            seen["depth"] += 1
+            return None if seen["depth"] % n else message.payload
+        return message.payload
+
+    return change
 
 
 def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_input(flight):
@@ -148,17 +153,8 @@ def test_a_log_cut_short_replays_up_to_its_last_complete_chunk(flight, tmp_path)
 
 def test_without_every_depth_frame_only_the_estimate_is_compared(flight, tmp_path):
     path, _ = flight
-    kept = {"depth": 0}
-
-    def decimate(message):
-        if message.topic == topics.T_DEPTH:
-            kept["depth"] += 1
-            return None if kept["depth"] % 2 else message.payload
-        if message.topic == topics.T_STEP_INPUT and message.payload["frame"] is not None:
-            return message.payload  # still names its frame as logged: the image is missing for half
-        return message.payload
-
-    report = Replay(str(_rewrite(path, tmp_path, decimate))).run()
+    # the step inputs still name their frames as logged: the image is missing for half of them
+    report = Replay(str(_rewrite(path, tmp_path, _every_nth_depth_frame(2)))).run()
     assert not report.map_replayed and not report.identical
     assert report.estimates_compared == report.steps and report.estimate_diverged_steps == 0
 
@@ -203,11 +199,7 @@ def test_a_daemon_killed_with_sigkill_leaves_a_log_that_replays_to_its_last_seco
     import signal
     import time
 
-    config = tmp_path / "companiond.toml"
-    config.write_text(f"""
-[daemon]
-runtime_dir = "{tmp_path / 'run'}"
-[fc]
+    config = write_config(tmp_path, f"""[fc]
 backend = "emulated"
 [px4flow]
 backend = "emulated"
@@ -215,8 +207,7 @@ backend = "emulated"
 backend = "emulated"
 [flight_log]
 directory = "{tmp_path / 'logs'}"
-flush_period_s = 0.5
-""")
+flush_period_s = 0.5""", status_period_s=1.0)
     daemon = subprocess.Popen([sys.executable, "-m", "companiond", "run", "--config", str(config)], cwd=ROOT,
                               stderr=subprocess.PIPE, text=True)
     try:
@@ -274,15 +265,7 @@ def test_one_setting_changed_on_the_recorded_configuration(flight):
 
 def test_a_decimated_log_compares_a_changed_setting_with_the_recorded_one_replayed_alike(flight, tmp_path):
     path, _ = flight
-    kept = {"depth": 0}
-
-    def decimate(message):
-        if message.topic == topics.T_DEPTH:
-            kept["depth"] += 1
-            return None if kept["depth"] % 3 else message.payload
-        return message.payload
-
-    decimated = _rewrite(path, tmp_path, decimate)
+    decimated = _rewrite(path, tmp_path, _every_nth_depth_frame(3))
     runs = {}
     for name, setting in (("same", "daemon.status_period_s=2.0"), ("slower", "avoidance.max_speed_xy_mps=0.1")):
         done = subprocess.run([sys.executable, "-m", "companiond", "replay", str(decimated), "--set", setting],
