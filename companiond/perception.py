@@ -145,8 +145,6 @@ class PerceptionStats:
     refused: int = 0
     rejected_frames: int = 0
     """Frames of the wrong size or type (counted, not used)."""
-    latency_ms: np.ndarray | None = None
-    """The last LATENCY_WINDOW receipt-to-reference latencies of frame steps."""
 
 
 LATENCY_WINDOW = 1024
@@ -244,8 +242,13 @@ class PerceptionLoop:
         stats.frames += 1
 
     def latency_ms(self) -> np.ndarray:
-        """The recent receipt-to-reference latencies of frame steps (milliseconds)."""
-        return self._latency_ms[np.isfinite(self._latency_ms)]
+        """The receipt-to-reference latencies of the last LATENCY_WINDOW frame steps (milliseconds), oldest
+        first (the benches take the newest as the tail)."""
+        frames = self.stats.frames
+        if frames <= LATENCY_WINDOW:
+            return self._latency_ms[:frames].copy()
+        start = frames % LATENCY_WINDOW
+        return np.concatenate((self._latency_ms[start:], self._latency_ms[:start]))
 
     def summary(self) -> str:
         stats, latency = self.stats, self.latency_ms()

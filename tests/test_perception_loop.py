@@ -441,6 +441,28 @@ def test_close_stops_the_worker_thread() -> None:
     asyncio.run(main())
 
 
+def test_the_latencies_come_oldest_first_and_the_newest_are_the_tail() -> None:
+    """The benches read the newest frames' latencies as the tail of latency_ms(), past the ring's wrap too."""
+    from companiond.perception import LATENCY_WINDOW, PerceptionOutput
+
+    async def main() -> None:
+        clock = FakeClock(100.0)
+        loop = PerceptionLoop(CONFIG, clock, vehicle, lambda: AHEAD, lambda reference: None)
+        try:
+            output = PerceptionOutput(VelocityReference(), None, None, 0.0)
+            for k in range(LATENCY_WINDOW + 300):  # frame k took k microseconds from receipt
+                step = PerceptionInput.capture(100.0, 0.0, frame(np.zeros((240, 320), np.uint16), k, 100.0 - k * 1e-6),
+                                               vehicle(), AHEAD)
+                loop._count(step, output)
+            latency = loop.latency_ms()
+            assert len(latency) == LATENCY_WINDOW
+            np.testing.assert_allclose(latency, np.arange(300, LATENCY_WINDOW + 300) * 1e-3, atol=1e-6)
+        finally:
+            loop.close()
+
+    asyncio.run(main())
+
+
 # ---------------------------------------------------------------- determinism (the replay)
 
 

@@ -164,7 +164,7 @@ async def _measure(frames: list[np.ndarray]) -> dict[str, float]:
     await asyncio.sleep(WITH_DEPTH_S)
     busy = np.array(imu.lateness_ms)
     steps = perception.stats.frames - frames_before
-    latency = perception.latency_ms()[-min(steps, len(perception.latency_ms())):]
+    latency = perception.latency_ms()[-steps:]
     logged = await _with_log(perception, imu, config)
     stop.set()
     task.cancel()
