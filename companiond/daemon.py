@@ -273,11 +273,12 @@ class Daemon:
                 link.add_listener(self.recorder.on_flow)
             await link.run()
 
-    def _camera_source(self, path: str) -> DepthSource:
+    def _camera_source(self) -> DepthSource:
         camera = self.config.camera
         if camera.backend == "emulated":
-            return EmulatedCamera(EmulatedCameraSettings(path, camera.width, camera.height, camera.colour,
-                                                         camera.stale_timeout_s), self.clock)
+            assert self.emulator is not None
+            return EmulatedCamera(EmulatedCameraSettings(self.emulator.ports["camera"], camera.width, camera.height,
+                                                         camera.colour, camera.stale_timeout_s), self.clock)
         from drivers.xtion.openni2_camera import OpenNI2Camera, OpenNI2Settings  # loads OpenNI2 only when used
 
         return OpenNI2Camera(OpenNI2Settings(uri=camera.uri, width=camera.width, height=camera.height, fps=camera.fps,
@@ -285,9 +286,9 @@ class Daemon:
                                              stale_timeout_s=camera.stale_timeout_s,
                                              openni2_dir=camera.openni2_dir), self.clock)
 
-    async def _run_camera(self, path: str) -> None:
+    async def _run_camera(self) -> None:
         """One life of the camera: open, hand its frames to the perception loop, watch; raises on loss."""
-        source = self._camera_source(path)
+        source = self._camera_source()
         async with source:
             self.camera = source
             self.perception.frames = source.depth
@@ -449,9 +450,7 @@ class Daemon:
                     others.append(_named(group, "px4flow", self.supervisor.supervise(
                         "px4flow", lambda: self._run_px4flow(flow_port))))
                 if config.camera.backend != "disabled":
-                    camera_path = emulator.ports.get("camera", config.camera.uri)
-                    others.append(_named(group, "camera", self.supervisor.supervise(
-                        "camera", lambda: self._run_camera(camera_path))))
+                    others.append(_named(group, "camera", self.supervisor.supervise("camera", self._run_camera)))
                 if duration_s is not None:  # counted from READY, not from start-up (a cold compile takes seconds)
                     others.append(_named(group, "duration", self._stop_after(duration_s)))
                 if self.notifier.watchdog_interval_s is not None:
