@@ -325,27 +325,27 @@ class FlightLogWriter:
         unregistered topic or time and TypeError for a payload that JSON cannot hold; a full queue
         drops the oldest message instead (counted).
         """
-        channel = self._channels.get(topic)
-        if channel is None or channel.image:
-            raise ValueError(f"topic {topic!r} is not registered for JSON messages (register_json first)")
-        time_ns = operator.index(log_time_ns)
-        if not 0 <= time_ns < 1 << 64:
-            raise ValueError(f"log_time_ns must be in [0, 2**64), got {log_time_ns}")
+        channel, time_ns = self._json_channel(topic, log_time_ns)
         data = fmt.encode_json(payload)
         self._enqueue(channel, time_ns, data, len(data))
 
     def write_deferred(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None:
-        """`write`, with the JSON encoding done by the writer thread (batched, warm in the cache: a
-        fraction of what it costs the caller's thread between callbacks). The payload must not change
-        after the call (build it fresh, of immutable values); one the format cannot hold is counted as
-        lost and recorded as an error by the writer thread instead of raising here."""
+        """`write`, with the JSON encoding done by the writer thread: off the caller's thread (the event
+        loop's IMU path), at about the same CPU in all. The payload must not change after the call (build
+        it fresh, of immutable values); one the format cannot hold is counted as lost and recorded as an
+        error by the writer thread instead of raising here."""
+        channel, time_ns = self._json_channel(topic, log_time_ns)
+        self._enqueue(channel, time_ns, _Deferred(payload), _DEFERRED_BYTES_ESTIMATE)
+
+    def _json_channel(self, topic: str, log_time_ns: int) -> tuple[_Channel, int]:
+        """The registered JSON channel of `topic` and the checked time (ValueError otherwise)."""
         channel = self._channels.get(topic)
         if channel is None or channel.image:
             raise ValueError(f"topic {topic!r} is not registered for JSON messages (register_json first)")
         time_ns = operator.index(log_time_ns)
         if not 0 <= time_ns < 1 << 64:
             raise ValueError(f"log_time_ns must be in [0, 2**64), got {log_time_ns}")
-        self._enqueue(channel, time_ns, _Deferred(payload), _DEFERRED_BYTES_ESTIMATE)
+        return channel, time_ns
 
     def write_image(self, topic: str, log_time_ns: int, image: np.ndarray, frame_id: str, timestamp_ns: int) -> None:
         """Enqueue one image as a foxglove.RawImage: (h, w) uint16 depth (16UC1) or (h, w, 3) uint8 RGB (rgb8).
