@@ -13,8 +13,7 @@ from, each step's outputs, the health line, and warnings and errors as events.
 
 Everything here runs on the event loop and only builds and enqueues payloads; the writer's thread
 encodes them (JSON, and the images' protobuf framing), compresses and writes
-(companiond/flightlog/writer.py): JSON encoding on the loop, cold in the cache between callbacks, was
-half of the log's CPU.
+(companiond/flightlog/writer.py): the encoding costs as much there, but not on the IMU path.
 """
 
 from __future__ import annotations
