@@ -513,9 +513,14 @@ class FlightLogConfig(Section):
     directory: str = setting(
         "", "Directory of the log files: empty uses $LOGS_DIRECTORY (systemd's LogsDirectory=, "
         "/var/log/companiond); with neither, no log is written (said at start).", "path")
+    map_depth: bool = setting(
+        True, "Record every depth frame as the map read it (min-pooled to the grid, 160x120 by default, "
+        "lossless): what `companiond replay` needs to replay the map and the avoidance bit for bit, at a "
+        "quarter of a QVGA frame's bytes.", "-")
     depth_every: int = setting(
-        1, "Record every n-th depth frame the map used (lossless); 1 records all, which `companiond replay` "
-        "needs to replay the map and the avoidance bit for bit; 0 records none.", "-", ge=0, le=1000)
+        10, "Also record every n-th depth frame the map used at the camera's resolution (lossless), to view "
+        "or to replay with other pooling; 1 records all (the replay then needs no map_depth), 0 none.", "-",
+        ge=0, le=1000)
     max_file_mib: int = setting(256, "A file is finished and the next one begun at this size.", "MiB",
                                 ge=1, le=65536)
     max_total_mib: int = setting(4096, "The oldest log files are deleted to keep all of them under this (0: "

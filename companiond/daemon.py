@@ -181,7 +181,8 @@ class Daemon:
                                      compression_level=flight_log.compression_level,
                                      chunk_bytes=min(1024 * 1024, flight_log.max_file_mib * mib))
         try:
-            recorder = FlightRecorder(settings, self.clock, flight_log.depth_every, to_toml(self.config))
+            recorder = FlightRecorder(settings, self.clock, flight_log.depth_every, to_toml(self.config),
+                                      map_depth=flight_log.map_depth)
         except (FlightLogError, OSError) as exc:
             log.warning("no flight log: %s", exc)
             return None

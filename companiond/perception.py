@@ -23,7 +23,7 @@ import logging
 import math
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass, replace
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -114,6 +114,9 @@ class PerceptionOutput:
     collision_probability: float
     refused: str = ""
     """Why the step was refused ("" when it ran)."""
+    map_depth_mm: np.ndarray | None = field(default=None, compare=False, repr=False)
+    """The frame as the map read it (`ObstacleMap.pooled`: min-pooled to the grid's resolution),
+    read-only; None on a hold step or a refused one. What the flight log records for the replay."""
 
 
 HOLD = VelocityReference()
@@ -127,12 +130,14 @@ def perception_step(avoidance: Avoidance, step: PerceptionInput) -> PerceptionOu
     if problem:
         return PerceptionOutput(HOLD, None, None, obstacle_map.collision_probability(), problem)
     obstacle_map.predict(step.velocity_h_mps, step.yaw_rate_radps, step.dt_s, step.velocity_sigma_mps)
-    update = None
+    update = map_depth = None
     if step.frame is not None:
-        update = obstacle_map.update(step.frame.depth_mm, step.roll_rad, step.pitch_rad, step.ground_distance_m)
+        map_depth = obstacle_map.pooled(step.frame.depth_mm)
+        update = obstacle_map.update(map_depth, step.roll_rad, step.pitch_rad, step.ground_distance_m)
+        map_depth.flags.writeable = False  # only now: the kernels are compiled for writeable arrays
     result = avoidance.step(step.command, step.dt_s, step.ground_distance_m)
     return PerceptionOutput(VelocityReference(result.velocity_h_mps, result.yaw_rate_radps), result, update,
-                            obstacle_map.collision_probability())
+                            obstacle_map.collision_probability(), map_depth_mm=map_depth)
 
 
 @dataclass

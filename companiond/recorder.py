@@ -3,17 +3,20 @@
 The raw inputs go in the order the daemon used them: every IMU sample, FC status and PX4Flow
 sample is recorded by a listener registered after the estimator's, in the same callback, and each
 perception step's inputs (the estimate it read, the operator's command, the frame's stamps, and
-the depth image itself every `depth_every` frames) are recorded at the moment they are captured,
-before the event loop can run anything else. Each such input (and each step's output) takes the
-next number `n` of one counter: IMU and flow samples are written in batches (one message per 500 Hz
-sample cost the loop more than all the rest of the log), so file order is not input order: `n` is.
-`companiond replay` feeds them back in that order through the same estimator, map and avoidance and
-compares every recorded output. Around them: the configuration (in every file), the offsets the estimator started
-from, each step's outputs, the health line, and warnings and errors as events.
+the camera's depth image every `depth_every` frames) are recorded at the moment they are captured,
+before the event loop can run anything else; the frame as the map read it (pooled, every frame with
+`map_depth`) comes with the step's output, just before it. Each input (and each step's output)
+takes the next number `n` of one counter: IMU and flow samples are written in batches (one message
+per 500 Hz sample cost the loop more than all the rest of the log), so file order is not input
+order: `n` is. `companiond replay` feeds them back in that order through the same estimator, map and
+avoidance and compares every recorded output. Around them: the configuration (in every file), the
+offsets the estimator started from, each step's outputs, the health line, and warnings and errors
+as events.
 
-Everything here runs on the event loop and only builds and enqueues payloads; the writer's thread
-encodes them (JSON, and the images' protobuf framing), compresses and writes
-(companiond/flightlog/writer.py): the encoding costs as much there, but not on the IMU path.
+Everything here runs on the event loop and only numbers and enqueues what it is given (frozen
+dataclasses: they cannot change after); the writer's thread builds the payloads from them, encodes
+them (JSON, and the images' protobuf framing), compresses and writes (companiond/flightlog/writer.py):
+the work costs as much there, but not on the IMU path.
 """
 
 from __future__ import annotations
@@ -40,6 +43,7 @@ T_IMU = "/fc/imu"
 T_STATUS = "/fc/status"
 T_FLOW = "/px4flow/flow"
 T_DEPTH = "/camera/depth"
+T_MAP_DEPTH = "/perception/depth"
 T_STEP_INPUT = "/perception/input"
 T_STEP_OUTPUT = "/perception/output"
 T_START = "/estimator/start"
@@ -54,7 +58,8 @@ _TOPICS = {
     T_FLOW: ("companiond.FlowBatch", "Every PX4Flow sample (flow and sonar), as decoded, FLOW_BATCH (10) to a "
              "message: n[i] and samples[i]."),
     T_STEP_INPUT: ("companiond.PerceptionInput", "What a perception step read: the estimate, the command, "
-                   "the frame's stamps (the image itself on /camera/depth when depth_logged)."),
+                   "the frame's stamps (the camera's image on /camera/depth when depth_logged, the map's "
+                   "pooled one on /perception/depth)."),
     T_STEP_OUTPUT: ("companiond.PerceptionOutput", "A perception step's outputs: the reference velocity, "
                     "the avoidance's result, the map update's counts, the collision probability."),
     T_START: ("companiond.EstimatorStart", "The IMU offsets the estimator started from (restored or none)."),
@@ -107,6 +112,10 @@ def flow_payload(sample: FlowSample) -> dict[str, Any]:
     return _shallow(sample, _FLOW_FIELDS)
 
 
+def flow_batch_payload(order: list[int], samples: list[FlowSample]) -> dict[str, Any]:
+    return {"n": order, "samples": [flow_payload(sample) for sample in samples]}
+
+
 def step_input_payload(step: PerceptionInput, depth_logged: bool) -> dict[str, Any]:
     frame = step.frame
     return {"t_s": step.t_s, "dt_s": step.dt_s,
@@ -125,6 +134,11 @@ def step_output_payload(output: PerceptionOutput) -> dict[str, Any]:
             "result": None if output.result is None else _shallow(output.result, _RESULT_FIELDS),
             "update": None if output.update is None else _shallow(output.update, _UPDATE_FIELDS),
             "collision_probability": output.collision_probability, "refused": output.refused}
+
+
+def _numbered(n: int, build: Callable[..., dict[str, Any]], *args: Any) -> dict[str, Any]:
+    """The payload `build(*args)` with its place `n` in the inputs' order first."""
+    return {"n": n, **build(*args)}
 
 
 class _EventHandler(logging.Handler):
@@ -167,7 +181,8 @@ def _recorded(method: Callable[..., None]) -> Callable[..., None]:
 class FlightRecorder:
     """`with FlightRecorder(...) as recorder:`; the daemon calls its `on_*` methods (which never raise)."""
 
-    def __init__(self, settings: FlightLogSettings, clock: Clock, depth_every: int, config_text: str):
+    def __init__(self, settings: FlightLogSettings, clock: Clock, depth_every: int, config_text: str,
+                 map_depth: bool = True):
         if depth_every < 0:
             raise ValueError(f"depth_every must be >= 0, got {depth_every}")
         self._clock = clock
@@ -179,6 +194,7 @@ class FlightRecorder:
             self.writer.register_json(topic, name, _schema(name, description))
         self.writer.attach_config(config_text)
         self._depth_every = depth_every
+        self._map_depth = map_depth
         self._frames_seen = 0
         self._handler = _EventHandler(self)
         self._process_cpu0_s = time.process_time()
@@ -188,7 +204,7 @@ class FlightRecorder:
         """Inputs or outputs that could not be recorded (see _recorded)."""
         self._n = 0
         self._imu: tuple[list[int], list[ImuSample]] = ([], [])
-        self._flow: tuple[list[int], list[dict[str, Any]]] = ([], [])
+        self._flow: tuple[list[int], list[FlowSample]] = ([], [])
 
     def _now_ns(self) -> int:
         return self._offset_ns + int(self._clock.monotonic_s() * 1e9)
@@ -220,6 +236,11 @@ class FlightRecorder:
         # encoded by the writer thread: every payload here is built fresh for the call and not kept
         self.writer.write_deferred(topic, self._now_ns(), payload)
 
+    def _write_numbered(self, topic: str, build: Callable[..., dict[str, Any]], *args: Any) -> None:
+        """The next input or output (numbered now), its payload built by the writer thread from `args`
+        (frozen dataclasses): the caller only enqueues."""
+        self.writer.write_built(topic, self._now_ns(), _numbered, self._next(), build, *args)
+
     def _next(self) -> int:
         """The next input's place in the order the daemon used its inputs (`n` in the payloads)."""
         n = self._n
@@ -232,12 +253,12 @@ class FlightRecorder:
 
     def _flush_imu(self) -> None:
         (order, samples), self._imu = self._imu, ([], [])
-        self.writer.write_deferred(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload(order, samples))
+        self.writer.write_built(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload, order, samples)
 
     def _flush_flow(self) -> None:
         (order, samples), self._flow = self._flow, ([], [])
-        self.writer.write_deferred(T_FLOW, self._offset_ns + int(samples[0]["t_rx_s"] * 1e9),
-                                   {"n": order, "samples": samples})
+        self.writer.write_built(T_FLOW, self._offset_ns + int(samples[0].t_rx_s * 1e9), flow_batch_payload, order,
+                                samples)
 
     def cpu_share(self) -> float:
         """The log's CPU (its callers' enqueueing, timed on their threads, and the writer thread's) as a
@@ -260,12 +281,12 @@ class FlightRecorder:
 
     @_recorded
     def on_status(self, status: Status) -> None:
-        self.write(T_STATUS, {"n": self._next(), **status_payload(status)})
+        self._write_numbered(T_STATUS, status_payload, status)
 
     @_recorded
     def on_flow(self, sample: FlowSample) -> None:
         self._flow[0].append(self._next())
-        self._flow[1].append(flow_payload(sample))
+        self._flow[1].append(sample)
         if len(self._flow[1]) >= FLOW_BATCH:
             self._flush_flow()
 
@@ -278,11 +299,15 @@ class FlightRecorder:
             if depth_logged:  # before the input that names it: the replay has it when it needs it
                 self.writer.write_image(T_DEPTH, self._now_ns(), step.frame.depth_mm, "camera",
                                         step.frame.t_device_us * 1000)
-        self.write(T_STEP_INPUT, {"n": self._next(), **step_input_payload(step, depth_logged)})
+        self._write_numbered(T_STEP_INPUT, step_input_payload, step, depth_logged)
 
     @_recorded
     def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
-        self.write(T_STEP_OUTPUT, {"n": self._next(), **step_output_payload(output)})
+        if self._map_depth and output.map_depth_mm is not None and step.frame is not None:
+            # before the output: the replay runs the step when it reaches the output, and has the image then
+            self.writer.write_image(T_MAP_DEPTH, self._now_ns(), output.map_depth_mm, "camera",
+                                    step.frame.t_device_us * 1000)
+        self._write_numbered(T_STEP_OUTPUT, step_output_payload, output)
 
     @_recorded
     def on_health(self, line: str) -> None:

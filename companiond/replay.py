@@ -2,8 +2,9 @@
 
 The flight log (companiond/recorder.py) holds every IMU sample, FC status and PX4Flow sample in the
 order the daemon's estimator used them, and for each perception step the inputs it captured (the
-estimate, the operator's command, the frame's stamps and, with flight_log.depth_every = 1, every
-depth image) followed by its outputs. The replay feeds them back in the same order, with the
+estimate, the operator's command, the frame's stamps, the camera's depth image every
+flight_log.depth_every frames, and with flight_log.map_depth every frame as the map read it, pooled)
+followed by its outputs. The replay feeds them back in the same order, with the
 recorded timestamps, to a fresh EstimationService and a fresh avoidance built by the same factory
 from the recorded configuration, and compares:
 
@@ -22,7 +23,7 @@ from __future__ import annotations
 import math
 import tomllib
 from collections.abc import Iterator, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import numpy as np
@@ -32,7 +33,7 @@ from companiond.config import Config
 from companiond.config_files import parse_config
 from companiond.estimation import EstimationService
 from companiond.flightlog import LogMessage, LogReader, decode_json, encode_json, read_config, run_files
-from companiond.perception import PerceptionInput, PerceptionOutput, build_avoidance, perception_step
+from companiond.perception import PerceptionInput, build_avoidance, perception_step
 from drivers.fc.messages import FailsafeFlag, ImuSample, Status
 from drivers.px4flow.codec import FlowSample
 from drivers.xtion.frames import DepthFrame
@@ -74,11 +75,17 @@ class ReplayReport:
     steps_with_frames: int = 0
     estimates_compared: int = 0
     outputs_compared: int = 0
+    steps_from_map_depth: int = 0
+    """Steps whose frame is the map's pooled one (/perception/depth), not the camera's image."""
     map_replayed: bool = True
-    """False when depth frames were not all recorded (flight_log.depth_every > 1). The map and the
+    """False when depth frames were not all recorded (neither flight_log.map_depth nor depth_every = 1;
+    or a changed configuration pools differently from the recorded one). The map and the
     avoidance still run, the missing frames as steps without a frame, so their outputs are no longer
     the daemon's: against the recording only the estimate is compared from the first missing frame on,
     and a changed configuration is compared with the recorded one replayed alike (`baseline`)."""
+    map_depth_unusable: bool = False
+    """The map's pooled frames were recorded for another grid than this configuration's (a changed
+    occupancy.grid_width_px or camera resolution): only the camera's images could be used."""
     baseline: bool = False
     """The comparison of a changed configuration is against the recorded configuration replayed on the
     same (decimated) inputs, not against the recorded outputs."""
@@ -193,7 +200,10 @@ def _messages(files: Sequence[str], report: ReplayReport) -> Iterator[LogMessage
 class Replay:
     """One pass over a run's files; `run()` returns the report."""
 
-    def __init__(self, path: str, config: Config | None = None, config_source: str = "log"):
+    def __init__(self, path: str, config: Config | None = None, config_source: str = "log",
+                 use_map_depth: bool = True):
+        """use_map_depth=False: the map's pooled frames are ignored (only the camera's images are used):
+        the baseline of a configuration that pools differently, for which they do not fit."""
         self.files = run_files(path) or [path]
         self.config = config or load_logged_config(self.files)
         self.report = ReplayReport(self.files, config_source)
@@ -201,7 +211,13 @@ class Replay:
         self.estimation = EstimationService(self.config.estimator.to_settings(self.config.fc.imu_rate_hz), None)
         self.avoidance = build_avoidance(self.config)
         self._depth: dict[int, np.ndarray] = {}
-        self._pending: tuple[PerceptionInput, PerceptionOutput | None] | None = None
+        """The camera's images by device stamp (us), written just before the step input that uses them."""
+        self._map_depth: dict[int, np.ndarray] = {}
+        """The map's pooled frames by device stamp, written just before the step's output."""
+        grid = self.avoidance.map.grid_camera
+        self._map_depth_shape = (grid.height, grid.width)
+        self._use_map_depth = use_map_depth
+        self._pending: tuple[PerceptionInput, dict[str, Any] | None] | None = None
         self._next_n = 0
 
     def _diverged(self, message: LogMessage, found: tuple[str, Any, Any]) -> None:
@@ -211,15 +227,15 @@ class Replay:
                                                       recorded, replayed)
 
     def _step_input(self, message: LogMessage) -> None:
+        """Capture the step's inputs on the replayed estimate (compared); the step runs at its output,
+        when the map's pooled frame, written just before the output, has been read too."""
         p, report = message.payload, self.report
         report.steps += 1
         frame = None
         if p["frame"] is not None:
             report.steps_with_frames += 1
             depth = self._depth.pop(p["frame"]["t_device_us"], None) if p["depth_logged"] else None
-            if depth is None:
-                report.map_replayed = False
-            else:
+            if depth is not None:
                 frame = DepthFrame(depth, p["frame"]["t_device_us"], p["frame"]["t_rx_s"], p["frame"]["index"])
             # images of earlier frames no step used (a step refused them) are not needed any more
             for stale in [t for t in self._depth if t < p["frame"]["t_device_us"]]:
@@ -236,17 +252,35 @@ class Replay:
             if found is not None:
                 report.estimate_diverged_steps += 1
                 self._diverged(message, (f"estimate.{found[0]}", found[1], found[2]))
-        output = perception_step(self.avoidance, step)
-        self._pending = (step, output)
+        self._pending = (step, p["frame"] if frame is None else None)
+
+    def _with_map_frame(self, step: PerceptionInput, stamps: dict[str, Any] | None) -> PerceptionInput:
+        """The step with the frame the map read: the camera's image (captured already), else the map's
+        pooled frame; without either (or with one pooled for another grid) a step without a frame, and
+        the map is no longer the daemon's."""
+        if stamps is None:
+            return step
+        t_device_us = stamps["t_device_us"]
+        pooled = self._map_depth.pop(t_device_us, None)
+        for stale in [t for t in self._map_depth if t < t_device_us]:
+            del self._map_depth[stale]
+        if pooled is not None and pooled.shape != self._map_depth_shape:
+            self.report.map_depth_unusable = True
+        if pooled is None or pooled.shape != self._map_depth_shape or not self._use_map_depth:
+            self.report.map_replayed = False
+            return step
+        self.report.steps_from_map_depth += 1
+        # a writeable copy: the kernels are compiled for writeable frames, the reader's are read-only
+        return replace(step, frame=DepthFrame(np.array(pooled), t_device_us, stamps["t_rx_s"], stamps["index"]))
 
     def _step_output(self, message: LogMessage) -> None:
         report = self.report
         if self._pending is None:
             return  # the log began between a step's input and its output
-        step, output = self._pending
+        step, stamps = self._pending
         self._pending = None
-        if output is None:
-            return
+        step = self._with_map_frame(step, stamps)
+        output = perception_step(self.avoidance, step)
         replayed = _as_logged(topics.step_output_payload(output))
         report.reference_t_s.append(step.t_s)
         report.reference_recorded.append(tuple(message.payload["reference"]["velocity_h_mps"]))
@@ -274,10 +308,10 @@ class Replay:
                 pending[p["n"]] = ("status", status_frame(p))
             elif topic in (topics.T_STEP_INPUT, topics.T_STEP_OUTPUT):
                 pending[p["n"]] = (topic, message)
-            elif topic == topics.T_DEPTH and message.image is not None:
+            elif topic in (topics.T_DEPTH, topics.T_MAP_DEPTH) and message.image is not None:
                 stamp = message.image_timestamp_ns
                 if stamp is not None:
-                    self._depth[stamp // 1000] = message.image
+                    (self._depth if topic == topics.T_DEPTH else self._map_depth)[stamp // 1000] = message.image
             elif topic == topics.T_START and p["restored"]:
                 self.estimation.estimator.restore_offsets(tuple(p["gyro_offset_q_radps"]),
                                                           tuple(p["accel_offset_q_mps2"]))
@@ -309,15 +343,16 @@ def format_report(report: ReplayReport) -> str:
              f"configuration: {report.config_source}",
              "messages: " + ", ".join(f"{topic} {n}" for topic, n in sorted(report.counts.items())),
              f"IMU samples: {report.imu_samples}; perception steps: {report.steps} ({report.steps_with_frames} "
-             "with a depth frame)"]
+             f"with a depth frame, {report.steps_from_map_depth} of them replayed from the map's pooled frame)"]
     if report.truncated:
         lines.append(f"the log is cut short (no footer): replayed up to its last complete chunk; "
                      f"{report.inputs_not_replayed} inputs after the first lost one not replayed")
     if not report.map_replayed:
-        lines.append("depth frames were decimated (flight_log.depth_every > 1): the map and the avoidance ran "
-                     "without the missing ones, so from the first of them on only the estimate is compared "
-                     "with the recording" + ("; the changed configuration is compared with the recorded one "
-                                             "replayed alike" if report.baseline else ""))
+        lines.append("depth frames are missing (flight_log.map_depth off and depth_every > 1, or pooled for "
+                     "another grid than this configuration's): the map and the avoidance ran without them, "
+                     "so from the first of them on only the estimate is compared with the recording"
+                     + ("; the changed configuration is compared with the recorded one replayed alike"
+                        if report.baseline else ""))
     if report.config_source == "log":
         lines.append(f"compared bit for bit: {report.estimates_compared} estimates, {report.outputs_compared} "
                      f"step outputs; diverged: {report.estimate_diverged_steps} estimates, "
@@ -357,7 +392,8 @@ def main(path: str, config: Config | None, config_source: str, plot_path: str | 
     try:
         report = Replay(path, config, config_source).run()
         if config is not None and not report.map_replayed:
-            report = against_baseline(report, Replay(path).run())
+            baseline = Replay(path, use_map_depth=not report.map_depth_unusable).run()
+            report = against_baseline(report, baseline)
     except (ReplayError, OSError, ValueError) as exc:
         print(f"companiond replay: {exc}")
         return 2

@@ -192,11 +192,36 @@ class ObstacleMap:
             ceiling_z = ground_distance_m - s.ceiling_height_m + s.floor_margin_m + dz
         return np.array([c.fx, c.fy, c.cx, c.cy, c.range_min_m, c.range_max_m, floor_z, ceiling_z, s.block_px])
 
+    def _check_frame(self, depth_mm: np.ndarray) -> bool:
+        """Whether `depth_mm` is at the camera's resolution (True) or already at the grid's (False);
+        ValueError for anything else."""
+        c, g = self.camera, self.grid_camera
+        if depth_mm.dtype == np.uint16 and depth_mm.ndim == 2:
+            if depth_mm.shape == (c.height, c.width):
+                return True
+            if depth_mm.shape == (g.height, g.width):
+                return False
+        raise ValueError(f"depth frame must be uint16 {c.height}x{c.width} (or {g.height}x{g.width}, pooled), got "
+                         f"{depth_mm.dtype} {depth_mm.shape}")
+
+    def pooled(self, depth_mm: np.ndarray) -> np.ndarray:
+        """The frame as the map reads it: each pooling block's nearest return (min over the block's
+        valid pixels), at the grid's resolution (`grid_camera`), as a new array; a frame already at
+        that resolution is returned as it is. `update` of this array and `update` of the frame are
+        the same update: what the flight log records so that a replay needs only this (a quarter of
+        a QVGA frame at the default pooling). The kernels are compiled for writeable arrays: mark it
+        read-only only after the update (a read-only one is a new numba specialisation)."""
+        if not self._check_frame(depth_mm) or self._factor == 1:
+            return depth_mm
+        out = np.empty((self.grid_camera.height, self.grid_camera.width), dtype=np.uint16)
+        k.pool_min(depth_mm, self._factor, out)
+        return out
+
     def update(self, depth_mm: np.ndarray, roll_rad: float, pitch_rad: float, ground_distance_m: float) -> UpdateStats:
-        """Measurement update from one depth frame (uint16 millimetres, 0 = no data)."""
+        """Measurement update from one depth frame (uint16 millimetres, 0 = no data), at the camera's
+        resolution or already pooled to the grid's (`pooled`)."""
         c = self.camera
-        if depth_mm.shape != (c.height, c.width) or depth_mm.dtype != np.uint16:
-            raise ValueError(f"depth frame must be uint16 {c.height}x{c.width}, got {depth_mm.dtype} {depth_mm.shape}")
+        full_resolution = self._check_frame(depth_mm)
         if not (math.isfinite(roll_rad) and math.isfinite(pitch_rad)):
             raise ValueError("roll and pitch must be finite")
         self._anchor_height(ground_distance_m)
@@ -204,7 +229,7 @@ class ObstacleMap:
         R_gh = self._grid_from_h()
         R_gc, t_g = R_gh @ R_hc, R_gh @ t_h + self.pose[:3]
         meas = self._meas(ground_distance_m)
-        if self._factor > 1:
+        if full_resolution and self._factor > 1:
             k.pool_min(depth_mm, self._factor, self._pooled)
             depth_mm = self._pooled
         shift = (0.0, 0.0)

@@ -66,12 +66,13 @@ def _rewrite(source: Path, target_dir: Path, change) -> Path:
     return Path(writer.paths()[0])
 
 
-def _every_nth_depth_frame(n: int):
-    """A change for _rewrite that keeps every n-th depth image and drops the others."""
+def _every_nth_map_frame(n: int):
+    """A change for _rewrite that keeps every n-th of the map's pooled frames and drops the others (the
+    camera's images, every flight_log.depth_every-th frame, stay)."""
     seen = {"depth": 0}
 
     def change(message):
-        if message.topic == topics.T_DEPTH:
+        if message.topic == topics.T_MAP_DEPTH:
             seen["depth"] += 1
             return None if seen["depth"] % n else message.payload
         return message.payload
@@ -96,9 +97,13 @@ def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_i
     order = sorted(n for m in read_messages([str(path)]) for n in (
         m.payload.get("n") if isinstance(m.payload.get("n"), list) else [m.payload.get("n")]) if n is not None)
     assert order == list(range(len(order)))  # every input and output has its place, none twice
-    assert 25 <= rates[topics.T_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz
+    assert 25 <= rates[topics.T_MAP_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz, pooled
+    assert 2.5 <= rates[topics.T_DEPTH] <= 3.2  # and every 10th (flight_log.depth_every) as the camera gave it
     assert abs(counts[topics.T_STEP_INPUT] - counts[topics.T_STEP_OUTPUT]) <= 1
-    assert counts[topics.T_DEPTH] >= 100 and counts[topics.T_HEALTH] >= 5
+    assert counts[topics.T_MAP_DEPTH] >= 100 and counts[topics.T_HEALTH] >= 5
+    pooled = next(read_messages([str(path)], [topics.T_MAP_DEPTH])).image
+    camera = next(read_messages([str(path)], [topics.T_DEPTH])).image
+    assert pooled.shape == (120, 160) and camera.shape == (240, 320) and pooled.dtype == camera.dtype
     assert read_config(path) is not None and 'backend = "emulated"' in read_config(path)
     assert "camera=up" in stderr and "map: frames=" in stderr and "log=" in stderr
 
@@ -110,6 +115,9 @@ def test_a_recorded_flight_replays_bit_for_bit(flight):
     assert report.identical and report.map_replayed
     assert report.steps_with_frames >= 100 and report.outputs_compared >= 100
     assert report.estimates_compared == report.steps
+    # both of the map's inputs replayed: the camera's image where recorded (every 10th), the pooled frame elsewhere
+    camera_frames = report.steps_with_frames - report.steps_from_map_depth
+    assert 0.08 * report.steps_with_frames <= camera_frames <= 0.12 * report.steps_with_frames
 
 
 def test_the_replay_command_says_identical_and_exits_0(flight):
@@ -153,8 +161,8 @@ def test_a_log_cut_short_replays_up_to_its_last_complete_chunk(flight, tmp_path)
 
 def test_without_every_depth_frame_only_the_estimate_is_compared(flight, tmp_path):
     path, _ = flight
-    # the step inputs still name their frames as logged: the image is missing for half of them
-    report = Replay(str(_rewrite(path, tmp_path, _every_nth_depth_frame(2)))).run()
+    # the step inputs still name their frames as logged: the map's frame is missing for half of them
+    report = Replay(str(_rewrite(path, tmp_path, _every_nth_map_frame(2)))).run()
     assert not report.map_replayed and not report.identical
     assert report.estimates_compared == report.steps and report.estimate_diverged_steps == 0
 
@@ -239,9 +247,11 @@ def test_a_recording_problem_never_reaches_the_flight_path(tmp_path):
         recorder.on_imu(ImuSample(1, 2000, float("nan"), (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))  # ok: batched
         for k in range(topics.IMU_BATCH):  # the batch's first sample has a NaN receive time: its flush fails
             recorder.on_imu(ImuSample(2 + k, 4000 + 2000 * k, 5.0, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
-        recorder.on_status(object())  # not a Status at all
-        assert recorder.errors == 2
+        recorder.on_status(object())  # not a Status at all: its payload is built (and lost) in the writer thread
+        assert recorder.errors == 1
         recorder.on_health("still recording")
+    stats = recorder.writer.stats()
+    assert stats.messages_lost_write_error == 1 and "/fc/status" in (stats.last_error or "")
     assert [m.payload["line"] for m in read_messages([str(p) for p in sorted(tmp_path.glob("*.mcap"))],
                                                      [topics.T_HEALTH])] == ["still recording"]
 
@@ -259,13 +269,18 @@ def test_one_setting_changed_on_the_recorded_configuration(flight):
     refused = subprocess.run([sys.executable, "-m", "companiond", "replay", str(path), "--set",
                               "avoidance.max_speed_xy_mps=9"], cwd=ROOT, capture_output=True, text=True, timeout=60)
     assert refused.returncode == 78 and "avoidance.max_speed_xy_mps" in refused.stderr
+    # another pooling: the map's recorded frames do not fit, so both sides replay the camera's images only
+    regrid = subprocess.run([sys.executable, "-m", "companiond", "replay", str(path), "--set",
+                             "occupancy.grid_width_px=80"], cwd=ROOT, capture_output=True, text=True, timeout=120)
+    assert regrid.returncode == 0, regrid.stdout + regrid.stderr
+    assert "pooled for another grid" in regrid.stdout and "replayed alike" in regrid.stdout
     with pytest.raises(ValueError, match="dotted.key=value"):
         with_overrides(text, ["nonsense"], "x")
 
 
 def test_a_decimated_log_compares_a_changed_setting_with_the_recorded_one_replayed_alike(flight, tmp_path):
     path, _ = flight
-    decimated = _rewrite(path, tmp_path, _every_nth_depth_frame(3))
+    decimated = _rewrite(path, tmp_path, _every_nth_map_frame(3))
     runs = {}
     for name, setting in (("same", "daemon.status_period_s=2.0"), ("slower", "avoidance.max_speed_xy_mps=0.1")):
         done = subprocess.run([sys.executable, "-m", "companiond", "replay", str(decimated), "--set", setting],

@@ -98,6 +98,33 @@ def nearest_ahead_m(avoidance: Avoidance) -> float:
 # ---------------------------------------------------------------- PerceptionInput
 
 
+@pytest.mark.parametrize("width", [320, 640])
+def test_the_pooled_frame_updates_the_map_as_the_camera_frame_does(width: int) -> None:
+    """The flight log keeps each frame as the map read it (ObstacleMap.pooled): updating with that is the
+    same update, bit for bit, at QVGA (pooled 2x2) and VGA (4x4), holes (0) and far returns included."""
+    rng = np.random.default_rng(width)
+    config = Config.model_validate({"camera": {"width": width, "height": width * 3 // 4}})
+    camera_fed, pooled_fed = build_avoidance(config).map, build_avoidance(config).map
+    height = width * 3 // 4
+    for i in range(12):
+        depth = rng.integers(400, 6000, size=(height, width), dtype=np.uint16)
+        depth[rng.random((height, width)) < 0.2] = 0  # no return
+        depth[: height // 3 + i, : width // 4] = 1500 + 10 * i  # a wall near, moving
+        depth = read_only(depth)
+        pooled = camera_fed.pooled(depth)
+        assert pooled.shape == (camera_fed.grid_camera.height, camera_fed.grid_camera.width)
+        assert pooled_fed.pooled(pooled) is pooled  # already at the grid's resolution: as it is
+        stats = []
+        for obstacle_map, image in ((camera_fed, depth), (pooled_fed, pooled)):
+            obstacle_map.predict((0.2, 0.05, 0.0), 0.1, FRAME_S, 0.02)
+            stats.append(obstacle_map.update(image, 0.01 * i, -0.02, 1.0))
+        assert stats[0] == stats[1], i
+        for array in ("prob", "known", "odometry", "pose"):
+            assert np.array_equal(getattr(camera_fed, array), getattr(pooled_fed, array)), (i, array)
+    with pytest.raises(ValueError, match="uint16"):
+        camera_fed.pooled(np.zeros((height + 2, width), dtype=np.uint16))
+
+
 def test_capture_takes_the_estimate_and_caps_the_step() -> None:
     state = vehicle((0.1, -0.2, 0.05), roll_rad=0.01, pitch_rad=-0.02, yaw_rate_radps=0.3, ground_distance_m=1.3,
                     sigma_h_mps=(0.02, 0.05, 9.0))
@@ -486,7 +513,7 @@ def test_the_same_inputs_give_bit_identical_outputs_and_maps() -> None:
     with noisy frames, a lost camera (hold steps) and a bad estimate (a refused step)."""
     world = World((wall_ahead(2.0, (-2.6, 0.0)), Box((0.9, 0.3, -2.0), (1.3, 0.7, 0.0)), CEILING))
     renderer = DepthRenderer(CAMERA, world, 0.002, 0.01, 7)
-    flown, replayed = build_avoidance(CONFIG), build_avoidance(CONFIG)
+    flown, replayed, from_pooled = build_avoidance(CONFIG), build_avoidance(CONFIG), build_avoidance(CONFIG)
     position, yaw, t_s, reference = np.array([0.0, 0.0, -1.0]), 0.0, 0.0, VelocityReference()
     seen: set[str] = set()
     refused, holds = 0, 0
@@ -506,15 +533,23 @@ def test_the_same_inputs_give_bit_identical_outputs_and_maps() -> None:
             step = PerceptionInput.capture(t_s, dt, None if 45 <= i < 50 else frame(depth, i, t_s), state, command)
             a = worker.submit(perception_step, flown, step).result()
             b = perception_step(replayed, step)
-            for name in ("reference", "update", "collision_probability", "refused"):
-                assert _bits(getattr(a, name)) == _bits(getattr(b, name)), (i, name)
-            assert (a.result is None) == (b.result is None), i
-            if a.result is not None and b.result is not None:
-                for field in dataclasses.fields(a.result):
-                    assert _bits(getattr(a.result, field.name)) == _bits(getattr(b.result, field.name)), (i, field.name)
+            # what the flight log keeps of the frame: the map's pooled copy of it (a.map_depth_mm)
+            pooled = step if a.map_depth_mm is None or step.frame is None else dataclasses.replace(
+                step, frame=dataclasses.replace(step.frame, depth_mm=np.array(a.map_depth_mm)))
+            c = perception_step(from_pooled, pooled)
+            for other, other_avoidance in ((b, replayed), (c, from_pooled)):
+                for name in ("reference", "update", "collision_probability", "refused"):
+                    assert _bits(getattr(a, name)) == _bits(getattr(other, name)), (i, name)
+                assert (a.result is None) == (other.result is None), i
+                if a.result is not None and other.result is not None:
+                    for field in dataclasses.fields(a.result):
+                        assert _bits(getattr(a.result, field.name)) == _bits(getattr(other.result, field.name)), \
+                            (i, field.name)
+                for array in ("prob", "known", "odometry", "pose"):
+                    assert np.array_equal(getattr(flown.map, array), getattr(other_avoidance.map, array)), (i, array)
+            if a.result is not None:
                 seen.add(a.result.look)
-            for array in ("prob", "known", "odometry", "pose"):
-                assert np.array_equal(getattr(flown.map, array), getattr(replayed.map, array)), (i, array)
+            assert (a.map_depth_mm is None) == (step.frame is None or a.refused != ""), i
             refused += a.refused != ""
             holds += a.update is None and not a.refused
             if not a.refused:

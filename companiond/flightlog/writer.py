@@ -29,6 +29,7 @@ from __future__ import annotations
 import asyncio
 import errno
 import logging
+import math
 import operator
 import os
 import stat
@@ -98,10 +99,12 @@ class FlightLogSettings:
     would be 2.5 GB, so images are bounded by size too. The newest message is always kept."""
     retry_period_s: float = 1.0
     """After a write error, a new file is tried at most this often (while messages arrive)."""
-    batch_period_s: float = 0.02
+    batch_period_s: float = 0.2
     """The writer thread, woken by the first message after a rest, lets messages gather this long
     before it takes them: one thread wake-up per batch instead of one per message (a wake-up costs
-    the caller 10-90 us). Adds at most this much to the loss window of flush_period_s. 0: no wait."""
+    the caller 10-90 us), and few warm passes instead of many cold ones: in the daemon at full rates
+    0.2 s costs the writer thread a fifth less CPU than 0.02 s (longer gains nothing more). Adds at
+    most this much to the loss window of flush_period_s (it is capped at flush_period_s). 0: no wait."""
 
     def __post_init__(self) -> None:
         problems = []
@@ -125,8 +128,8 @@ class FlightLogSettings:
             problems.append("queue_messages and queue_bytes must be >= 1")
         if not self.retry_period_s > 0.0:
             problems.append(f"retry_period_s must be > 0, got {self.retry_period_s}")
-        if not 0.0 <= self.batch_period_s <= self.flush_period_s:
-            problems.append(f"batch_period_s must be in [0, flush_period_s], got {self.batch_period_s}")
+        if not 0.0 <= self.batch_period_s < math.inf:
+            problems.append(f"batch_period_s must be >= 0 and finite, got {self.batch_period_s}")
         if problems:
             raise ValueError("FlightLogSettings: " + "; ".join(problems))
 
@@ -200,9 +203,14 @@ def _open_exclusive(path: str) -> BinaryIO:
 
 @dataclass(frozen=True, slots=True)
 class _Deferred:
-    """A JSON payload the writer thread encodes (write_deferred)."""
+    """A JSON payload the writer thread builds (`build(*args)`) and encodes (write_deferred)."""
 
-    payload: dict[str, Any]
+    build: Callable[..., dict[str, Any]]
+    args: tuple[Any, ...]
+
+
+def _as_is(payload: dict[str, Any]) -> dict[str, Any]:
+    return payload
 
 
 _DEFERRED_BYTES_ESTIMATE = 512
@@ -334,8 +342,15 @@ class FlightLogWriter:
         loop's IMU path), at about the same CPU in all. The payload must not change after the call (build
         it fresh, of immutable values); one the format cannot hold is counted as lost and recorded as an
         error by the writer thread instead of raising here."""
+        self.write_built(topic, log_time_ns, _as_is, payload)
+
+    def write_built(self, topic: str, log_time_ns: int, build: Callable[..., dict[str, Any]], *args: Any) -> None:
+        """`write_deferred` of the payload `build(*args)`, which the writer thread calls: the caller only
+        enqueues (the payload's dict and lists are built off its thread too). `args` must not change
+        after the call (frozen dataclasses, tuples, lists handed over); an exception of `build` is
+        counted as a lost message and recorded as an error, as a payload JSON cannot hold."""
         channel, time_ns = self._json_channel(topic, log_time_ns)
-        self._enqueue(channel, time_ns, _Deferred(payload), _DEFERRED_BYTES_ESTIMATE)
+        self._enqueue(channel, time_ns, _Deferred(build, args), _DEFERRED_BYTES_ESTIMATE)
 
     def _json_channel(self, topic: str, log_time_ns: int) -> tuple[_Channel, int]:
         """The registered JSON channel of `topic` and the checked time (ValueError otherwise)."""
@@ -510,7 +525,7 @@ class FlightLogWriter:
                 waiter.done.set()
 
     def _loop(self) -> None:
-        batch_s = self._settings.batch_period_s
+        batch_s = min(self._settings.batch_period_s, self._settings.flush_period_s)
         while True:
             batch: list[tuple[int, _Channel, int, Any, int]] = []
             config = None
@@ -596,15 +611,15 @@ class FlightLogWriter:
                 size = sum(len(piece) for piece in data) + MESSAGE_RECORD_OVERHEAD
             except Exception as error:  # validated by write_image: a bug, not the file's fault; keep the file
                 self._lost += 1
-                self._record_error(error, f"cannot encode an image of {channel.topic!r}")
+                self._record_error(error, f"cannot encode an image of {channel.topic!r}", file_retried=False)
                 return
         else:
             if isinstance(data, _Deferred):
                 try:
-                    data = fmt.encode_json(data.payload)
-                except (TypeError, ValueError) as error:  # the caller's payload: lost, the file goes on
+                    data = fmt.encode_json(data.build(*data.args))
+                except Exception as error:  # noqa: BLE001 - the caller's payload: lost, the file goes on
                     self._lost += 1
-                    self._record_error(error, f"cannot encode a message of {channel.topic!r}")
+                    self._record_error(error, f"cannot encode a message of {channel.topic!r}", file_retried=False)
                     return
             size = len(data) + MESSAGE_RECORD_OVERHEAD
         try:
@@ -805,15 +820,19 @@ class FlightLogWriter:
             except Exception:
                 pass  # flushing the rest fails the same way; already counted
 
-    def _record_error(self, error: BaseException, what: str) -> None:
+    def _record_error(self, error: BaseException, what: str, file_retried: bool = True) -> None:
         self._write_errors += 1
         detail = errno.errorcode.get(error.errno, "") if isinstance(error, OSError) and error.errno else ""
         self._last_error = f"{what}: {type(error).__name__}{' ' + detail if detail else ''}: {error}"
         if not self._error_logged:
             self._error_logged = True
-            log.error("flight log: %s; dropping messages (counted) and retrying a new file every %.1f s "
-                      "(further errors are counted, not logged, until it works again)",
-                      self._last_error, self._settings.retry_period_s)
+            if file_retried:
+                log.error("flight log: %s; dropping messages (counted) and retrying a new file every %.1f s "
+                          "(further errors are counted, not logged, until it works again)",
+                          self._last_error, self._settings.retry_period_s)
+            else:
+                log.error("flight log: %s; that message is dropped (counted; further errors are counted, not "
+                          "logged)", self._last_error)
 
     def _free_stamp(self, stamp: str) -> str:
         """`stamp`, or the next second not used by a run of this prefix already in the directory."""

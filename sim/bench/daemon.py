@@ -11,6 +11,8 @@ zstd level 1) in a temporary directory.
 - `daemon_perception_hz`: depth steps per second.
 - `log_cpu_share`: the recorder's CPU (the callers' building and enqueueing, timed on their threads,
   plus the writer thread's CPU) over the daemon process's CPU in the same span (target <= 0.10).
+- `log_cpu_share_callers`, `log_cpu_share_writer`: its two parts (informational).
+- `daemon_cpu_share_of_core`: the daemon process's CPU over the span, in cores (informational).
 - `log_mb_per_hour`: the file's growth at these rates.
 - `daemon_imu_arrival_ms_p99`: IMU samples' receipt on the daemon's clock minus their due time on the
   emulator's timeline (CLOCK_MONOTONIC is shared): the emulator's own lateness, the pty, and the
@@ -70,12 +72,15 @@ async def _fly(daemon: Daemon) -> dict[str, float]:
         stats = recorder.writer.stats()
         frames = daemon.perception.stats.frames - frames0
         latency = daemon.perception.latency_ms()[-frames:]
+        process_cpu_s = time.process_time() - cpu0
         measured.update({
             "daemon_depth_to_reference_ms_p50": float(np.percentile(latency, 50)),
             "daemon_depth_to_reference_ms_p99": float(np.percentile(latency, 99)),
             "daemon_perception_hz": frames / span,
-            "log_cpu_share": ((recorder.caller_cpu_s - caller0) + (stats.worker_cpu_s - writer0))
-            / (time.process_time() - cpu0),
+            "log_cpu_share": ((recorder.caller_cpu_s - caller0) + (stats.worker_cpu_s - writer0)) / process_cpu_s,
+            "log_cpu_share_callers": (recorder.caller_cpu_s - caller0) / process_cpu_s,
+            "log_cpu_share_writer": (stats.worker_cpu_s - writer0) / process_cpu_s,
+            "daemon_cpu_share_of_core": process_cpu_s / span,
             "log_mb_per_hour": (stats.bytes_written - bytes0) / span * 3600 / 1e6,
             "daemon_imu_arrival_ms_p99": float(np.percentile(arrivals, 99)),
         })
