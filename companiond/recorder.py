@@ -157,14 +157,18 @@ class _EventHandler(logging.Handler):
 
 
 def _recorded(method: Callable[..., None]) -> Callable[..., None]:
-    """Each `on_*` method: its CPU on the caller's thread counted as the log's cost (`caller_cpu_s`),
+    """Each `on_*` method: its time on the caller's thread counted as the log's cost (`caller_cpu_s`),
     and a recording problem (a value the log cannot hold, a bug here) counted and logged once, never
     passed to the caller: the daemon calls these from its flight path (the FC link's listeners, the
-    perception loop), where an exception would fail a critical task."""
+    perception loop), where an exception would fail a critical task.
+
+    Timed with the monotonic clock, an upper bound of the thread's CPU in the call (it also counts a
+    preemption): time.thread_time costs 0.5 us a reading here, perf_counter 0.04, and the IMU
+    listener runs 500 times a second."""
 
     @functools.wraps(method)
     def guarded(self: FlightRecorder, *args: Any) -> None:
-        started = time.thread_time()
+        started = time.perf_counter()
         try:
             method(self, *args)
         except Exception as exc:  # noqa: BLE001 - see the docstring
@@ -173,7 +177,7 @@ def _recorded(method: Callable[..., None]) -> Callable[..., None]:
                 log.error("flight log: %s not recorded (%s: %s); counted from now on", method.__name__,
                           type(exc).__name__, exc)
         finally:
-            self.caller_cpu_s += time.thread_time() - started
+            self.caller_cpu_s += time.perf_counter() - started
 
     return guarded
 
@@ -199,7 +203,7 @@ class FlightRecorder:
         self._handler = _EventHandler(self)
         self._process_cpu0_s = time.process_time()
         self.caller_cpu_s = 0.0
-        """CPU the callers spent building and enqueueing messages (each on its own thread's clock)."""
+        """Time the callers spent numbering and enqueueing messages (see _recorded: at least their CPU)."""
         self.errors = 0
         """Inputs or outputs that could not be recorded (see _recorded)."""
         self._n = 0
@@ -274,9 +278,11 @@ class FlightRecorder:
 
     @_recorded
     def on_imu(self, sample: ImuSample) -> None:
-        self._imu[0].append(self._next())
-        self._imu[1].append(sample)
-        if len(self._imu[1]) >= IMU_BATCH:
+        order, samples = self._imu
+        order.append(self._n)  # _next(), inlined: 500 calls a second
+        self._n += 1
+        samples.append(sample)
+        if len(samples) >= IMU_BATCH:
             self._flush_imu()
 
     @_recorded
