@@ -28,8 +28,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+import numpy as np
+
 from companiond.clock import Clock
 from companiond.flightlog import FlightLogSettings, FlightLogWriter
+from companiond.flightlog.columns import ColumnsSchema
 from companiond.imu_state import SavedOffsets
 from companiond.perception import PerceptionInput, PerceptionOutput
 from drivers.fc.messages import ImuSample, Status
@@ -50,10 +53,18 @@ T_START = "/estimator/start"
 T_HEALTH = "/health"
 T_EVENTS = "/events"
 
+IMU_COLUMNS = ColumnsSchema("companiond", "ImuBatch", (
+    ("n", "sfixed64"), ("seq", "sfixed64"), ("t_fc_us", "sfixed64"), ("t_rx_s", "double"),
+    ("accel_x_q_mps2", "double"), ("accel_y_q_mps2", "double"), ("accel_z_q_mps2", "double"),
+    ("gyro_x_q_radps", "double"), ("gyro_y_q_radps", "double"), ("gyro_z_q_radps", "double")))
+"""/fc/imu: every IMU sample of the FC's sensor channel, as decoded, IMU_BATCH (25) to a message, one
+protobuf column per field (sample i at index i of each): n (its place in the inputs' order), seq,
+t_fc_us, t_rx_s, the specific force and the rate in Q per axis. Protobuf, not JSON: the text of 250
+numbers cost the writer thread 7 times the columns' CPU."""
+_IMU_VECTORS = (("accel_x_q_mps2", "accel_y_q_mps2", "accel_z_q_mps2"),
+                ("gyro_x_q_radps", "gyro_y_q_radps", "gyro_z_q_radps"))
+
 _TOPICS = {
-    T_IMU: ("companiond.ImuBatch", "Every IMU sample of the FC's sensor channel, as decoded, IMU_BATCH (25) to a "
-            "message, column by column: n[i] (its place in the inputs' order), seq[i], t_fc_us[i], t_rx_s[i], "
-            "accel_q_mps2[i], gyro_q_radps[i]."),
     T_STATUS: ("companiond.Status", "Every FC status frame."),
     T_FLOW: ("companiond.FlowBatch", "Every PX4Flow sample (flow and sonar), as decoded, FLOW_BATCH (10) to a "
              "message: n[i] and samples[i]."),
@@ -95,11 +106,24 @@ def _shallow(value: Any, names: tuple[str, ...]) -> dict[str, Any]:
     return {name: getattr(value, name) for name in names}
 
 
-def imu_payload(order: list[int], samples: list[ImuSample]) -> dict[str, Any]:
-    """A batch, column by column (the replay reads sample i from index i of each column)."""
-    return {"n": order, "seq": [s.seq for s in samples], "t_fc_us": [s.t_fc_us for s in samples],
-            "t_rx_s": [s.t_rx_s for s in samples], "accel_q_mps2": [s.accel_q_mps2 for s in samples],
-            "gyro_q_radps": [s.gyro_q_radps for s in samples]}
+def imu_message(order: list[int], samples: list[ImuSample]) -> bytes:
+    """A batch as one IMU_COLUMNS message (built on the writer thread)."""
+    accel = np.array([s.accel_q_mps2 for s in samples], dtype=np.float64)
+    gyro = np.array([s.gyro_q_radps for s in samples], dtype=np.float64)
+    return IMU_COLUMNS.encode(order, [s.seq for s in samples], [s.t_fc_us for s in samples],
+                              [s.t_rx_s for s in samples], accel[:, 0], accel[:, 1], accel[:, 2], gyro[:, 0],
+                              gyro[:, 1], gyro[:, 2])
+
+
+def imu_samples(payload: dict[str, Any]) -> list[ImuSample]:
+    """The samples of one decoded /fc/imu message, in order (also of the JSON batches logs of format 2
+    held: `accel_q_mps2` and `gyro_q_radps` as lists of vectors)."""
+    if "accel_q_mps2" in payload:
+        accel, gyro = payload["accel_q_mps2"], payload["gyro_q_radps"]
+    else:
+        accel, gyro = (list(zip(*(payload[axis] for axis in axes), strict=True)) for axes in _IMU_VECTORS)
+    return [ImuSample(seq, t_fc_us, t_rx_s, tuple(a), tuple(g)) for seq, t_fc_us, t_rx_s, a, g
+            in zip(payload["seq"], payload["t_fc_us"], payload["t_rx_s"], accel, gyro, strict=True)]
 
 
 def status_payload(status: Status) -> dict[str, Any]:
@@ -196,6 +220,7 @@ class FlightRecorder:
         self.writer = FlightLogWriter(settings, clock_wall_ns=self._now_ns)
         for topic, (name, description) in _TOPICS.items():
             self.writer.register_json(topic, name, _schema(name, description))
+        self.writer.register_protobuf(T_IMU, IMU_COLUMNS.name, IMU_COLUMNS.descriptor)
         self.writer.attach_config(config_text)
         self._depth_every = depth_every
         self._map_depth = map_depth
@@ -257,7 +282,7 @@ class FlightRecorder:
 
     def _flush_imu(self) -> None:
         (order, samples), self._imu = self._imu, ([], [])
-        self.writer.write_built(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_payload, order, samples)
+        self.writer.write_built(T_IMU, self._offset_ns + int(samples[0].t_rx_s * 1e9), imu_message, order, samples)
 
     def _flush_flow(self) -> None:
         (order, samples), self._flow = self._flow, ([], [])

@@ -34,7 +34,7 @@ from companiond.config_files import parse_config
 from companiond.estimation import EstimationService
 from companiond.flightlog import LogMessage, LogReader, decode_json, encode_json, read_config, run_files
 from companiond.perception import PerceptionInput, build_avoidance, perception_step
-from drivers.fc.messages import FailsafeFlag, ImuSample, Status
+from drivers.fc.messages import FailsafeFlag, Status
 from drivers.px4flow.codec import FlowSample
 from drivers.xtion.frames import DepthFrame
 from occupancy.avoidance import OperatorCommand
@@ -166,12 +166,6 @@ def with_overrides(config_text: str, overrides: Sequence[str], source: str) -> C
     return parse_config(data, source)
 
 
-def imu_samples(p: dict[str, Any]) -> list[ImuSample]:
-    """The samples of one /fc/imu batch, in order."""
-    return [ImuSample(seq, t_fc_us, t_rx_s, tuple(accel), tuple(gyro)) for seq, t_fc_us, t_rx_s, accel, gyro
-            in zip(p["seq"], p["t_fc_us"], p["t_rx_s"], p["accel_q_mps2"], p["gyro_q_radps"], strict=True)]
-
-
 def status_frame(p: dict[str, Any]) -> Status:
     fields = {k: v for k, v in p.items() if k != "n"}
     return Status(**{**fields, "failsafe_flags": FailsafeFlag(p["failsafe_flags"])})
@@ -299,7 +293,7 @@ class Replay:
         for message in _messages(self.files, self.report):
             topic, p = message.topic, message.payload
             if topic == topics.T_IMU:
-                for n, sample in zip(p["n"], imu_samples(p), strict=True):
+                for n, sample in zip(p["n"], topics.imu_samples(p), strict=True):
                     pending[n] = ("imu", sample)
             elif topic == topics.T_FLOW:
                 for n, sample in zip(p["n"], p["samples"], strict=True):

@@ -52,6 +52,7 @@ def _rewrite(source: Path, target_dir: Path, change) -> Path:
     names = {topic: name for topic, (name, _) in topics._TOPICS.items()}
     for topic, name in names.items():
         writer.register_json(topic, name, {"type": "object"})
+    writer.register_json(topics.T_IMU, topics.IMU_COLUMNS.name, {"type": "object"})  # the replay reads either
     writer.attach_config(read_config(source) or "")
     for message in read_messages([str(source)]):
         payload = change(message)
@@ -137,8 +138,7 @@ def test_a_changed_imu_sample_is_named_as_the_first_divergence(flight, tmp_path)
             seen["imu"] += 1
             if seen["imu"] == 1500 // topics.IMU_BATCH:  # well into the flight: one sample's accel x by a micro-g
                 p = dict(message.payload)
-                first = p["accel_q_mps2"][0]
-                p["accel_q_mps2"] = [[first[0] + 1e-5, *first[1:]], *p["accel_q_mps2"][1:]]
+                p["accel_x_q_mps2"] = [p["accel_x_q_mps2"][0] + 1e-5, *p["accel_x_q_mps2"][1:]]
                 return p
         return message.payload
 

@@ -33,6 +33,7 @@ import numpy as np
 import zstandard
 
 from companiond.flightlog import schemas as fmt
+from companiond.flightlog.columns import ColumnsSchema
 
 MCAP_MAGIC = b"\x89MCAP0\r\n"
 """First and last 8 bytes of an MCAP file."""
@@ -147,6 +148,8 @@ class _ChannelInfo:
     message_encoding: str
     schema_name: str
     image: bool
+    columns: ColumnsSchema | None = None
+    """A protobuf message of packed columns (columns.py), read from the schema's descriptor."""
 
 
 class _Corrupt(Exception):
@@ -268,7 +271,7 @@ class LogReader:
         """The last configuration attachment met by the last pass."""
         self.metadata: dict[str, dict[str, str]] = {}
         """Metadata records met by the last pass, by name."""
-        self._schemas: dict[int, tuple[str, str]] = {}
+        self._schemas: dict[int, tuple[str, str, bytes]] = {}
         self._channels: dict[int, _ChannelInfo] = {}
 
     def close(self) -> None:
@@ -299,6 +302,8 @@ class LogReader:
             try:
                 if channel.message_encoding == fmt.MESSAGE_ENCODING_PROTOBUF and channel.image:
                     payload, image = fmt.decode_raw_image(data, pixels=images)
+                elif channel.message_encoding == fmt.MESSAGE_ENCODING_PROTOBUF and channel.columns is not None:
+                    payload = channel.columns.decode(data)
                 elif channel.message_encoding == fmt.MESSAGE_ENCODING_JSON:
                     payload = fmt.decode_json(data)
                     if channel.image:  # format 1: JSON RawImage, data in base64
@@ -480,9 +485,10 @@ class LogReader:
             schema_id = cursor.u16()
             name = cursor.string()
             encoding = cursor.string()
+            data = bytes(cursor.blob4())
         except _Corrupt:
             return
-        self._schemas[schema_id] = (name, encoding)
+        self._schemas[schema_id] = (name, encoding, data)
 
     def _channel(self, cursor: _Cursor) -> None:
         try:
@@ -492,9 +498,16 @@ class LogReader:
             message_encoding = cursor.string()
         except _Corrupt:
             return
-        schema_name = self._schemas.get(schema_id, ("", ""))[0]
-        self._channels[channel_id] = _ChannelInfo(topic, message_encoding, schema_name,
-                                                  schema_name == fmt.RAW_IMAGE_SCHEMA_NAME)
+        schema_name, schema_encoding, schema_data = self._schemas.get(schema_id, ("", "", b""))
+        image = schema_name == fmt.RAW_IMAGE_SCHEMA_NAME
+        columns = None
+        if not image and message_encoding == fmt.MESSAGE_ENCODING_PROTOBUF \
+                and schema_encoding == fmt.SCHEMA_ENCODING_PROTOBUF:
+            try:
+                columns = ColumnsSchema.from_descriptor(schema_data, schema_name)
+            except (ValueError, UnicodeDecodeError):
+                columns = None  # another writer's protobuf message: its messages are skipped (counted)
+        self._channels[channel_id] = _ChannelInfo(topic, message_encoding, schema_name, image, columns)
 
     def _attachment(self, body: memoryview) -> None:
         try:

@@ -11,6 +11,8 @@ here and nowhere else.
 - JSON channels: message encoding "json", schema encoding "jsonschema". The payload is a JSON object
   encoded with `encode_json` and decoded with `decode_json`, which round-trip every Python float
   exactly, the non-finite ones included (see `encode_json`).
+- Protobuf batches (columns.py): a message of packed numeric columns, its FileDescriptorSet as the
+  schema data; the reader decodes it from that descriptor alone.
 - Images: the well-known `foxglove.RawImage` schema, protobuf-encoded (message encoding "protobuf",
   schema encoding "protobuf", schema data a FileDescriptorSet), which Foxglove draws without
   plug-ins. Depth is "16UC1" (little-endian uint16), colour "rgb8". The protobuf wire format is
@@ -88,9 +90,10 @@ CONFIG_MEDIA_TYPE = "application/toml"
 """Media type of the configuration attachment."""
 FILE_METADATA_NAME = "companiond.flight_log"
 """Name of the metadata record at the start of each file (prefix, run stamp, file index, format)."""
-FORMAT_VERSION = "2"
-"""Bumped when anything in this module changes meaning; stored in each file's metadata.
-1: images as JSON RawImage with base64 data. 2: images as protobuf RawImage."""
+FORMAT_VERSION = "3"
+"""Bumped when anything in the format changes meaning; stored in each file's metadata.
+1: images as JSON RawImage with base64 data. 2: images as protobuf RawImage. 3: protobuf messages of
+packed columns (columns.py) besides JSON and images; the daemon's IMU batches are such messages."""
 
 SEQUENCE_MODULUS = 1 << 32
 """MCAP's message sequence is a uint32: the writer's run-wide counter is stored modulo this."""
@@ -241,14 +244,22 @@ def encode_json(payload: dict[str, Any]) -> bytes:
         raise TypeError(f"a flight log payload is a dict, got {type(payload).__name__}")
     text = _ENCODER_WITH_NAN.encode(payload)  # raises ValueError for a circular structure
     if "NaN" in text or "Infinity" in text:
-        # json's own NaN/Infinity/-Infinity tokens become the stored strings, and string values that look
-        # like those are escaped, in one pass over the text (C-speed; the payload is not walked again)
-        text = _TOKEN_OR_STRING.sub(_stored_token, text)
+        if not any("NaN" in string or "Infinity" in string for string in _STRING.findall(text)):
+            # no string holds them (the usual case: a NaN float): every one is json's own token, outside
+            # strings; quoted by a template, with no Python call per match
+            text = _TOKEN.sub(r'"\g<0>"', text)
+        else:
+            # the tokens become the stored strings, and string values that look like those are escaped,
+            # in one pass over the text (the payload is not walked again)
+            text = _TOKEN_OR_STRING.sub(_stored_token, text)
     return text.encode()
 
 
 _ENCODER_WITH_NAN = json.JSONEncoder(allow_nan=True, separators=(",", ":"), default=_default)
 _TOKEN_OR_STRING = re.compile(r'"((?:[^"\\]|\\.)*)"(:?)|-?Infinity|NaN')
+_STRING = re.compile(r'"(?:[^"\\]|\\.)*"')
+"""A JSON string (keys too), quotes included."""
+_TOKEN = re.compile(r"-?Infinity|NaN")
 """A JSON string (and whether a ':' follows: an object key) or one of json's non-finite tokens, which
 appear only outside strings."""
 
@@ -283,10 +294,13 @@ _KEY_STEP, _KEY_DATA, _KEY_FRAME_ID = b"\x2d", b"\x32", b"\x3a"
 _KEY_SECONDS, _KEY_NANOS = b"\x08", b"\x10"
 _FIXED32 = struct.Struct("<I")
 _ENCODING_BYTES = {name: name.encode() for name in ("16UC1", "rgb8")}
+_ONE_BYTE_VARINTS = tuple(bytes((value,)) for value in range(0x80))
 
 
 def _varint(value: int) -> bytes:
     """A non-negative int as a protobuf varint (7 bits a byte, low first, high bit = more)."""
+    if value < 0x80:
+        return _ONE_BYTE_VARINTS[value]
     out = bytearray()
     while value > 0x7F:
         out.append((value & 0x7F) | 0x80)
@@ -347,7 +361,7 @@ def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:
     result = shift = 0
     while True:
         if pos >= len(view):
-            raise ValueError("RawImage: a varint runs past the end of the message")
+            raise ValueError("protobuf: a varint runs past the end of the message")
         byte = view[pos]
         pos += 1
         result |= (byte & 0x7F) << shift
@@ -355,7 +369,7 @@ def _read_varint(view: memoryview, pos: int) -> tuple[int, int]:
             return result, pos
         shift += 7
         if shift >= 70:
-            raise ValueError("RawImage: a varint longer than 10 bytes")
+            raise ValueError("protobuf: a varint longer than 10 bytes")
 
 
 _Fields = dict[int, list[tuple[int, int, int]]]
@@ -376,17 +390,17 @@ def _fields(view: memoryview) -> _Fields:
         elif wire == _WIRE_LEN:
             length, pos = _read_varint(view, pos)
             if pos + length > size:
-                raise ValueError(f"RawImage: field {number} of {length} bytes runs past the end of the message")
+                raise ValueError(f"protobuf: field {number} of {length} bytes runs past the end of the message")
             fields.setdefault(number, []).append((wire, pos, pos + length))
             pos += length
         elif wire == _WIRE_FIXED32 or wire == _WIRE_FIXED64:
             width = 4 if wire == _WIRE_FIXED32 else 8
             if pos + width > size:
-                raise ValueError(f"RawImage: field {number} runs past the end of the message")
+                raise ValueError(f"protobuf: field {number} runs past the end of the message")
             fields.setdefault(number, []).append((wire, int.from_bytes(view[pos:pos + width], "little"), pos + width))
             pos += width
         else:
-            raise ValueError(f"RawImage: unsupported protobuf wire type {wire} (field {number})")
+            raise ValueError(f"protobuf: unsupported wire type {wire} (field {number})")
     return fields
 
 

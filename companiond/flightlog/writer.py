@@ -177,6 +177,9 @@ class _Channel:
     schema_name: str
     schema_data: bytes
     image: bool
+    protobuf: bool = False
+    """Messages the caller's `build` encodes as protobuf (bytes) itself (register_protobuf); images are
+    protobuf too, framed here."""
 
 
 @dataclass(slots=True)
@@ -211,6 +214,15 @@ class _Deferred:
 
 def _as_is(payload: dict[str, Any]) -> dict[str, Any]:
     return payload
+
+
+def _encoded(channel: _Channel, built: Any) -> bytes:
+    """What `build` returned, as the channel stores it: JSON text, or the protobuf bytes as they are."""
+    if not channel.protobuf:
+        return fmt.encode_json(built)
+    if not isinstance(built, bytes):
+        raise TypeError(f"a protobuf topic's build returns bytes, got {type(built).__name__}")
+    return built
 
 
 _DEFERRED_BYTES_ESTIMATE = 512
@@ -325,6 +337,16 @@ class FlightLogWriter:
             raise ValueError(f"topic {topic!r}: the schema needs a name")
         self._register(_Channel(topic, schema_name, fmt.encode_schema(schema), image=False))
 
+    def register_protobuf(self, topic: str, schema_name: str, descriptor: bytes) -> None:
+        """Declare `topic` as protobuf messages of the message `schema_name` (its full name) declared in
+        `descriptor`, a serialized FileDescriptorSet (e.g. columns.ColumnsSchema.descriptor); they are
+        written with `write_built`, whose `build` returns the message's bytes. Same rules as register_json."""
+        if not topic or not isinstance(topic, str):
+            raise ValueError(f"a topic is a non-empty string, got {topic!r}")
+        if not schema_name or not isinstance(descriptor, bytes) or not descriptor:
+            raise ValueError(f"topic {topic!r}: the schema needs a name and a descriptor")
+        self._register(_Channel(topic, schema_name, descriptor, image=False, protobuf=True))
+
     def write(self, topic: str, log_time_ns: int, payload: dict[str, Any]) -> None:
         """Enqueue one JSON message on a registered topic (encoded now: the dict may be reused after).
 
@@ -344,19 +366,23 @@ class FlightLogWriter:
         error by the writer thread instead of raising here."""
         self.write_built(topic, log_time_ns, _as_is, payload)
 
-    def write_built(self, topic: str, log_time_ns: int, build: Callable[..., dict[str, Any]], *args: Any) -> None:
-        """`write_deferred` of the payload `build(*args)`, which the writer thread calls: the caller only
-        enqueues (the payload's dict and lists are built off its thread too). `args` must not change
-        after the call (frozen dataclasses, tuples, lists handed over); an exception of `build` is
-        counted as a lost message and recorded as an error, as a payload JSON cannot hold."""
-        channel, time_ns = self._json_channel(topic, log_time_ns)
+    def write_built(self, topic: str, log_time_ns: int, build: Callable[..., Any], *args: Any) -> None:
+        """The message `build(*args)`, which the writer thread calls: the caller only enqueues (the
+        payload is built off its thread too). On a JSON topic `build` returns the payload dict, on a
+        protobuf one (register_protobuf) the message's bytes. `args` must not change after the call
+        (frozen dataclasses, tuples, lists handed over); an exception of `build`, or what the topic
+        cannot hold, is counted as a lost message and recorded as an error."""
+        channel, time_ns = self._json_channel(topic, log_time_ns, protobuf=True)
         self._enqueue(channel, time_ns, _Deferred(build, args), _DEFERRED_BYTES_ESTIMATE)
 
-    def _json_channel(self, topic: str, log_time_ns: int) -> tuple[_Channel, int]:
-        """The registered JSON channel of `topic` and the checked time (ValueError otherwise)."""
+    def _json_channel(self, topic: str, log_time_ns: int, protobuf: bool = False) -> tuple[_Channel, int]:
+        """The registered JSON (or, with protobuf, also protobuf) channel of `topic` and the checked time
+        (ValueError otherwise)."""
         channel = self._channels.get(topic)
-        if channel is None or channel.image:
-            raise ValueError(f"topic {topic!r} is not registered for JSON messages (register_json first)")
+        if channel is None or channel.image or (channel.protobuf and not protobuf):
+            raise ValueError(f"topic {topic!r} is not registered for JSON messages (register_json first)"
+                             if not protobuf else f"topic {topic!r} is not registered for JSON or protobuf "
+                             "messages (register_json or register_protobuf first)")
         time_ns = operator.index(log_time_ns)
         if not 0 <= time_ns < 1 << 64:
             raise ValueError(f"log_time_ns must be in [0, 2**64), got {log_time_ns}")
@@ -616,7 +642,7 @@ class FlightLogWriter:
         else:
             if isinstance(data, _Deferred):
                 try:
-                    data = fmt.encode_json(data.build(*data.args))
+                    data = _encoded(channel, data.build(*data.args))
                 except Exception as error:  # noqa: BLE001 - the caller's payload: lost, the file goes on
                     self._lost += 1
                     self._record_error(error, f"cannot encode a message of {channel.topic!r}", file_retried=False)
@@ -649,10 +675,11 @@ class FlightLogWriter:
         key = (channel.schema_name, channel.schema_data)
         schema_id = file.schema_ids.get(key)
         if schema_id is None:
-            encoding = fmt.SCHEMA_ENCODING_PROTOBUF if channel.image else fmt.SCHEMA_ENCODING_JSON
+            encoding = fmt.SCHEMA_ENCODING_PROTOBUF if channel.image or channel.protobuf else fmt.SCHEMA_ENCODING_JSON
             schema_id = file.mcap.register_schema(channel.schema_name, encoding, channel.schema_data)
             file.schema_ids[key] = schema_id
-        message_encoding = fmt.MESSAGE_ENCODING_PROTOBUF if channel.image else fmt.MESSAGE_ENCODING_JSON
+        message_encoding = fmt.MESSAGE_ENCODING_PROTOBUF if channel.image or channel.protobuf \
+            else fmt.MESSAGE_ENCODING_JSON
         channel_id = file.mcap.register_channel(channel.topic, message_encoding, schema_id)
         file.channel_ids[channel.topic] = channel_id
         return channel_id
