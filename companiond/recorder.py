@@ -47,7 +47,9 @@ T_STATUS = "/fc/status"
 T_FLOW = "/px4flow/flow"
 T_DEPTH = "/camera/depth"
 T_MAP_DEPTH = "/perception/depth"
+T_STEP = "/perception/step"
 T_STEP_INPUT = "/perception/input"
+"""Format 2 logs: a step's input and its output were two messages (the replay still reads them)."""
 T_STEP_OUTPUT = "/perception/output"
 T_START = "/estimator/start"
 T_HEALTH = "/health"
@@ -68,11 +70,11 @@ _TOPICS = {
     T_STATUS: ("companiond.Status", "Every FC status frame."),
     T_FLOW: ("companiond.FlowBatch", "Every PX4Flow sample (flow and sonar), as decoded, FLOW_BATCH (10) to a "
              "message: n[i] and samples[i]."),
-    T_STEP_INPUT: ("companiond.PerceptionInput", "What a perception step read: the estimate, the command, "
-                   "the frame's stamps (the camera's image on /camera/depth when depth_logged, the map's "
-                   "pooled one on /perception/depth)."),
-    T_STEP_OUTPUT: ("companiond.PerceptionOutput", "A perception step's outputs: the reference velocity, "
-                    "the avoidance's result, the map update's counts, the collision probability."),
+    T_STEP: ("companiond.PerceptionStep", "One perception step, written when it is done: n (its input's place "
+             "in the inputs' order, taken when the input was captured) and n_output (its output's); input: what "
+             "it read (the estimate, the command, the frame's stamps; the camera's image on /camera/depth when "
+             "depth_logged, the map's pooled one on /perception/depth); output: the reference velocity, the "
+             "avoidance's result, the map update's counts, the collision probability."),
     T_START: ("companiond.EstimatorStart", "The IMU offsets the estimator started from (restored or none)."),
     T_HEALTH: ("companiond.Health", "The health line, every daemon.status_period_s."),
     T_EVENTS: ("companiond.Event", "Warnings and errors of the daemon's log."),
@@ -165,6 +167,14 @@ def _numbered(n: int, build: Callable[..., dict[str, Any]], *args: Any) -> dict[
     return {"n": n, **build(*args)}
 
 
+def step_payload(n_input: int, n_output: int, step: PerceptionInput, depth_logged: bool,
+                 output: PerceptionOutput) -> dict[str, Any]:
+    """/perception/step: a step's input and output in one message (one message a step costs the writer
+    a fifth less than two)."""
+    return {"n": n_input, "n_output": n_output, "input": step_input_payload(step, depth_logged),
+            "output": step_output_payload(output)}
+
+
 class _EventHandler(logging.Handler):
     """Warnings and errors of the daemon's loggers, into the log (the handler only enqueues)."""
 
@@ -234,6 +244,8 @@ class FlightRecorder:
         self._n = 0
         self._imu: tuple[list[int], list[ImuSample]] = ([], [])
         self._flow: tuple[list[int], list[FlowSample]] = ([], [])
+        self._step: tuple[PerceptionInput, int, bool] | None = None
+        """The step in progress: its input, its input's number, whether its camera image was written."""
 
     def _now_ns(self) -> int:
         return self._offset_ns + int(self._clock.monotonic_s() * 1e9)
@@ -330,15 +342,19 @@ class FlightRecorder:
             if depth_logged:  # before the input that names it: the replay has it when it needs it
                 self.writer.write_image(T_DEPTH, self._now_ns(), step.frame.depth_mm, "camera",
                                         step.frame.t_device_us * 1000)
-        self._write_numbered(T_STEP_INPUT, step_input_payload, step, depth_logged)
+        self._step = (step, self._next(), depth_logged)  # written with its output
 
     @_recorded
     def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
+        pending, self._step = self._step, None
+        if pending is None or pending[0] is not step:
+            raise RuntimeError("a perception step's output came without its recorded input")
         if self._map_depth and output.map_depth_mm is not None and step.frame is not None:
-            # before the output: the replay runs the step when it reaches the output, and has the image then
+            # before the step: the replay runs the step when it reaches the output, and has the image then
             self.writer.write_image(T_MAP_DEPTH, self._now_ns(), output.map_depth_mm, "camera",
                                     step.frame.t_device_us * 1000)
-        self._write_numbered(T_STEP_OUTPUT, step_output_payload, output)
+        self.writer.write_built(T_STEP, self._now_ns(), step_payload, pending[1], self._next(), step, pending[2],
+                                output)
 
     @_recorded
     def on_health(self, line: str) -> None:

@@ -176,8 +176,12 @@ def flow_sample(p: dict[str, Any]) -> FlowSample:
     return FlowSample(**{**p, "rate_q_per_s": None if rate is None else tuple(rate)})
 
 
-def _without_order(payload: dict[str, Any]) -> dict[str, Any]:
-    return {k: v for k, v in payload.items() if k != "n"}
+def _part(message: LogMessage, part: str) -> dict[str, Any]:
+    """The input or the output of a /perception/step message (or a format 2 message of either, less
+    its place `n`)."""
+    if message.topic == topics.T_STEP:
+        return message.payload[part]
+    return {key: value for key, value in message.payload.items() if key != "n"}
 
 
 def _messages(files: Sequence[str], report: ReplayReport) -> Iterator[LogMessage]:
@@ -223,7 +227,7 @@ class Replay:
     def _step_input(self, message: LogMessage) -> None:
         """Capture the step's inputs on the replayed estimate (compared); the step runs at its output,
         when the map's pooled frame, written just before the output, has been read too."""
-        p, report = message.payload, self.report
+        p, report = _part(message, "input"), self.report
         report.steps += 1
         frame = None
         if p["frame"] is not None:
@@ -277,11 +281,12 @@ class Replay:
         output = perception_step(self.avoidance, step)
         replayed = _as_logged(topics.step_output_payload(output))
         report.reference_t_s.append(step.t_s)
-        report.reference_recorded.append(tuple(message.payload["reference"]["velocity_h_mps"]))
+        recorded = _part(message, "output")
+        report.reference_recorded.append(tuple(recorded["reference"]["velocity_h_mps"]))
         report.reference_replayed.append(tuple(replayed["reference"]["velocity_h_mps"]))
         if self.compare and report.map_replayed:  # past a missing frame the map is not the daemon's
             report.outputs_compared += 1
-            found = first_difference(_without_order(message.payload), replayed)
+            found = first_difference(recorded, replayed)
             if found is not None:
                 report.output_diverged_steps += 1
                 self._diverged(message, found)
@@ -300,7 +305,10 @@ class Replay:
                     pending[n] = ("flow", flow_sample(sample))
             elif topic == topics.T_STATUS:
                 pending[p["n"]] = ("status", status_frame(p))
-            elif topic in (topics.T_STEP_INPUT, topics.T_STEP_OUTPUT):
+            elif topic == topics.T_STEP:
+                pending[p["n"]] = (topics.T_STEP_INPUT, message)
+                pending[p["n_output"]] = (topics.T_STEP_OUTPUT, message)
+            elif topic in (topics.T_STEP_INPUT, topics.T_STEP_OUTPUT):  # format 2: two messages a step
                 pending[p["n"]] = (topic, message)
             elif topic in (topics.T_DEPTH, topics.T_MAP_DEPTH) and message.image is not None:
                 stamp = message.image_timestamp_ns

@@ -96,11 +96,14 @@ def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_i
     flow_t = [sample["t_rx_s"] for batch in flow for sample in batch["samples"]]
     assert 45 <= (len(flow_t) - 1) / (flow_t[-1] - flow_t[0]) <= 55
     order = sorted(n for m in read_messages([str(path)]) for n in (
-        m.payload.get("n") if isinstance(m.payload.get("n"), list) else [m.payload.get("n")]) if n is not None)
+        m.payload.get("n") if isinstance(m.payload.get("n"), list) else [m.payload.get("n"), m.payload.get("n_output")])
+        if n is not None)
     assert order == list(range(len(order)))  # every input and output has its place, none twice
     assert 25 <= rates[topics.T_MAP_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz, pooled
     assert 2.5 <= rates[topics.T_DEPTH] <= 3.2  # and every 10th (flight_log.depth_every) as the camera gave it
-    assert abs(counts[topics.T_STEP_INPUT] - counts[topics.T_STEP_OUTPUT]) <= 1
+    steps = [m.payload for m in read_messages([str(path)], [topics.T_STEP])]
+    assert len(steps) >= 140 and all(p["n"] < p["n_output"] for p in steps)  # the input numbered before the output
+    assert topics.T_STEP_INPUT not in counts and topics.T_STEP_OUTPUT not in counts
     assert counts[topics.T_MAP_DEPTH] >= 100 and counts[topics.T_HEALTH] >= 5
     pooled = next(read_messages([str(path)], [topics.T_MAP_DEPTH])).image
     camera = next(read_messages([str(path)], [topics.T_DEPTH])).image
@@ -144,8 +147,37 @@ def test_a_changed_imu_sample_is_named_as_the_first_divergence(flight, tmp_path)
 
     report = Replay(str(_rewrite(path, tmp_path, nudge))).run()
     d = report.first_divergence
-    assert d is not None and d.topic == topics.T_STEP_INPUT and d.path.startswith("estimate.")
+    assert d is not None and d.topic == topics.T_STEP and d.path.startswith("estimate.")
     assert not report.identical
+
+
+def test_a_format_2_log_with_two_messages_a_step_still_replays(flight, tmp_path):
+    """Logs of format 2 held each step as /perception/input and /perception/output, and IMU batches as JSON."""
+    path, _ = flight
+    writer = FlightLogWriter(FlightLogSettings(str(tmp_path)))
+    for topic in (topics.T_IMU, topics.T_STEP_INPUT, topics.T_STEP_OUTPUT, topics.T_FLOW, topics.T_STATUS,
+                  topics.T_START):
+        writer.register_json(topic, topic, {"type": "object"})
+    writer.attach_config(read_config(path) or "")
+    for message in read_messages([str(path)]):
+        p = message.payload
+        if message.image is not None:
+            writer.write_image(message.topic, message.log_time_ns, message.image, "camera",
+                               message.image_timestamp_ns or 0)
+        elif message.topic == topics.T_STEP:
+            writer.write(topics.T_STEP_INPUT, message.log_time_ns, {"n": p["n"], **p["input"]})
+            writer.write(topics.T_STEP_OUTPUT, message.log_time_ns, {"n": p["n_output"], **p["output"]})
+        elif message.topic == topics.T_IMU:  # vectors as [x, y, z] per sample
+            vectors = {name: [list(v) for v in zip(*(p[axis] for axis in axes), strict=True)]
+                       for name, axes in (("accel_q_mps2", ("accel_x_q_mps2", "accel_y_q_mps2", "accel_z_q_mps2")),
+                                          ("gyro_q_radps", ("gyro_x_q_radps", "gyro_y_q_radps", "gyro_z_q_radps")))}
+            writer.write(topics.T_IMU, message.log_time_ns, {key: p[key] for key in ("n", "seq", "t_fc_us", "t_rx_s")}
+                         | vectors)
+        elif message.topic in (topics.T_FLOW, topics.T_STATUS, topics.T_START):
+            writer.write(message.topic, message.log_time_ns, p)
+    writer.close()
+    report = Replay(writer.paths()[0]).run()
+    assert report.identical and report.outputs_compared >= 100, report.first_divergence
 
 
 def test_a_log_cut_short_replays_up_to_its_last_complete_chunk(flight, tmp_path):
