@@ -518,8 +518,9 @@ class FlightLogConfig(Section):
         "lossless): what `companiond replay` needs to replay the map and the avoidance bit for bit, at a "
         "quarter of a QVGA frame's bytes.", "-")
     depth_every: int = setting(
-        10, "Also record every n-th depth frame the map used at the camera's resolution (lossless), to view "
-        "or to replay with other pooling; 1 records all (the replay then needs no map_depth), 0 none.", "-",
+        30, "Also record every n-th depth frame the map used at the camera's resolution (lossless): once a "
+        "second by default, to look at; 1 records all (the replay then needs no map_depth, and can replay "
+        "another pooling), 0 none.", "-",
         ge=0, le=1000)
     max_file_mib: int = setting(256, "A file is finished and the next one begun at this size.", "MiB",
                                 ge=1, le=65536)

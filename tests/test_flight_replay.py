@@ -100,7 +100,7 @@ def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_i
         if n is not None)
     assert order == list(range(len(order)))  # every input and output has its place, none twice
     assert 25 <= rates[topics.T_MAP_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz, pooled
-    assert 2.5 <= rates[topics.T_DEPTH] <= 3.2  # and every 10th (flight_log.depth_every) as the camera gave it
+    assert 0.8 <= rates[topics.T_DEPTH] <= 1.1  # and every 30th (flight_log.depth_every) as the camera gave it
     steps = [m.payload for m in read_messages([str(path)], [topics.T_STEP])]
     assert len(steps) >= 140 and all(p["n"] < p["n_output"] for p in steps)  # the input numbered before the output
     assert topics.T_STEP_INPUT not in counts and topics.T_STEP_OUTPUT not in counts
@@ -119,9 +119,9 @@ def test_a_recorded_flight_replays_bit_for_bit(flight):
     assert report.identical and report.map_replayed
     assert report.steps_with_frames >= 100 and report.outputs_compared >= 100
     assert report.estimates_compared == report.steps
-    # both of the map's inputs replayed: the camera's image where recorded (every 10th), the pooled frame elsewhere
+    # both of the map's inputs replayed: the camera's image where recorded (every 30th), the pooled frame elsewhere
     camera_frames = report.steps_with_frames - report.steps_from_map_depth
-    assert 0.08 * report.steps_with_frames <= camera_frames <= 0.12 * report.steps_with_frames
+    assert 0.02 * report.steps_with_frames <= camera_frames <= 0.05 * report.steps_with_frames
 
 
 def test_the_replay_command_says_identical_and_exits_0(flight):
