@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import gc
 import logging
 import math
 import os
@@ -341,6 +342,11 @@ class Daemon:
         # Compile (or load) the kernels before any device is open: a cold numba compile holds the GIL
         # for long stretches, and with the link live that would starve the 500 Hz stream.
         await in_daemon_thread(warm_up_kernels)
+        # Everything imported and compiled so far lives as long as the process: out of the collector's
+        # reach, a full collection (it holds the GIL: 30-40 ms over the 140,000 objects of numba, numpy
+        # and the modules, every few minutes of flight) scans only what the flight itself keeps.
+        gc.collect()
+        gc.freeze()
         self.recorder = self._open_flight_log()
         if self.recorder is not None:
             stack.enter_context(self.recorder)

@@ -3,6 +3,7 @@ camera at all. In both the perception loop runs, and the daemon flies on: a came
 
 from __future__ import annotations
 
+import gc
 import re
 from pathlib import Path
 
@@ -97,7 +98,8 @@ def test_a_reference_the_perception_loop_stopped_renewing_is_not_flown():
 def test_an_unplugged_camera_is_reopened_and_the_map_keeps_stepping_meanwhile(tmp_path):
     """The emulator's camera stops sending (as unplugged) for 2 s: the camera task raises CameraLost after
     stale_timeout_s and is restarted with backoff, the perception loop holds (the map ages and moves),
-    the health line says camera=down; frames resume and the map is fed again."""
+    the health line says camera=down; frames resume and the map is fed again. (And the daemon froze
+    its start-up objects: a full collection never pauses the flight for tens of milliseconds.)"""
     import asyncio
 
     from companiond.config_files import parse_config
@@ -128,12 +130,18 @@ def test_an_unplugged_camera_is_reopened_and_the_map_keeps_stepping_meanwhile(tm
         await asyncio.sleep(2.0)
         seen["frames_after"] = daemon.perception.stats.frames - frames_at_unplug
         seen["restarts"] = daemon.supervisor.tasks["camera"].restarts
+        # what start-up made is frozen: a full collection in flight scans only what the flight keeps
+        seen["frozen"], seen["tracked"] = gc.get_freeze_count(), len(gc.get_objects())
         report = await run
         seen["exit"] = report.exit_code
         return seen
 
-    seen = asyncio.run(scenario())
+    try:
+        seen = asyncio.run(scenario())
+    finally:
+        gc.unfreeze()  # the freeze is the process's: the rest of this test session collects as before
     assert seen["exit"] == 0
+    assert seen["frozen"] > 50_000 and seen["tracked"] < seen["frozen"] / 5, seen
     assert seen["frames_while_unplugged"] <= 2 and seen["holds_while_unplugged"] >= 10, seen
     assert re.search(r"camera=(down|silent)", seen["health_while_unplugged"]), seen
     assert seen["restarts"] >= 1 and seen["frames_after"] >= 30, seen

@@ -14,6 +14,8 @@ zstd level 1) in a temporary directory.
 - `log_cpu_share_callers`, `log_cpu_share_writer`: its two parts (informational).
 - `daemon_cpu_share_of_core`: the daemon process's CPU over the span, in cores (informational).
 - `log_mb_per_hour`: the file's growth at these rates.
+- `daemon_full_collection_ms`: one full garbage collection in flight (it holds the GIL): the daemon
+  freezes what start-up made, so this is what the flight keeps, not the 30-40 ms of all objects.
 - `daemon_imu_arrival_ms_p99`: IMU samples' receipt on the daemon's clock minus their due time on the
   emulator's timeline (CLOCK_MONOTONIC is shared): the emulator's own lateness, the pty, and the
   daemon's loop, together. Informational: on this 2-core machine the emulator competes for the CPU.
@@ -22,6 +24,7 @@ zstd level 1) in a temporary directory.
 from __future__ import annotations
 
 import asyncio
+import gc
 import tempfile
 import time
 from pathlib import Path
@@ -84,6 +87,9 @@ async def _fly(daemon: Daemon) -> dict[str, float]:
             "log_mb_per_hour": (stats.bytes_written - bytes0) / span * 3600 / 1e6,
             "daemon_imu_arrival_ms_p99": float(np.percentile(arrivals, 99)),
         })
+        collection_started = time.perf_counter()
+        gc.collect()  # what a full collection would pause the flight for (start-up's objects are frozen)
+        measured["daemon_full_collection_ms"] = (time.perf_counter() - collection_started) * 1e3
 
     watcher = asyncio.create_task(observe())
     report = await daemon.run(duration_s=FLIGHT_S)
