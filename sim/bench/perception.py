@@ -13,8 +13,9 @@ commanding 0.5 m/s ahead, the map moved with the frames' own motion.
   (its callback would be delayed alike); `imu_lateness_ms_p99_idle` the same without frames, the
   baseline of the same run, and `imu_lateness_added_ms_p99` their difference (target <= 1 ms).
 - `log_cpu_share_of_this_loop`: then the flight recorder is added, recording what the daemon records at full
-  rates (every IMU sample, flow at 50 Hz and status at 10 Hz, every step's inputs and outputs and
-  every QVGA depth frame, flight_log.depth_every = 1) into a temporary directory: its CPU (the
+  rates and the configured decimation (every IMU sample, flow at 50 Hz and status at 10 Hz, every
+  step, every frame as the map read it, the camera's every flight_log.depth_every-th) into a
+  temporary directory: its CPU (the
   callers' enqueueing on the loop, timed, plus the writer thread's own CPU time) over the whole
   process's CPU in that phase: a lean process (no serial decoding, no control loop), so a larger
   share than in the daemon (`companiond bench --only daemon`: `log_cpu_share`, the issue's key).
@@ -199,7 +200,8 @@ async def _low_rate_inputs(recorder: FlightRecorder) -> None:
 
 async def _with_log(perception: PerceptionLoop, imu: _Imu, config: Config) -> dict[str, float]:
     with tempfile.TemporaryDirectory(prefix="companiond-bench-log-") as directory:
-        recorder = FlightRecorder(FlightLogSettings(directory), SystemClock(), 1, to_toml(config))
+        recorder = FlightRecorder(FlightLogSettings(directory), SystemClock(), config.flight_log.depth_every,
+                                  to_toml(config), map_depth=config.flight_log.map_depth)
         with recorder:
             imu.listeners.append(recorder.on_imu)
             perception.set_recorder(recorder.on_step_input, recorder.on_step_output)
