@@ -35,6 +35,7 @@ from drivers.fc.messages import Param
 from occupancy.geometry import DepthCamera
 from sim import trajectory
 from sim.camera_emulator import CameraEmulator, CameraServeStats, serve_camera
+from sim.depth_camera import warm_up as warm_up_renderer
 from sim.fc_emulator import FcEmulator, FcEmulatorSettings
 from sim.imu_model import ImuErrorModel, ImuErrors
 from sim.motion import AtRest, MotionSource, Playback
@@ -129,6 +130,10 @@ async def _run(args: argparse.Namespace) -> int:
             print("companiond-sim: no device to serve (give --fc-link, --px4flow-link and/or --camera-link)",
                   file=sys.stderr)
             return 2
+        if camera is not None:
+            # before any device streams: a cold numba compile holds the GIL for a second or more, and the
+            # first frame's would stall this process's 500 Hz IMU stream (the daemon then loses the FC)
+            warm_up_renderer()
         t0 = time.monotonic()  # system-wide CLOCK_MONOTONIC: another process can place itself on this timeline
         _emit({"event": "ready", "motion": args.motion, "t0_monotonic_s": t0,
                "ports": {name: {"pty": port.path, "link": str(port.link_path)} for name, port in ports.items()}
