@@ -211,8 +211,10 @@ class ObstacleMap:
         the same update: what the flight log records so that a replay needs only this (a quarter of
         a QVGA frame at the default pooling). The kernels are compiled for writeable arrays: mark it
         read-only only after the update (a read-only one is a new numba specialisation)."""
-        if not self._check_frame(depth_mm) or self._factor == 1:
+        if not self._check_frame(depth_mm):
             return depth_mm
+        if self._factor == 1:  # no pooling: a writeable copy all the same (the kernels' one specialisation)
+            return np.array(depth_mm)
         out = np.empty((self.grid_camera.height, self.grid_camera.width), dtype=np.uint16)
         k.pool_min(depth_mm, self._factor, out)
         return out
@@ -393,6 +395,9 @@ def warm_up() -> None:
     ready. The avoidance kernels are warmed up by occupancy.avoidance.warm_up: the map does not know the
     avoidance (which imports the map), so that neither module needs the other to import."""
     obstacle_map = ObstacleMap()
+    frame = np.full((240, 320), 2000, dtype=np.uint16)
+    frame.flags.writeable = False  # the drivers' frames are read-only: pool_min's own numba specialisation
+    obstacle_map.update(obstacle_map.pooled(frame), 0.0, 0.0, 1.0)  # as perception_step: pooled, then update
     obstacle_map.update(np.full((240, 320), 2000, dtype=np.uint16), 0.0, 0.0, 1.0)
     obstacle_map.predict((0.1, 0.0, 0.0), 0.1, 0.033, 0.5)
     obstacle_map.recentre()

@@ -556,3 +556,46 @@ def test_the_same_inputs_give_bit_identical_outputs_and_maps() -> None:
                 reference = a.reference
     assert {"", "lead", "search"} <= seen  # the flight did exercise the look and the search
     assert (refused, holds) == (1, 5)
+
+
+_NO_COMPILE_IN_FLIGHT = """
+import numpy as np
+from companiond.config import Config
+from companiond.kernels import warm_up_kernels
+from companiond.perception import PerceptionInput, build_avoidance, perception_step
+from drivers.xtion.frames import DepthFrame, read_only
+from filters.estimator import VehicleState
+from occupancy import _avoid_kernels, _kernels, _register_kernels
+from occupancy.avoidance import OperatorCommand
+
+def signatures():
+    return {(module.__name__, name): len(kernel.signatures) for module in (_kernels, _avoid_kernels, _register_kernels)
+            for name, kernel in vars(module).items() if hasattr(kernel, "signatures")}
+
+warm_up_kernels()
+before = signatures()
+state = VehicleState(0.0, (0.2, 0.0, 0.0), (0.01, 0.01, 0.01), 1.0, 0.01, -0.02, 0.1, False, (0.0,) * 3, (0.0,) * 3)
+for width in (320, 640):
+    config = Config.model_validate({"camera": {"width": width, "height": width * 3 // 4}})
+    avoidance = build_avoidance(config)
+    for i in range(4):
+        depth = read_only(np.random.default_rng(i).integers(0, 5000, (width * 3 // 4, width), dtype=np.uint16))
+        frame = None if i == 2 else DepthFrame(depth, i * 33333, i / 30, i)  # a hold step too
+        perception_step(avoidance, PerceptionInput.capture(i / 30, 1 / 30 if i else 0.0, frame, state,
+                                                           OperatorCommand((0.4, 0.1, 0.0), 0.1)))
+print({key: (before.get(key, 0), count) for key, count in signatures().items() if count != before.get(key, 0)})
+"""
+
+
+def test_no_kernel_compiles_in_flight_after_the_warm_up() -> None:
+    """A numba compile holds the GIL (300 ms for one kernel, cold): in flight it would stall the 500 Hz IMU
+    and the daemon would lose the FC. After warm_up_kernels, the daemon's steps (read-only frames from
+    the driver, QVGA and VGA, hold steps) must find every kernel compiled for their argument types."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    done = subprocess.run([sys.executable, "-c", _NO_COMPILE_IN_FLIGHT], capture_output=True, text=True, timeout=300,
+                          cwd=Path(__file__).resolve().parent.parent)
+    assert done.returncode == 0, done.stderr
+    assert done.stdout.strip() == "{}", done.stdout
