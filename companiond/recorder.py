@@ -169,8 +169,8 @@ def _numbered(n: int, build: Callable[..., dict[str, Any]], *args: Any) -> dict[
 
 def step_payload(n_input: int, n_output: int, step: PerceptionInput, depth_logged: bool,
                  output: PerceptionOutput) -> dict[str, Any]:
-    """/perception/step: a step's input and output in one message (one message a step costs the writer
-    a fifth less than two)."""
+    """/perception/step: a step's input and output in one message (the writer's Python is mostly per
+    message: one a step instead of two)."""
     return {"n": n_input, "n_output": n_output, "input": step_input_payload(step, depth_logged),
             "output": step_output_payload(output)}
 

@@ -6,9 +6,11 @@ Why it is built this way:
   which then lets a batch gather for batch_period_s (waking a thread costs the caller 10-90 us,
   appending ~1 us). Everything that can be deferred (protobuf framing of images, MCAP records,
   compression, writes) happens in the `flight-log` thread, which takes queued messages in batches.
-  Small JSON payloads are encoded on the caller's thread: it costs a few microseconds, it snapshots
-  a dict the caller may reuse, and a payload that cannot be stored raises where the bug is. Images
-  are enqueued as the (read-only by contract) array itself: no copy, no encoding.
+  `write` encodes a JSON payload on the caller's thread (a few microseconds; it snapshots a dict the
+  caller may reuse, and a payload that cannot be stored raises where the bug is); `write_deferred`
+  and `write_built` leave the encoding, and even the building of the payload, to the writer thread
+  (what the daemon's recorder does: its callers only enqueue). Images are enqueued as the
+  (read-only by contract) array itself: no copy, no encoding.
 - Telemetry drops the oldest (DESIGN.md): when the queue is full (in messages or in bytes) the
   oldest queued message is dropped and counted. Every message gets a run-wide sequence number when
   it is enqueued, so a drop is also visible in the file as a gap in `sequence`.
@@ -103,7 +105,7 @@ class FlightLogSettings:
     """The writer thread, woken by the first message after a rest, lets messages gather this long
     before it takes them: one thread wake-up per batch instead of one per message (a wake-up costs
     the caller 10-90 us), and few warm passes instead of many cold ones: in the daemon at full rates
-    0.2 s costs the writer thread a fifth less CPU than 0.02 s (longer gains nothing more). Adds at
+    0.2 s costs the log a third less CPU than 0.02 s (longer gains nothing more). Adds at
     most this much to the loss window of flush_period_s (it is capped at flush_period_s). 0: no wait."""
 
     def __post_init__(self) -> None:
@@ -206,9 +208,10 @@ def _open_exclusive(path: str) -> BinaryIO:
 
 @dataclass(frozen=True, slots=True)
 class _Deferred:
-    """A JSON payload the writer thread builds (`build(*args)`) and encodes (write_deferred)."""
+    """A message the writer thread builds (`build(*args)`: a JSON payload, or a protobuf message's
+    bytes) and encodes (write_deferred, write_built)."""
 
-    build: Callable[..., dict[str, Any]]
+    build: Callable[..., Any]
     args: tuple[Any, ...]
 
 
@@ -355,7 +358,7 @@ class FlightLogWriter:
         unregistered topic or time and TypeError for a payload that JSON cannot hold; a full queue
         drops the oldest message instead (counted).
         """
-        channel, time_ns = self._json_channel(topic, log_time_ns)
+        channel, time_ns = self._message_channel(topic, log_time_ns)
         data = fmt.encode_json(payload)
         self._enqueue(channel, time_ns, data, len(data))
 
@@ -372,10 +375,10 @@ class FlightLogWriter:
         protobuf one (register_protobuf) the message's bytes. `args` must not change after the call
         (frozen dataclasses, tuples, lists handed over); an exception of `build`, or what the topic
         cannot hold, is counted as a lost message and recorded as an error."""
-        channel, time_ns = self._json_channel(topic, log_time_ns, protobuf=True)
+        channel, time_ns = self._message_channel(topic, log_time_ns, protobuf=True)
         self._enqueue(channel, time_ns, _Deferred(build, args), _DEFERRED_BYTES_ESTIMATE)
 
-    def _json_channel(self, topic: str, log_time_ns: int, protobuf: bool = False) -> tuple[_Channel, int]:
+    def _message_channel(self, topic: str, log_time_ns: int, protobuf: bool = False) -> tuple[_Channel, int]:
         """The registered JSON (or, with protobuf, also protobuf) channel of `topic` and the checked time
         (ValueError otherwise)."""
         channel = self._channels.get(topic)
