@@ -96,7 +96,7 @@ class ColumnsSchema:
         cannot hold (an int64 out of range, a float in an sfixed64 column)."""
         if len(values) != len(self.columns):
             raise ValueError(f"{self.name}: {len(values)} columns given, the schema has {len(self.columns)}")
-        parts = []
+        parts: list[bytes] = []
         length = None
         for number, ((name, kind), column) in enumerate(zip(self.columns, values, strict=True), start=1):
             try:
