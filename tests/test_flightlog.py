@@ -955,6 +955,30 @@ def test_export_csv_content(tmp_path: Path) -> None:
         export_csv(paths, ["/nope"], tmp_path / "x")
 
 
+def test_a_batch_exports_a_row_per_sample(tmp_path: Path) -> None:
+    """The recorder's batches (`n` a list, every field a list of its length) export sample by sample; a
+    payload that only looks alike (its n is not a list, or a field of another length) stays one row."""
+    from companiond.flightlog.columns import ColumnsSchema
+    from companiond.flightlog.info import rows_of
+
+    columns = ColumnsSchema("t", "Batch", (("n", "sfixed64"), ("t_rx_s", "double")))
+    with FlightLogWriter(_settings(tmp_path), clock_wall_ns=lambda: T0_NS, name_prefix="batch") as writer:
+        writer.register_protobuf("/imu", columns.name, columns.descriptor)
+        writer.register_json("/flow", "F", SCHEMA)
+        writer.write_built("/imu", T0_NS + 1, columns.encode, [4, 6, 7], [1.0, 1.002, 1.004])
+        writer.write("/flow", T0_NS + 2, {"n": [5, 8], "samples": [{"q": 200, "x": 0.5}, {"q": 90, "x": -0.0}]})
+    out = tmp_path / "csv"
+    assert {t: rows for t, (_, rows) in export_csv(writer.paths(), None, out).items()} == {"/flow": 2, "/imu": 3}
+    assert (out / "imu.csv").read_text().splitlines() == [
+        "log_time_s,n,t_rx_s", "1714564800.000000001,4,1.0", "1714564800.000000001,6,1.002",
+        "1714564800.000000001,7,1.004"]
+    assert (out / "flow.csv").read_text().splitlines() == [
+        "log_time_s,n,samples.q,samples.x", "1714564800.000000002,5,200,0.5", "1714564800.000000002,8,90,-0.0"]
+    assert rows_of({"n": 3, "v": [1, 2]}) == [{"n": 3, "v[0]": 1, "v[1]": 2}]
+    assert rows_of({"n": [1, 2], "v": [1, 2, 3]}) == [{"n[0]": 1, "n[1]": 2, "v[0]": 1, "v[1]": 2, "v[2]": 3}]
+    assert rows_of({"n": []}) == [{}]
+
+
 def test_entry_points(tmp_path: Path) -> None:
     paths = _synthetic_log(tmp_path)
     out, err = io.StringIO(), io.StringIO()

@@ -202,6 +202,21 @@ def flatten(payload: dict[str, Any]) -> dict[str, Any]:
     return flat
 
 
+def rows_of(payload: dict[str, Any]) -> list[dict[str, Any]]:
+    """The CSV rows of one message, flattened: one per sample of a batch, else the message itself.
+
+    A batch is the recorder's convention for samples written together (/fc/imu, /px4flow/flow): its
+    `n` is a list, and every top-level field is a list of the same length, sample i at index i of
+    each (a column, or a list of dicts). Row i holds field[i] of each (a dict flattened as
+    `samples.field`), so a 500 Hz topic exports as 500 rows a second, not 20 rows of 25 columns each.
+    """
+    order = payload.get("n")
+    if isinstance(order, list) and order and all(
+            isinstance(value, list) and len(value) == len(order) for value in payload.values()):
+        return [flatten({key: value[i] for key, value in payload.items()}) for i in range(len(order))]
+    return [flatten(payload)]
+
+
 def _cell(value: Any) -> str:
     if value is None:
         return ""
@@ -235,9 +250,10 @@ def _columns(paths: list[str], topics: Collection[str]) -> dict[str, dict[str, N
         with LogReader(path) as reader:
             for message in reader.messages(topics, images=False):
                 known = columns[message.topic]
-                for name in flatten(message.payload):
-                    if name not in known:
-                        known[name] = None
+                for row in rows_of(message.payload):
+                    for name in row:
+                        if name not in known:
+                            known[name] = None
     return columns
 
 
@@ -247,9 +263,10 @@ def _write_rows(paths: list[str], writers: dict[str, tuple[Any, list[str]]]) -> 
         with LogReader(path) as reader:
             for message in reader.messages(writers.keys(), images=False):
                 writer, names = writers[message.topic]
-                flat = flatten(message.payload)
-                writer.writerow([_time_cell(message.log_time_ns)] + [_cell(flat.get(name)) for name in names])
-                rows[message.topic] += 1
+                time_cell = _time_cell(message.log_time_ns)
+                for flat in rows_of(message.payload):
+                    writer.writerow([time_cell] + [_cell(flat.get(name)) for name in names])
+                    rows[message.topic] += 1
     return rows
 
 
@@ -270,7 +287,8 @@ def csv_file_name(topic: str) -> str:
 
 
 def write_topic_csv(paths: PathLike | Sequence[PathLike], topic: str, out: TextIO) -> int:
-    """One topic as CSV on `out` (log_time_s, then the flattened fields); returns the number of rows.
+    """One topic as CSV on `out` (log_time_s, then the flattened fields; a batch a row per sample, see
+    `rows_of`); returns the number of rows.
 
     Image topics give their metadata only (timestamp, frame_id, width, height, encoding, step).
     Raises ValueError if the topic is not in the log.
@@ -287,8 +305,10 @@ def export_csv(paths: PathLike | Sequence[PathLike], topics: Collection[str] | N
                out_dir: PathLike) -> dict[str, tuple[str, int]]:
     """One CSV per topic in `out_dir` (created): topic -> (file, rows). `topics` None or empty: all.
 
-    Columns: log_time_s (exact decimal seconds), then the payload's fields flattened (a.b, a[0]),
-    the union over the topic's messages in first-seen order; a missing field is an empty cell.
+    Columns: log_time_s (exact decimal seconds: the message's, so the samples of a batch share it and
+    carry their own stamps), then the payload's fields flattened (a.b, a[0]), the union over the
+    topic's messages in first-seen order; a missing field is an empty cell. A batch (`rows_of`) is a
+    row per sample.
     Floats are written exactly (repr; nan, inf, -inf). Image topics: metadata only, no pixels.
     Two passes over the files (columns, then rows), so memory does not grow with the log.
     Raises ValueError for a topic that is not in the log.
