@@ -77,6 +77,8 @@ class ReplayReport:
     outputs_compared: int = 0
     steps_from_map_depth: int = 0
     """Steps whose frame is the map's pooled one (/perception/depth), not the camera's image."""
+    poolings_compared: int = 0
+    """Steps with both: the replay's pooling of the camera's image compared with the recorded one."""
     map_replayed: bool = True
     """False when depth frames were not all recorded (neither flight_log.map_depth nor depth_every = 1;
     or a changed configuration pools differently from the recorded one). The map and the
@@ -250,26 +252,31 @@ class Replay:
             if found is not None:
                 report.estimate_diverged_steps += 1
                 self._diverged(message, (f"estimate.{found[0]}", found[1], found[2]))
-        self._pending = (step, p["frame"] if frame is None else None)
+        self._pending = (step, p["frame"])
 
-    def _with_map_frame(self, step: PerceptionInput, stamps: dict[str, Any] | None) -> PerceptionInput:
-        """The step with the frame the map read: the camera's image (captured already), else the map's
-        pooled frame; without either (or with one pooled for another grid) a step without a frame, and
-        the map is no longer the daemon's."""
+    def _with_map_frame(self, step: PerceptionInput, stamps: dict[str, Any] | None
+                        ) -> tuple[PerceptionInput, np.ndarray | None]:
+        """The step with the frame the map read, and the recorded pooled frame to check the step's own
+        pooling against (when the camera's image is the frame). The frame: the camera's image (captured
+        already), else the map's pooled frame; without either (or with one pooled for another grid) a
+        step without a frame, and the map is no longer the daemon's."""
         if stamps is None:
-            return step
+            return step, None
         t_device_us = stamps["t_device_us"]
         pooled = self._map_depth.pop(t_device_us, None)
         for stale in [t for t in self._map_depth if t < t_device_us]:
             del self._map_depth[stale]
         if pooled is not None and pooled.shape != self._map_depth_shape:
             self.report.map_depth_unusable = True
-        if pooled is None or pooled.shape != self._map_depth_shape or not self._use_map_depth:
+            pooled = None
+        if step.frame is not None:
+            return step, pooled
+        if pooled is None or not self._use_map_depth:
             self.report.map_replayed = False
-            return step
+            return step, None
         self.report.steps_from_map_depth += 1
         # a writeable copy: the kernels are compiled for writeable frames, the reader's are read-only
-        return replace(step, frame=DepthFrame(np.array(pooled), t_device_us, stamps["t_rx_s"], stamps["index"]))
+        return replace(step, frame=DepthFrame(np.array(pooled), t_device_us, stamps["t_rx_s"], stamps["index"])), None
 
     def _step_output(self, message: LogMessage) -> None:
         report = self.report
@@ -277,7 +284,7 @@ class Replay:
             return  # the log began between a step's input and its output
         step, stamps = self._pending
         self._pending = None
-        step = self._with_map_frame(step, stamps)
+        step, recorded_pooling = self._with_map_frame(step, stamps)
         output = perception_step(self.avoidance, step)
         replayed = _as_logged(topics.step_output_payload(output))
         report.reference_t_s.append(step.t_s)
@@ -287,6 +294,12 @@ class Replay:
         if self.compare and report.map_replayed:  # past a missing frame the map is not the daemon's
             report.outputs_compared += 1
             found = first_difference(recorded, replayed)
+            if found is None and recorded_pooling is not None and output.map_depth_mm is not None:
+                # the camera's image, pooled here, against the daemon's pooling of it
+                report.poolings_compared += 1
+                differing = int(np.count_nonzero(recorded_pooling != output.map_depth_mm))
+                if differing:
+                    found = ("map_depth_mm", "recorded pooled frame", f"{differing} pixels differ")
             if found is not None:
                 report.output_diverged_steps += 1
                 self._diverged(message, found)
@@ -357,8 +370,8 @@ def format_report(report: ReplayReport) -> str:
                         if report.baseline else ""))
     if report.config_source == "log":
         lines.append(f"compared bit for bit: {report.estimates_compared} estimates, {report.outputs_compared} "
-                     f"step outputs; diverged: {report.estimate_diverged_steps} estimates, "
-                     f"{report.output_diverged_steps} outputs")
+                     f"step outputs, {report.poolings_compared} pooled frames; diverged: "
+                     f"{report.estimate_diverged_steps} estimates, {report.output_diverged_steps} outputs")
         d = report.first_divergence
         if d is None:
             lines.append("IDENTICAL: every replayed output matches the recorded one bit for bit"

@@ -11,6 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 from companiond import recorder as topics
@@ -47,7 +48,8 @@ flush_period_s = 0.2""", status_period_s=0.5)
 
 
 def _rewrite(source: Path, target_dir: Path, change) -> Path:
-    """A copy of the log through the writer, each message passed through change(message) -> payload | None."""
+    """A copy of the log through the writer, each message passed through change(message) -> payload (an
+    image's: another array) | None (dropped)."""
     writer = FlightLogWriter(FlightLogSettings(str(target_dir)))
     names = {topic: name for topic, (name, _) in topics._TOPICS.items()}
     for topic, name in names.items():
@@ -58,9 +60,9 @@ def _rewrite(source: Path, target_dir: Path, change) -> Path:
         payload = change(message)
         if payload is None:
             continue
-        if message.image is not None:
-            writer.write_image(message.topic, message.log_time_ns, message.image, "camera",
-                               message.image_timestamp_ns or 0)
+        if message.image is not None:  # change may give another image instead
+            image = payload if isinstance(payload, np.ndarray) else message.image
+            writer.write_image(message.topic, message.log_time_ns, image, "camera", message.image_timestamp_ns or 0)
         else:
             writer.write(message.topic, message.log_time_ns, payload)
     writer.close()
@@ -122,6 +124,7 @@ def test_a_recorded_flight_replays_bit_for_bit(flight):
     # both of the map's inputs replayed: the camera's image where recorded (every 30th), the pooled frame elsewhere
     camera_frames = report.steps_with_frames - report.steps_from_map_depth
     assert 0.02 * report.steps_with_frames <= camera_frames <= 0.05 * report.steps_with_frames
+    assert report.poolings_compared == camera_frames  # and there the daemon's pooling equals the replay's
 
 
 def test_the_replay_command_says_identical_and_exits_0(flight):
@@ -149,6 +152,27 @@ def test_a_changed_imu_sample_is_named_as_the_first_divergence(flight, tmp_path)
     d = report.first_divergence
     assert d is not None and d.topic == topics.T_STEP and d.path.startswith("estimate.")
     assert not report.identical
+
+
+def test_a_recorded_pooled_frame_unlike_the_cameras_image_is_a_divergence(flight, tmp_path):
+    """Where both are recorded, the replay pools the camera's image itself and compares with the daemon's."""
+    path, _ = flight
+    seen: dict = {"camera": set(), "changed": False}
+
+    def one_pixel_off(message):
+        if message.topic == topics.T_DEPTH:
+            seen["camera"].add(message.image_timestamp_ns)
+        elif message.topic == topics.T_MAP_DEPTH and message.image_timestamp_ns in seen["camera"] \
+                and not seen["changed"]:
+            seen["changed"] = True
+            image = message.image.copy()
+            image[60, 80] += 1
+            return image
+        return message.payload
+
+    report = Replay(str(_rewrite(path, tmp_path, one_pixel_off))).run()
+    d = report.first_divergence
+    assert seen["changed"] and d is not None and d.path == "map_depth_mm" and d.replayed == "1 pixels differ", d
 
 
 def test_a_format_2_log_with_two_messages_a_step_still_replays(flight, tmp_path):
