@@ -504,6 +504,10 @@ class PerceptionConfig(Section):
         (0.0, 0.0, 0.0), "The operator's command until the ground link exists: a constant velocity in the "
         "operator's frame (x forward, y right, z down). Zero: hold, with the active repulsion only.", "m/s")
     command_yaw_rate_radps: float = setting(0.0, "The operator's yaw rate, likewise.", "rad/s", ge=-2.0, le=2.0)
+    worker_nice: int = setting(
+        10, "The perception worker thread runs this much nicer than the event loop (and, where the daemon runs "
+        "real-time, as an ordinary thread), so that the 500 Hz IMU path goes first when the cores are busy "
+        "(docs/architecture.md). 0: the loop's own priority.", "-", ge=0, le=19)
 
 
 class FlightLogConfig(Section):

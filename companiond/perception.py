@@ -30,6 +30,7 @@ import numpy as np
 from companiond.clock import Clock, within
 from companiond.config import Config
 from companiond.control import VelocityReference
+from companiond.threads import demote_this_thread
 from drivers.xtion.frames import DepthFrame
 from drivers.xtion.latest import LatestSlot
 from filters.estimator import VehicleState
@@ -178,11 +179,20 @@ class PerceptionLoop:
         """The camera's slot while it streams; None while it is down."""
         self.stats = PerceptionStats()
         self._latency_ms = np.full(LATENCY_WINDOW, np.nan)
-        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception")
+        self._worker_nice = config.perception.worker_nice
+        self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="perception",
+                                            initializer=self._demote_worker)
         self._last_t_s: float | None = None
         self.last_output: PerceptionOutput | None = None
         self.last_frame_rx_s = -math.inf
         """When the newest frame a step used was received (daemon clock)."""
+
+    def _demote_worker(self) -> None:
+        """In the worker thread, as it starts: below the event loop (companiond/threads.py)."""
+        problem = demote_this_thread(self._worker_nice)
+        if problem:
+            log.warning("perception worker keeps the event loop's priority (%s): the IMU may wait behind "
+                        "depth frames when the cores are busy", problem)
 
     def close(self) -> None:
         self._executor.shutdown(wait=True, cancel_futures=True)

@@ -166,8 +166,15 @@ except PermissionError:
     pass
 else:
     sys.exit("the filter is not in force: sched_setaffinity (@resources) was allowed")
+import threading
 from companiond.kernels import warm_up_kernels
+from companiond.threads import demote_this_thread
 warm_up_kernels()
+demoted = []
+worker = threading.Thread(target=lambda: demoted.append(demote_this_thread(10)))
+worker.start()
+worker.join()
+assert demoted == [""], demoted  # the perception worker's demotion is allowed by the filter
 assert subprocess.run([sys.executable, "-c", "print('child')"], capture_output=True, text=True,
                       check=True).stdout == "child\n"
 with tempfile.TemporaryFile() as f:
