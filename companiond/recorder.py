@@ -71,7 +71,8 @@ _TOPICS = {
     T_FLOW: ("companiond.FlowBatch", "Every PX4Flow sample (flow and sonar), as decoded, FLOW_BATCH (10) to a "
              "message: n[i] and samples[i]."),
     T_STEP: ("companiond.PerceptionStep", "One perception step, written when it is done: n (its input's place "
-             "in the inputs' order, taken when the input was captured) and n_output (its output's); input: what "
+             "in the inputs' order, taken when the input was captured) and n_output (its output's; null, with "
+             "output, for a step the daemon stopped in); input: what "
              "it read (the estimate, the command, the frame's stamps; the camera's image on /camera/depth when "
              "depth_logged, the map's pooled one on /perception/depth); output: the reference velocity, the "
              "avoidance's result, the map update's counts, the collision probability."),
@@ -167,12 +168,12 @@ def _numbered(n: int, build: Callable[..., dict[str, Any]], *args: Any) -> dict[
     return {"n": n, **build(*args)}
 
 
-def step_payload(n_input: int, n_output: int, step: PerceptionInput, depth_logged: bool,
-                 output: PerceptionOutput) -> dict[str, Any]:
+def step_payload(n_input: int, n_output: int | None, step: PerceptionInput, depth_logged: bool,
+                 output: PerceptionOutput | None) -> dict[str, Any]:
     """/perception/step: a step's input and output in one message (the writer's Python is mostly per
-    message: one a step instead of two)."""
+    message: one a step instead of two). A step the daemon stopped in has no output (None, None)."""
     return {"n": n_input, "n_output": n_output, "input": step_input_payload(step, depth_logged),
-            "output": step_output_payload(output)}
+            "output": None if output is None else step_output_payload(output)}
 
 
 class _EventHandler(logging.Handler):
@@ -263,6 +264,10 @@ class FlightRecorder:
             self._flush_imu()
         if self._flow[1]:
             self._flush_flow()
+        if self._step is not None:  # a step stopped before its output: its input keeps its place in the order
+            step, n_input, depth_logged = self._step
+            self._step = None
+            self.writer.write_built(T_STEP, self._now_ns(), step_payload, n_input, None, step, depth_logged, None)
         if not self.writer.close():
             log.warning("flight log: the writer did not finish within its timeout")
         stats = self.writer.stats()

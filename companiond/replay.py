@@ -320,7 +320,8 @@ class Replay:
                 pending[p["n"]] = ("status", status_frame(p))
             elif topic == topics.T_STEP:
                 pending[p["n"]] = (topics.T_STEP_INPUT, message)
-                pending[p["n_output"]] = (topics.T_STEP_OUTPUT, message)
+                if p["n_output"] is not None:  # None: the daemon stopped during the step
+                    pending[p["n_output"]] = (topics.T_STEP_OUTPUT, message)
             elif topic in (topics.T_STEP_INPUT, topics.T_STEP_OUTPUT):  # format 2: two messages a step
                 pending[p["n"]] = (topic, message)
             elif topic in (topics.T_DEPTH, topics.T_MAP_DEPTH) and message.image is not None:

@@ -102,9 +102,15 @@ def test_the_daemon_runs_the_perception_loop_at_the_camera_rate_and_logs_every_i
         if n is not None)
     assert order == list(range(len(order)))  # every input and output has its place, none twice
     assert 25 <= rates[topics.T_MAP_DEPTH] <= 32  # every frame the map used, at the camera's 30 Hz, pooled
-    assert 0.8 <= rates[topics.T_DEPTH] <= 1.1  # and every 30th (flight_log.depth_every) as the camera gave it
     steps = [m.payload for m in read_messages([str(path)], [topics.T_STEP])]
-    assert len(steps) >= 140 and all(p["n"] < p["n_output"] for p in steps)  # the input numbered before the output
+    # the input numbered before the output; a step the daemon stopped in (the last, at most) has no output
+    assert len(steps) >= 100 and all(p["n"] < p["n_output"] for p in steps[:-1])
+    assert steps[-1]["n_output"] is None or steps[-1]["n"] < steps[-1]["n_output"]
+    with_frames = [p for p in steps if p["input"]["frame"] is not None]
+    updated = [p for p in with_frames if p["output"] is not None and not p["output"]["refused"]]
+    assert counts[topics.T_MAP_DEPTH] == len(updated)  # every frame the map read
+    logged = [p["input"]["frame"]["index"] for p in with_frames if p["input"]["depth_logged"]]
+    assert counts[topics.T_DEPTH] == len(logged) == -(-len(with_frames) // 30)  # and every 30th as the camera gave it
     assert topics.T_STEP_INPUT not in counts and topics.T_STEP_OUTPUT not in counts
     assert counts[topics.T_MAP_DEPTH] >= 100 and counts[topics.T_HEALTH] >= 5
     pooled = next(read_messages([str(path)], [topics.T_MAP_DEPTH])).image
@@ -346,3 +352,31 @@ def test_a_decimated_log_compares_a_changed_setting_with_the_recorded_one_replay
         runs[name] = done.stdout
     assert "differs in 0 steps" in runs["same"]
     assert "differs in 0 steps" not in runs["slower"]
+
+
+def test_a_step_the_daemon_stopped_in_keeps_its_inputs_place(tmp_path):
+    """Stopped between a step's input and its output: the input is still written (without an output),
+    so the numbers of the inputs stay continuous and the replay applies everything before the end."""
+    from companiond.clock import FakeClock
+    from companiond.perception import PerceptionInput
+    from drivers.fc.messages import ImuSample
+    from filters.estimator import VehicleState
+    from occupancy.avoidance import OperatorCommand
+
+    state = VehicleState(0.0, (0.0, 0.0, 0.0), (0.01,) * 3, 1.0, 0.0, 0.0, 0.0, True, (0.0,) * 3, (0.0,) * 3)
+    step = PerceptionInput.capture(5.0, 0.0, None, state, OperatorCommand((0.0, 0.0, 0.0), 0.0))
+    from companiond.config import Config
+    from companiond.config_files import to_toml
+
+    with topics.FlightRecorder(FlightLogSettings(str(tmp_path)), FakeClock(5.0), 1, to_toml(Config())) as recorder:
+        for k in range(5):
+            recorder.on_imu(ImuSample(k, 2000 * k, 5.0 + 0.002 * k, (0.0, 0.0, -9.8), (0.0, 0.0, 0.0)))
+            if k == 2:
+                recorder.on_step_input(step)
+    messages = list(read_messages([str(p) for p in sorted(tmp_path.glob("*.mcap"))]))
+    (step_message,) = [m.payload for m in messages if m.topic == topics.T_STEP]
+    assert (step_message["n"], step_message["n_output"], step_message["output"]) == (3, None, None)
+    imu = [n for m in messages if m.topic == topics.T_IMU for n in m.payload["n"]]
+    assert sorted(imu + [step_message["n"]]) == list(range(6))
+    report = Replay(str(sorted(tmp_path.glob("*.mcap"))[0])).run()
+    assert (report.imu_samples, report.steps, report.inputs_not_replayed, report.outputs_compared) == (5, 1, 0, 0)
