@@ -352,8 +352,10 @@ class FlightRecorder:
     @_recorded
     def on_step_output(self, step: PerceptionInput, output: PerceptionOutput) -> None:
         pending, self._step = self._step, None
-        if pending is None or pending[0] is not step:
-            raise RuntimeError("a perception step's output came without its recorded input")
+        if pending is None:
+            return  # the recorder was attached during this step: nothing of it is in the log, nor will be
+        if pending[0] is not step:
+            raise RuntimeError("a perception step's output came for another step than the recorded input")
         if self._map_depth and output.map_depth_mm is not None and step.frame is not None:
             # before the step: the replay runs the step when it reaches the output, and has the image then
             self.writer.write_image(T_MAP_DEPTH, self._now_ns(), output.map_depth_mm, "camera",
