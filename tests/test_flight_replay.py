@@ -128,8 +128,10 @@ def test_a_recorded_flight_replays_bit_for_bit(flight):
     assert report.steps_with_frames >= 100 and report.outputs_compared >= 100
     assert report.estimates_compared == report.steps
     # both of the map's inputs replayed: the camera's image where recorded (every 30th), the pooled frame elsewhere
-    camera_frames = report.steps_with_frames - report.steps_from_map_depth
-    assert 0.02 * report.steps_with_frames <= camera_frames <= 0.05 * report.steps_with_frames
+    steps = [m.payload for m in read_messages([str(path)], [topics.T_STEP])]
+    done = [p for p in steps if p["input"]["frame"] is not None and p["output"] is not None]
+    camera_frames = sum(p["input"]["depth_logged"] for p in done)
+    assert report.steps_from_map_depth == len(done) - camera_frames and camera_frames == -(-len(done) // 30)
     assert report.poolings_compared == camera_frames  # and there the daemon's pooling equals the replay's
 
 
