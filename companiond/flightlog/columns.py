@@ -32,7 +32,7 @@ _TYPE_NUMBER: dict[ColumnKind, int] = {"double": 1, "sfixed64": 16}
 _KIND_OF_TYPE = {number: kind for kind, number in _TYPE_NUMBER.items()}
 _DTYPE: dict[ColumnKind, np.dtype[Any]] = {"double": np.dtype("<f8"), "sfixed64": np.dtype("<i8")}
 _LABEL_REPEATED = 3
-_NAME_RE_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_")
+_IDENTIFIER_CHARS = frozenset("abcdefghijklmnopqrstuvwxyzABCDEFGHIJKLMNOPQRSTUVWXYZ0123456789_")
 
 
 def _key(number: int, wire: int) -> bytes:
@@ -44,7 +44,7 @@ def _len_field(number: int, payload: bytes) -> bytes:
 
 
 def _identifier(text: str, what: str) -> str:
-    if not text or text[0].isdigit() or not set(text) <= _NAME_RE_CHARS:
+    if not text or text[0].isdigit() or not set(text) <= _IDENTIFIER_CHARS:
         raise ValueError(f"{what} {text!r} is not a protobuf identifier")
     return text
 
