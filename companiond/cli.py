@@ -22,7 +22,14 @@ from typing import TYPE_CHECKING
 
 from companiond.bench import GROUPS as BENCH_GROUPS  # a dict of names only: the groups load on demand
 from companiond.config import EX_CONFIG, Config
-from companiond.config_files import ConfigError, check_runtime_dir, flight_log_directory_problems, load_config, to_toml
+from companiond.config_files import (
+    ConfigError,
+    check_runtime_dir,
+    flight_log_directory_problems,
+    flight_log_replay_problems,
+    load_config,
+    to_toml,
+)
 
 if TYPE_CHECKING:
     from companiond.daemon import RunReport
@@ -59,6 +66,8 @@ def _cmd_check_config(args: argparse.Namespace) -> int:
         return EX_CONFIG
     for problem in flight_log_directory_problems(config):
         print(f"companiond: config warning: {problem} (the daemon would fly without a flight log)", file=sys.stderr)
+    for problem in flight_log_replay_problems(config):
+        print(f"companiond: config warning: {problem}", file=sys.stderr)
     sys.stdout.write(f"# {args.path}: valid; effective configuration:\n")
     sys.stdout.write(to_toml(config))
     return 0

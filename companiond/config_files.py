@@ -142,6 +142,16 @@ def flight_log_directory_problems(config: Config) -> list[str]:
     return directory_problems("flight_log.directory", flight_log.directory)
 
 
+def flight_log_replay_problems(config: Config) -> list[str]:
+    """What a flight log of this configuration could not do: replay the map bit for bit, without the map's
+    frames (`map_depth`) and without every camera frame (`depth_every = 1`). A warning: it is allowed."""
+    flight_log = config.flight_log
+    if flight_log.enabled and not flight_log.map_depth and flight_log.depth_every != 1:
+        return ["flight_log.map_depth is off and flight_log.depth_every is not 1: `companiond replay` will not "
+                "have every frame the map read, so it cannot replay the map and the avoidance bit for bit"]
+    return []
+
+
 def directory_problems(key: str, value: str) -> list[str]:
     """What would stop the directory `value` (the setting `key`) from being created or written here."""
     static = runtime_dir_static_problem(value)

@@ -40,6 +40,17 @@ def test_check_config_prints_the_effective_configuration(capsys):
     assert parse_config(tomllib.loads(printed)) == load_config(ROOT / "config.toml")
 
 
+@pytest.mark.parametrize("flight_log, warned", [
+    ("map_depth = false\ndepth_every = 30", True),
+    ("map_depth = false\ndepth_every = 1", False),
+    ("map_depth = true\ndepth_every = 0", False),
+    ("enabled = false\nmap_depth = false", False),
+])
+def test_check_config_warns_of_a_flight_log_that_cannot_replay_the_map(tmp_path, capsys, flight_log, warned):
+    code, err = check(tmp_path, f"[flight_log]\n{flight_log}\n", capsys)
+    assert code == 0 and ("cannot replay the map" in err) == warned, err
+
+
 @pytest.mark.parametrize("text, expected", [
     ("[fc]\nbaud = 12345\n", "fc.baud: "),
     ("[fc]\nimu_rate_hz = 'fast'\n", "fc.imu_rate_hz: "),
