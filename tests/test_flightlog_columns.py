@@ -133,3 +133,27 @@ def test_a_columns_topic_reads_back_and_a_foreign_protobuf_topic_is_skipped(tmp_
         assert messages[0].payload["n"] == [1, 2] and math.isnan(messages[0].payload["value_x"][1])
         assert messages[1].payload == {"n": [3], "t_s": [2.5], "value_x": [1.0]}
         assert reader.skipped_messages == 1
+
+
+def test_corrupt_messages_and_descriptors_raise_only_value_errors() -> None:
+    """What the reader catches (it skips and counts such a message, or leaves such a topic undecoded)."""
+    import random
+
+    rng = random.Random(0)
+    seeds = (IMU_COLUMNS.encode(*([[1, 2]] * 3 + [[0.5, 1.5]] * 7)), IMU_COLUMNS.descriptor)
+    for _ in range(3000):
+        data = bytearray(rng.choice(seeds))
+        for _ in range(rng.randrange(1, 4)):
+            where = rng.randrange(len(data) + 1)
+            choice = rng.random()
+            if choice < 0.4 and where < len(data):
+                data[where] = rng.randrange(256)
+            elif choice < 0.7:
+                del data[where:]
+            else:
+                data.insert(where, rng.randrange(256))
+        for parse in (IMU_COLUMNS.decode, lambda d: ColumnsSchema.from_descriptor(d, IMU_COLUMNS.name)):
+            try:
+                parse(bytes(data))
+            except (ValueError, UnicodeDecodeError):
+                pass
