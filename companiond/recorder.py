@@ -295,7 +295,7 @@ class FlightRecorder:
 
     def write_event(self, payload: dict[str, Any]) -> None:
         """An event, from any thread (a worker's log record too); events take no place in the inputs' order."""
-        self.writer.write_deferred(T_EVENTS, self._now_ns(), payload)
+        self.write(T_EVENTS, payload)
 
     def _flush_imu(self) -> None:
         (order, samples), self._imu = self._imu, ([], [])
